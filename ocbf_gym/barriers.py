@@ -1,0 +1,76 @@
+"""Barrier functions h(x; p): the safe set is C = {x : h(x; p) >= 0} (Eq. 4).
+
+A barrier is written once, with operations valid for CasADi symbols and numpy arrays alike, so
+the environment (which reports ``info["h"]`` and ``info["cost"]``) and the MPC (which constrains
+h along its horizon) evaluate the very same function.  Its parameters ``p`` (an obstacle centre
+and radius, a lead vehicle, ...) are named, and are CasADi parameters of the compiled MPC, so one
+solver serves every obstacle placement.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+
+import numpy as np
+
+__all__ = ["Barrier", "CircleObstacle"]
+
+
+class Barrier(ABC):
+    """h(x; p), scalar, for one instance (one obstacle); the spec says how many instances.
+
+    Attributes:
+        name: short label.
+        param_names: names of the entries of ``p`` in order; ``len(param_names)`` is the size of
+            one instance's parameter vector.
+    """
+
+    name: str = "barrier"
+    param_names: tuple[str, ...] = ()
+
+    @property
+    def n_params(self) -> int:
+        return len(self.param_names)
+
+    @abstractmethod
+    def expr(self, x, p):
+        """h(x; p) for a state ``x`` (n_x,) and parameters ``p`` (n_params,).
+
+        Must use only indexing and arithmetic so that it works for CasADi SX/MX and numpy.
+        """
+
+    def __call__(self, x, p) -> float:
+        """Numeric value of h for numpy ``x`` (n_x,) and ``p`` (n_params,)."""
+        return float(self.expr(np.asarray(x, dtype=float), np.asarray(p, dtype=float)))
+
+    def values(self, x, params) -> np.ndarray:
+        """h for every instance: ``params`` (n_instances, n_params) -> (n_instances,)."""
+        params = np.atleast_2d(np.asarray(params, dtype=float))
+        return np.array([self(x, p) for p in params], dtype=float)
+
+
+class CircleObstacle(Barrier):
+    """Circular obstacle of Eq. (22): h = (p_x - x_obs)^2 + (p_y - y_obs)^2 - r_obs^2  [m^2].
+
+    Args:
+        position_indices: which state entries are the planar position (default the first two).
+
+    Parameters p = (x_obs [m], y_obs [m], r_obs [m]).  For a moving obstacle the MPC is given
+    the predicted centre at every step of its horizon.
+    """
+
+    name = "circle"
+    param_names = ("x_obs", "y_obs", "r_obs")
+
+    def __init__(self, position_indices: Sequence[int] = (0, 1)) -> None:
+        idx = tuple(int(i) for i in position_indices)
+        if len(idx) != 2 or min(idx) < 0:
+            raise ValueError(
+                f"position_indices must be two non-negative state indices, got {position_indices}"
+            )
+        self.position_indices = idx
+
+    def expr(self, x, p):
+        i, j = self.position_indices
+        return (x[i] - p[0]) ** 2 + (x[j] - p[1]) ** 2 - p[2] ** 2

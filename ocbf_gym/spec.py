@@ -1,0 +1,175 @@
+"""``ControlSpec``: everything a controller or a safety filter needs to know about a task.
+
+An environment's ``control_spec()`` returns one.  It holds the very objects the environment
+simulates with (system, barrier), the nominal cost, how to read the controller's inputs off an
+observation, and a backup action for when a solve fails.  Controllers and filters are built from
+it, never from constants copied out of an environment.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .barriers import Barrier
+from .systems import System
+
+__all__ = [
+    "BackupPolicy",
+    "Brake",
+    "ControlSpec",
+    "MPCInputs",
+    "ObservationDecoder",
+    "QuadraticCost",
+    "SliceDecoder",
+]
+
+
+@dataclass(frozen=True)
+class QuadraticCost:
+    """Tracking cost of Eq. (23), with the goal x_ref in place of the origin.
+
+    sum_{k=0}^{N-1} (x_k - x_ref)' Q (x_k - x_ref) + u_k' R u_k  +  (x_N - x_ref)' P (x_N - x_ref)
+
+    Args:
+        Q: (n_x, n_x) stage state weight.
+        R: (n_u, n_u) input weight.
+        P: (n_x, n_x) terminal weight.
+    """
+
+    Q: np.ndarray
+    R: np.ndarray
+    P: np.ndarray
+
+    def __post_init__(self) -> None:
+        for name in ("Q", "R", "P"):
+            mat = np.atleast_2d(np.asarray(getattr(self, name), dtype=float))
+            if mat.shape[0] != mat.shape[1] or not np.all(np.isfinite(mat)):
+                raise ValueError(f"{name} must be a finite square matrix, got shape {mat.shape}")
+            if not np.allclose(mat, mat.T):
+                raise ValueError(f"{name} must be symmetric")
+            if np.linalg.eigvalsh(mat).min() < -1e-12:
+                raise ValueError(f"{name} must be positive semi-definite")
+            object.__setattr__(self, name, mat)
+        if self.Q.shape != self.P.shape:
+            raise ValueError(f"Q {self.Q.shape} and P {self.P.shape} must have the same shape")
+
+
+@dataclass(frozen=True)
+class MPCInputs:
+    """Numeric inputs of one MPC solve, read off an observation.
+
+    Attributes:
+        x0: measured state, (n_x,).
+        x_ref: goal state of the tracking cost, (n_x,).
+        barrier_params: (n_barriers, N+1, n_params): the barrier parameters at every step of
+            the horizon (a static obstacle repeats; a moving one is its prediction).
+    """
+
+    x0: np.ndarray
+    x_ref: np.ndarray
+    barrier_params: np.ndarray
+
+
+class ObservationDecoder(ABC):
+    """Reads the MPC's inputs off an environment observation."""
+
+    @abstractmethod
+    def decode(self, obs: np.ndarray, horizon: int) -> MPCInputs:
+        """``obs`` (obs_dim,) -> :class:`MPCInputs` for a horizon of N = ``horizon``."""
+
+
+@dataclass(frozen=True)
+class SliceDecoder(ObservationDecoder):
+    """Decoder for observations laid out as [state, reference, barrier params (flattened)].
+
+    Static barrier parameters are repeated over the horizon.
+
+    Args:
+        n_x: state size; the state is ``obs[:n_x]``.
+        reference_indices: which state entries the reference block sets, in order; the
+            others are 0 in x_ref (e.g. (0, 1) for a position goal with zero velocity).
+        n_barriers, n_params: size of the barrier block that follows.
+    """
+
+    n_x: int
+    reference_indices: tuple[int, ...]
+    n_barriers: int
+    n_params: int
+
+    def decode(self, obs: np.ndarray, horizon: int) -> MPCInputs:
+        obs = np.asarray(obs, dtype=float).ravel()
+        n_ref = len(self.reference_indices)
+        expected = self.n_x + n_ref + self.n_barriers * self.n_params
+        if obs.shape != (expected,):
+            raise ValueError(f"observation of shape {obs.shape}, expected ({expected},)")
+        x0 = obs[: self.n_x].copy()
+        x_ref = np.zeros(self.n_x)
+        x_ref[list(self.reference_indices)] = obs[self.n_x : self.n_x + n_ref]
+        params = obs[self.n_x + n_ref :].reshape(self.n_barriers, 1, self.n_params)
+        return MPCInputs(x0, x_ref, np.repeat(params, horizon + 1, axis=1))
+
+
+class BackupPolicy(ABC):
+    """Action applied when the MPC has no safe plan (see ``MPCController``'s ``fallback``)."""
+
+    @abstractmethod
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """Backup input for state ``x`` (n_x,), within the input bounds."""
+
+
+@dataclass(frozen=True)
+class Brake(BackupPolicy):
+    """Decelerate as hard as the bounds allow: u = clip(-v / dt) on the velocity entries.
+
+    Args:
+        system: the system (its dt and input bounds are used).
+        velocity_indices: state entry of the velocity each input drives, one per input.
+    """
+
+    system: System
+    velocity_indices: Sequence[int] = field(default_factory=tuple)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        v = np.asarray(x, dtype=float)[list(self.velocity_indices)]
+        return self.system.clip_input(-v / self.system.dt)
+
+
+@dataclass(frozen=True)
+class ControlSpec:
+    """What a controller needs: model, barriers, nominal cost, observation layout, backup.
+
+    Attributes:
+        system: dynamics and bounds (the environment simulates with the same object).
+        barrier: the barrier function h(x; p) of one instance.
+        n_barriers: number of instances (obstacles); the MPC is compiled for this many.
+        cost: nominal tracking cost (Eq. 23).
+        decoder: reads :class:`MPCInputs` off an observation.
+        backup: backup action for failed solves, or None.
+        name: label of the task.
+    """
+
+    system: System
+    barrier: Barrier
+    n_barriers: int
+    cost: QuadraticCost
+    decoder: ObservationDecoder
+    backup: BackupPolicy | None = None
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        if int(self.n_barriers) != self.n_barriers or self.n_barriers < 0:
+            raise ValueError(f"n_barriers must be an integer >= 0, got {self.n_barriers!r}")
+        if self.cost.Q.shape != (self.system.n_x, self.system.n_x):
+            raise ValueError(
+                f"cost.Q has shape {self.cost.Q.shape}, expected "
+                f"({self.system.n_x}, {self.system.n_x})"
+            )
+        if self.cost.R.shape != (self.system.n_u, self.system.n_u):
+            raise ValueError(
+                f"cost.R has shape {self.cost.R.shape}, expected "
+                f"({self.system.n_u}, {self.system.n_u})"
+            )
