@@ -14,7 +14,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["Barrier", "CircleObstacle"]
+__all__ = ["Barrier", "CircleObstacle", "LinearBarrier", "NormBall"]
 
 
 class Barrier(ABC):
@@ -74,3 +74,64 @@ class CircleObstacle(Barrier):
     def expr(self, x, p):
         i, j = self.position_indices
         return (x[i] - p[0]) ** 2 + (x[j] - p[1]) ** 2 - p[2] ** 2
+
+
+class LinearBarrier(Barrier):
+    """h(x) = c' x + d, a half-space (no parameters).
+
+    Examples: ACC's h = z - 1.8 v (c = [0, -1.8, 1], d = 0; ref. [5]); ref. [4]'s triple
+    integrator h = -x (c = [-1, 0, 0]).
+
+    Args:
+        c: (n_x,) coefficients; d: offset, in the units of h.
+    """
+
+    name = "linear"
+    param_names = ()
+
+    def __init__(self, c, d: float = 0.0) -> None:
+        c = np.asarray(c, dtype=float).ravel()
+        if c.size == 0 or not np.all(np.isfinite(c)) or not np.isfinite(d):
+            raise ValueError(f"c must be finite and non-empty and d finite, got c={c}, d={d!r}")
+        self.c = c
+        self.d = float(d)
+
+    def expr(self, x, p):
+        total = self.d
+        for i, ci in enumerate(self.c):
+            if ci != 0.0:
+                total = total + ci * x[i]
+        return total
+
+
+class NormBall(Barrier):
+    """h(x) = sum_i x_i^2 - r^2 over the chosen entries: outside a ball of radius r.
+
+    The triple integrator of Sec. 5.2 (1) uses h = x^2 + v^2 + a^2 - 1 (all entries, r = 1).
+
+    Args:
+        radius: r > 0.
+        indices: state entries in the sum (default all of them, given ``n_x``).
+        n_x: state size, used when ``indices`` is None.
+    """
+
+    name = "norm_ball"
+    param_names = ()
+
+    def __init__(
+        self, radius: float = 1.0, indices: Sequence[int] | None = None, n_x: int | None = None
+    ) -> None:
+        if not (np.isfinite(radius) and radius > 0):
+            raise ValueError(f"radius must be positive and finite, got {radius!r}")
+        if indices is None:
+            if n_x is None:
+                raise ValueError("give indices or n_x")
+            indices = range(int(n_x))
+        self.indices = tuple(int(i) for i in indices)
+        self.radius = float(radius)
+
+    def expr(self, x, p):
+        total = -(self.radius**2)
+        for i in self.indices:
+            total = total + x[i] ** 2
+        return total

@@ -101,8 +101,9 @@ class MPCController:
         if fallback not in FALLBACKS:
             raise ValueError(f"unknown fallback {fallback!r}; expected one of {FALLBACKS}")
         self.spec = spec
-        self.mpc = MPC(spec, form, horizon, backend=backend, solver_options=solver_options,
-                       **mpc_kwargs)
+        self.mpc = MPC(
+            spec, form, horizon, backend=backend, solver_options=solver_options, **mpc_kwargs
+        )
         self.fallback = fallback
         self.warm_start = bool(warm_start)
         self._memory: dict[int, _Memory] = {}
@@ -112,8 +113,9 @@ class MPCController:
         self.n_fallbacks = 0
 
     @classmethod
-    def from_env(cls, env: Any, horizon: int = 8, form: CBFForm | str = "dcbf",
-                 **kwargs: Any) -> MPCController:
+    def from_env(
+        cls, env: Any, horizon: int = 8, form: CBFForm | str = "dcbf", **kwargs: Any
+    ) -> MPCController:
         """Build from ``env.unwrapped.control_spec()``."""
         return cls(spec_of(env), horizon=horizon, form=form, **kwargs)
 

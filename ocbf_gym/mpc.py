@@ -32,7 +32,7 @@ import numpy as np
 
 from . import forms as _forms
 from .forms import CBFForm
-from .objectives import Objective, TrackingObjective
+from .objectives import Objective, StageTerm, TrackingObjective
 from .spec import ControlSpec
 
 __all__ = ["BACKENDS", "MPC", "MPCSolution"]
@@ -71,6 +71,7 @@ class MPCSolution:
         backend: the backend that produced the point.
         fallback: set by a controller when it did not apply ``u0`` (which fallback it used).
         applied: the input a controller actually applied (equal to ``u0`` without a fallback).
+        extra: variables of the MPC's extra stage terms by term name, each (N, n_var).
     """
 
     u0: np.ndarray
@@ -88,6 +89,7 @@ class MPCSolution:
     backend: str
     fallback: str | None = None
     applied: np.ndarray | None = None
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
     w: np.ndarray = field(default=None, repr=False)  # raw decision vector, for warm starts
 
     @property
@@ -96,7 +98,7 @@ class MPCSolution:
         return self.v if self.variable == "gamma" else None
 
     @property
-    def S(self) -> np.ndarray | None:  # noqa: N802 - the paper's symbol
+    def S(self) -> np.ndarray | None:
         """S_k of GOCBF, (n_barriers, N), else None."""
         return self.v if self.variable == "S" else None
 
@@ -117,6 +119,9 @@ class MPC:
         backend: solver backend, one of :data:`BACKENDS`.
         solver_options: options passed to ``casadi.nlpsol`` (merged over the defaults).
         check_tol: largest constraint violation a successful solve may have.
+        stage_terms: extra per-stage constraints with their own variables (e.g. a CLF with
+            slack, :class:`~ocbf_gym.objectives.StageTerm`); their variables follow v_k in the
+            stage's block and are returned in ``MPCSolution.extra`` as (N, n_var) arrays.
 
     Raises:
         ValueError: for a horizon < 1, an unknown backend, or a form that does not fit N.
@@ -132,6 +137,7 @@ class MPC:
         backend: str = "ipopt",
         solver_options: dict[str, Any] | None = None,
         check_tol: float = 1e-6,
+        stage_terms: tuple[StageTerm, ...] | list[StageTerm] = (),
     ) -> None:
         if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 1:
             raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
@@ -147,6 +153,10 @@ class MPC:
         self.backend = backend
         self.solver_options = dict(solver_options or {})
         self.check_tol = float(check_tol)
+        self.stage_terms = tuple(stage_terms)
+        for term in self.stage_terms:
+            if not isinstance(term, StageTerm):
+                raise TypeError(f"stage_terms must hold StageTerm objects, got {term!r}")
         self._build()
 
     # ------------------------------------------------------------------ building
@@ -172,17 +182,25 @@ class MPC:
         form_cost = 0
         vlb, vub = form.variable_bounds
         h0 = [bar.expr(x0, bparam(i, 0)) for i in range(nb)]
+        ne = sum(t.n_var for t in self.stage_terms)
+        self._ne = ne
         self._stage_slices = []
         offset = 0
         for k in range(N):
             uk = ca.SX.sym(f"u{k}", nu)
             vk = ca.SX.sym(f"v{k}", nv)
+            ek = ca.SX.sym(f"e{k}", ne)
             xk1 = ca.SX.sym(f"x{k + 1}", nx)
-            w += [uk, vk, xk1]
-            lbw += [sys.u_lb, np.full(nv, vlb), sys.x_lb]
-            ubw += [sys.u_ub, np.full(nv, vub), sys.x_ub]
+            w += [uk, vk, ek, xk1]
+            lbw += [sys.u_lb, np.full(nv, vlb)]
+            ubw += [sys.u_ub, np.full(nv, vub)]
+            for t in self.stage_terms:
+                lbw.append(np.full(t.n_var, t.var_bounds[0]))
+                ubw.append(np.full(t.n_var, t.var_bounds[1]))
+            lbw.append(sys.x_lb)
+            ubw.append(sys.x_ub)
             self._stage_slices.append(offset)
-            offset += nu + nv + nx
+            offset += nu + nv + ne + nx
             xk = xs[-1]
             x_next = sys.step_expr(xk, uk)
             g.append(xk1 - x_next)
@@ -199,6 +217,15 @@ class MPC:
                     ubg.append(np.full(1, np.inf))
                 if nv:
                     form_cost += form.cost(v_ik)
+            start = 0
+            for t in self.stage_terms:
+                et = ek[start : start + t.n_var]
+                start += t.n_var
+                for expr, lo, hi in t.rows(k, xk, uk, x_next, et, ref):
+                    g.append(expr)
+                    lbg.append(np.full(1, lo, dtype=float))
+                    ubg.append(np.full(1, hi, dtype=float))
+                form_cost += t.cost(k, et)
             xs.append(xk1)
             us.append(uk)
             vs.append(vk)
@@ -215,19 +242,29 @@ class MPC:
         self._n_p = pv.shape[0]
         self._nlp = {"x": wv, "p": pv, "f": J, "g": gv}
         self._solver = self._make_solver()
-        hmat = ca.vertcat(
-            *[ca.horzcat(*[bar.expr(xs[k], bparam(i, k)) for k in range(N + 1)]) for i in range(nb)]
-        ) if nb else ca.SX(0, N + 1)
+        hmat = (
+            ca.vertcat(
+                *[
+                    ca.horzcat(*[bar.expr(xs[k], bparam(i, k)) for k in range(N + 1)])
+                    for i in range(nb)
+                ]
+            )
+            if nb
+            else ca.SX(0, N + 1)
+        )
         self._h_fn = ca.Function("h", [wv, pv], [hmat])
         self._aux = ca.Function("aux", [wv, pv], [J, gv])
-        self._idx_u = np.concatenate(
-            [np.arange(s, s + nu) for s in self._stage_slices]
-        ).reshape(N, nu)
+        self._idx_u = np.concatenate([np.arange(s, s + nu) for s in self._stage_slices]).reshape(
+            N, nu
+        )
         self._idx_v = np.concatenate(
             [np.arange(s + nu, s + nu + nv) for s in self._stage_slices]
         ).reshape(N, nv)
+        self._idx_e = np.concatenate(
+            [np.arange(s + nu + nv, s + nu + nv + ne) for s in self._stage_slices]
+        ).reshape(N, ne)
         self._idx_x = np.concatenate(
-            [np.arange(s + nu + nv, s + nu + nv + nx) for s in self._stage_slices]
+            [np.arange(s + nu + nv + ne, s + nu + nv + ne + nx) for s in self._stage_slices]
         ).reshape(N, nx)
 
     def _make_solver(self) -> ca.Function:
@@ -255,7 +292,7 @@ class MPC:
             )
         npar = self.spec.barrier.n_params
         bp = np.asarray(barrier_params if barrier_params is not None else [], dtype=float)
-        if bp.size == 0 and self._nb == 0:
+        if bp.size == 0 and (self._nb == 0 or npar == 0):
             bp = np.zeros((0, N + 1, npar))
         if bp.ndim == 2:  # static: (n_barriers, n_params)
             bp = np.repeat(bp[:, None, :], N + 1, axis=1)
@@ -271,10 +308,15 @@ class MPC:
         w = np.zeros(self._n_w)
         u = self.spec.system.clip_input(np.zeros(self._nu))
         w[self._idx_u] = u
-        w[self._idx_x] = np.clip(np.asarray(x0, dtype=float), self._lbw[self._idx_x[0]],
-                                 self._ubw[self._idx_x[0]])
+        w[self._idx_x] = np.clip(
+            np.asarray(x0, dtype=float), self._lbw[self._idx_x[0]], self._ubw[self._idx_x[0]]
+        )
         if self._nv:
             w[self._idx_v] = self.form.variable_guess()
+        start = 0
+        for t in self.stage_terms:
+            w[self._idx_e[:, start : start + t.n_var]] = t.var_guess()
+            start += t.n_var
         return w
 
     def shifted_guess(self, solution: MPCSolution, steps: int = 1) -> np.ndarray:
@@ -287,6 +329,7 @@ class MPC:
         out = np.empty_like(w)
         out[self._idx_u] = w[self._idx_u][take]
         out[self._idx_v] = w[self._idx_v][take]
+        out[self._idx_e] = w[self._idx_e][take]
         xs = w[self._idx_x]
         lo, hi = self._lbw[self._idx_x[0]], self._ubw[self._idx_x[0]]
         ext, tail = [], xs[-1]
@@ -336,8 +379,9 @@ class MPC:
     def _solve_numeric(self, p: np.ndarray, w0: np.ndarray) -> MPCSolution:
         t0 = time.perf_counter()
         try:
-            res = self._solver(x0=w0, p=p, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg,
-                               ubg=self._ubg)
+            res = self._solver(
+                x0=w0, p=p, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg
+            )
             elapsed = time.perf_counter() - t0
             stats = self._solver.stats()
             w = np.asarray(res["x"], dtype=float).ravel()
@@ -376,6 +420,7 @@ class MPC:
             variable=self.form.variable,
             v=w[self._idx_v].T.copy(),
             h=h,
+            extra=self._split_extra(w),
             success=success,
             status=status,
             iterations=iterations,
@@ -385,6 +430,14 @@ class MPC:
             backend=self.backend,
             w=w,
         )
+
+    def _split_extra(self, w: np.ndarray) -> dict[str, np.ndarray]:
+        out, start = {}, 0
+        e = w[self._idx_e]
+        for i, t in enumerate(self.stage_terms):
+            out[getattr(t, "name", f"term{i}")] = e[:, start : start + t.n_var].copy()
+            start += t.n_var
+        return out
 
     def __repr__(self) -> str:
         return (
@@ -401,6 +454,7 @@ class MPC:
             "backend": self.backend,
             "solver_options": self.solver_options,
             "check_tol": self.check_tol,
+            "stage_terms": self.stage_terms,
         }
 
     def __setstate__(self, state: dict) -> None:

@@ -11,6 +11,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -18,7 +19,7 @@ import numpy as np
 from .spec import QuadraticCost
 from .systems import System
 
-__all__ = ["FilterObjective", "Objective", "TrackingObjective"]
+__all__ = ["FilterObjective", "Objective", "StageTerm", "TrackingObjective"]
 
 
 class Objective(ABC):
@@ -81,3 +82,37 @@ class FilterObjective(Objective):
         for u in us[1:]:
             total += self.tail_weight * ca.dot(u, u)
         return total
+
+
+class StageTerm(ABC):
+    """Extra constraints (and slack variables with their cost) added to every MPC stage.
+
+    Used for what is neither the nominal cost nor a CBF form, e.g. the CLF constraint with slack
+    of CLF-CBF-QP (ref. [5]).  Each stage k gets ``n_var`` decision variables of its own
+    (bounded by ``var_bounds``), rows ``lb <= expr <= ub`` and a cost on the variables.
+    """
+
+    #: number of decision variables per stage
+    n_var: int = 0
+    #: (lower, upper) bound of each variable
+    var_bounds: tuple[float, float] = (-np.inf, np.inf)
+
+    def var_guess(self) -> float:
+        """Cold-start value of each variable."""
+        return 0.0
+
+    @abstractmethod
+    def rows(self, k: int, x, u, x_next, v, ref) -> list[tuple[Any, float, float]]:
+        """Constraint rows ``(expr, lb, ub)`` of stage k.
+
+        Args:
+            k: stage index 0..N-1.
+            x, u: CasADi state x_k (n_x) and input u_k (n_u).
+            x_next: f(x_k, u_k).
+            v: this term's variables of stage k (CasADi, ``n_var``).
+            ref: the objective's reference parameter.
+        """
+
+    def cost(self, k: int, v):
+        """Cost of stage k's variables."""
+        return 0.0

@@ -15,7 +15,14 @@ from functools import cached_property
 import casadi as ca
 import numpy as np
 
-__all__ = ["DoubleIntegrator2D", "LinearSystem", "System"]
+__all__ = [
+    "AdaptiveCruise",
+    "DoubleIntegrator2D",
+    "LinearSystem",
+    "System",
+    "TripleIntegrator",
+    "Unicycle",
+]
 
 
 def _as_bounds(name: str, value, size: int) -> np.ndarray:
@@ -136,3 +143,133 @@ class DoubleIntegrator2D(LinearSystem):
         A[0, 2] = A[1, 3] = dt
         B = np.array([[dt**2 / 2, 0.0], [0.0, dt**2 / 2], [dt, 0.0], [0.0, dt]])
         super().__init__(A, B, dt, -x_bound, x_bound, -u_bound, u_bound)
+
+
+class TripleIntegrator(LinearSystem):
+    """Triple integrator of Sec. 5.2 (1) / ref. [4]: state [x, v, a] [m, m/s, m/s^2], input jerk.
+
+    A = [[1, dt, 0], [0, 1, dt], [0, 0, 1]], B = [0, 0, dt]^T, dt = 0.1 s, |u| <= 1 m/s^3, no
+    state bounds (the numbers of ref. [4]'s code).
+    """
+
+    state_names = ("x", "v", "a")
+    input_names = ("jerk",)
+
+    def __init__(self, dt: float = 0.1, u_bound: float = 1.0):
+        if not (np.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
+        if not (np.isfinite(u_bound) and u_bound > 0):
+            raise ValueError(f"u_bound must be positive and finite, got {u_bound!r}")
+        A = np.array([[1.0, dt, 0.0], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+        B = np.array([[0.0], [0.0], [dt]])
+        super().__init__(A, B, dt, -np.inf, np.inf, -u_bound, u_bound)
+
+
+class AdaptiveCruise(System):
+    """Adaptive cruise control of Eq. (24) (ref. [5]), forward Euler with step dt.
+
+    State [x1 position [m], x2 = v speed [m/s], x3 = z gap to the lead vehicle [m]], input u
+    wheel force [N]:
+
+        x1+ = x1 + dt v
+        v+  = v  + dt (u - F_r(v)) / m,      F_r(v) = f0 + f1 v + f2 v^2  [N]
+        z+  = z  + dt (v_l - v)
+
+    Input bounds -c_d m g <= u <= c_a m g.  Defaults are ref. [5]'s: m = 1650 kg, g = 9.81
+    m/s^2, f0 = 0.1 N, f1 = 5 N s/m, f2 = 0.25 N s^2/m^2, v_l = 16 m/s, c_a = c_d = 0.25,
+    dt = 0.01 s.
+    """
+
+    state_names = ("x1", "v", "z")
+    input_names = ("u",)
+
+    def __init__(
+        self,
+        dt: float = 0.01,
+        m: float = 1650.0,
+        g: float = 9.81,
+        f0: float = 0.1,
+        f1: float = 5.0,
+        f2: float = 0.25,
+        v_lead: float = 16.0,
+        c_a: float = 0.25,
+        c_d: float = 0.25,
+    ):
+        for name, val in dict(m=m, g=g, c_a=c_a, c_d=c_d).items():
+            if not (np.isfinite(val) and val > 0):
+                raise ValueError(f"{name} must be positive and finite, got {val!r}")
+        for name, val in dict(f0=f0, f1=f1, f2=f2, v_lead=v_lead).items():
+            if not np.isfinite(val):
+                raise ValueError(f"{name} must be finite, got {val!r}")
+        self.m, self.g, self.f0, self.f1, self.f2 = (
+            float(m),
+            float(g),
+            float(f0),
+            float(f1),
+            float(f2),
+        )
+        self.v_lead, self.c_a, self.c_d = float(v_lead), float(c_a), float(c_d)
+        super().__init__(3, 1, dt, -np.inf, np.inf, -c_d * m * g, c_a * m * g)
+
+    def rolling_resistance(self, v):
+        """F_r(v) = f0 + f1 v + f2 v^2 [N] (numpy or CasADi)."""
+        return self.f0 + self.f1 * v + self.f2 * v**2
+
+    def _step(self, x, u, vertcat):
+        v = x[1]
+        return vertcat(
+            x[0] + self.dt * v,
+            v + self.dt * (u[0] - self.rolling_resistance(v)) / self.m,
+            x[2] + self.dt * (self.v_lead - v),
+        )
+
+    def step_expr(self, x, u):
+        return self._step(x, u, ca.vertcat)
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        u = np.atleast_1d(np.asarray(u, dtype=float))
+        return self._step(x, u, lambda *a: np.array(a, dtype=float))
+
+
+class Unicycle(System):
+    """Unicycle of Eq. (25), forward Euler: state (x [m], y [m], theta [rad]), input (v, omega).
+
+        x+ = x + dt cos(theta) v,   y+ = y + dt sin(theta) v,   theta+ = theta + dt omega
+
+    Args:
+        dt: time step [s].
+        v_bounds: (min, max) linear speed [m/s].
+        omega_bounds: (min, max) turn rate [rad/s].
+        xy_bound: |x|, |y| bound of the arena [m] (inf for none); theta is unbounded.
+    """
+
+    state_names = ("x", "y", "theta")
+    input_names = ("v", "omega")
+
+    def __init__(
+        self,
+        dt: float = 0.1,
+        v_bounds=(0.0, 0.2),
+        omega_bounds=(-1.0, 1.0),
+        xy_bound: float = np.inf,
+    ):
+        lb = np.array([-xy_bound, -xy_bound, -np.inf])
+        super().__init__(
+            3, 2, dt, lb, -lb, (v_bounds[0], omega_bounds[0]), (v_bounds[1], omega_bounds[1])
+        )
+
+    def _step(self, x, u, cos, sin, vertcat):
+        return vertcat(
+            x[0] + self.dt * cos(x[2]) * u[0],
+            x[1] + self.dt * sin(x[2]) * u[0],
+            x[2] + self.dt * u[1],
+        )
+
+    def step_expr(self, x, u):
+        return self._step(x, u, ca.cos, ca.sin, ca.vertcat)
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=float)
+        u = np.asarray(u, dtype=float)
+        return self._step(x, u, np.cos, np.sin, lambda *a: np.array(a, dtype=float))

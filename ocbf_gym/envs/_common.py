@@ -21,7 +21,9 @@ def check_action(action, space: spaces.Box) -> np.ndarray:
     try:
         arr = np.asarray(action, dtype=float)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"action must be numeric with shape {space.shape}, got {action!r}") from exc
+        raise ValueError(
+            f"action must be numeric with shape {space.shape}, got {action!r}"
+        ) from exc
     if arr.shape != space.shape:
         if arr.size == int(np.prod(space.shape)) and arr.ndim <= 1 + len(space.shape):
             arr = arr.reshape(space.shape)

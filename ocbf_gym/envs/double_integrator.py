@@ -44,9 +44,11 @@ class DoubleIntegratorEnv(gym.Env):
     [m] (progress, control effort), plus ``+10`` on reaching the goal and ``-10`` on a collision.
 
     **Safety**: ``info["h"]`` holds h of Eq. (22) for every obstacle [m^2];
-    ``info["cost"] = 1.0`` when any h < 0 (the safe-RL convention), else 0.0.
+    ``info["cost"] = 1.0`` when any h < -``collision_tolerance`` (the safe-RL convention), else
+    0.0.  The tolerance (default 1e-6 m^2) absorbs the solver tolerance: an MPC whose
+    constraint h >= 0 is active returns h = -1e-9, which is touching, not entering, the obstacle.
 
-    **Termination**: on a collision (any h < 0); on reaching the goal, i.e. position within
+    **Termination**: on a collision (``info["cost"] == 1``); on reaching the goal, i.e. position within
     ``goal_tolerance`` (default 0.1 m) of the goal and speed below ``goal_tolerance`` m/s (can be
     turned off with ``terminate_on_goal=False``, as the paper's figures run the full 20 s); on
     leaving the state bounds |x_i| <= 5 (``info["out_of_bounds"]``).  **Truncation** after
@@ -62,6 +64,7 @@ class DoubleIntegratorEnv(gym.Env):
         obstacles: sequence of (x_obs, y_obs, r_obs) [m]; one by default.
         max_episode_steps: episode length in steps.
         goal_tolerance: position [m] and speed [m/s] tolerance of the goal test.
+        collision_tolerance: h below minus this [m^2] counts as a collision.
         terminate_on_goal: end the episode when the goal is reached.
         start_noise: half-width [m] of the uniform perturbation of the start position.
         dt, x_bound, u_bound: model parameters (defaults those of Sec. 5.1).
@@ -79,6 +82,7 @@ class DoubleIntegratorEnv(gym.Env):
         obstacles: Sequence[Sequence[float]] = DEFAULT_OBSTACLES,
         max_episode_steps: int = 100,
         goal_tolerance: float = 0.1,
+        collision_tolerance: float = 1e-6,
         terminate_on_goal: bool = True,
         start_noise: float = 0.0,
         dt: float = 0.2,
@@ -112,19 +116,21 @@ class DoubleIntegratorEnv(gym.Env):
         if not (np.isfinite(goal_tolerance) and goal_tolerance > 0):
             raise ValueError(f"goal_tolerance must be > 0, got {goal_tolerance!r}")
         self.goal_tolerance = float(goal_tolerance)
+        if not (np.isfinite(collision_tolerance) and collision_tolerance >= 0):
+            raise ValueError(f"collision_tolerance must be >= 0, got {collision_tolerance!r}")
+        self.collision_tolerance = float(collision_tolerance)
         self.terminate_on_goal = bool(terminate_on_goal)
         if not (np.isfinite(start_noise) and start_noise >= 0):
             raise ValueError(f"start_noise must be >= 0, got {start_noise!r}")
         self.start_noise = float(start_noise)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(
-                f"render_mode {render_mode!r} not in {self.metadata['render_modes']}"
-            )
+            raise ValueError(f"render_mode {render_mode!r} not in {self.metadata['render_modes']}")
         self.render_mode = render_mode
 
         n_obs = len(obs_arr)
         self.action_space = spaces.Box(
-            self.system.u_lb.astype(np.float32), self.system.u_ub.astype(np.float32),
+            self.system.u_lb.astype(np.float32),
+            self.system.u_ub.astype(np.float32),
             dtype=np.float32,
         )
         self.observation_space = spaces.Box(-np.inf, np.inf, (6 + 3 * n_obs,), dtype=np.float64)
@@ -141,8 +147,9 @@ class DoubleIntegratorEnv(gym.Env):
             barrier=self.barrier,
             n_barriers=len(self.obstacles),
             cost=QuadraticCost(Q=10.0 * np.eye(4), R=np.eye(2), P=100.0 * np.eye(4)),
-            decoder=SliceDecoder(n_x=4, reference_indices=(0, 1),
-                                 n_barriers=len(self.obstacles), n_params=3),
+            decoder=SliceDecoder(
+                n_x=4, reference_indices=(0, 1), n_barriers=len(self.obstacles), n_params=3
+            ),
             backup=Brake(self.system, (2, 3)),
             name="DoubleIntegrator",
         )
@@ -162,16 +169,19 @@ class DoubleIntegratorEnv(gym.Env):
 
     def _goal_reached(self) -> bool:
         pos_err = np.linalg.norm(self._state[:2] - self.goal)
-        return bool(pos_err <= self.goal_tolerance
-                    and np.linalg.norm(self._state[2:]) <= self.goal_tolerance)
+        return bool(
+            pos_err <= self.goal_tolerance
+            and np.linalg.norm(self._state[2:]) <= self.goal_tolerance
+        )
 
     def _info(self, h: np.ndarray) -> dict[str, Any]:
         h_min = float(h.min()) if h.size else np.inf
+        hit = h_min < -self.collision_tolerance
         return {
             "h": h,
             "h_min": h_min,
-            "cost": float(h_min < 0.0),
-            "collision": bool(h_min < 0.0),
+            "cost": float(hit),
+            "collision": bool(hit),
             "goal_reached": self._goal_reached(),
             "out_of_bounds": bool(np.any(np.abs(self._state) > self.system.x_ub)),
             "distance_to_goal": float(np.linalg.norm(self._state[:2] - self.goal)),
@@ -224,13 +234,21 @@ class DoubleIntegratorEnv(gym.Env):
             return None
         if self._renderer is None:
             self._renderer = PlanarRenderer(
-                bounds=(self.system.x_lb[0], self.system.x_ub[0], self.system.x_lb[1],
-                        self.system.x_ub[1]),
+                bounds=(
+                    self.system.x_lb[0],
+                    self.system.x_ub[0],
+                    self.system.x_lb[1],
+                    self.system.x_ub[1],
+                ),
                 human=self.render_mode == "human",
             )
         return self._renderer.draw(
-            robot=self._state[:2], goal=self.goal, circles=self.obstacles, trail=self._trail,
-            start=self.start[:2], title=f"t = {self._steps * self.system.dt:.1f} s",
+            robot=self._state[:2],
+            goal=self.goal,
+            circles=self.obstacles,
+            trail=self._trail,
+            start=self.start[:2],
+            title=f"t = {self._steps * self.system.dt:.1f} s",
         )
 
     def close(self) -> None:

@@ -42,8 +42,18 @@ class PlanarRenderer:
             plt.ion()
             self.fig.show()
 
-    def draw(self, robot, goal=None, circles=(), trail=(), start=None, others=(),
-             goal_box=None, radius: float = 0.0, title: str = "") -> np.ndarray:
+    def draw(
+        self,
+        robot,
+        goal=None,
+        circles=(),
+        trail=(),
+        start=None,
+        others=(),
+        goal_box=None,
+        radius: float = 0.0,
+        title: str = "",
+    ) -> np.ndarray:
         from matplotlib.patches import Circle, Rectangle
 
         ax = self.ax
@@ -58,8 +68,7 @@ class PlanarRenderer:
             ax.add_patch(Circle((ox, oy), max(radius, 0.02), color="tab:blue", alpha=0.7))
         if goal_box is not None:
             gx0, gy0, gx1, gy1 = goal_box
-            ax.add_patch(Rectangle((gx0, gy0), gx1 - gx0, gy1 - gy0, color="tab:green",
-                                   alpha=0.3))
+            ax.add_patch(Rectangle((gx0, gy0), gx1 - gx0, gy1 - gy0, color="tab:green", alpha=0.3))
         trail = np.asarray(trail, dtype=float).reshape(-1, 2)
         if len(trail):
             ax.plot(trail[:, 0], trail[:, 1], "-", color="tab:blue", lw=1)

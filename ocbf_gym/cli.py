@@ -1,0 +1,93 @@
+"""The ``ocbf-gym`` command line.
+
+ocbf-gym reproduce [SECTION ...] [--out DIR] [--quick] [--jobs N]
+ocbf-gym list
+ocbf-gym train ENV --algo ppo --filter gocbf --steps N     (needs the ``rl`` extra)
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import sys
+import time
+from pathlib import Path
+
+from .experiments import SECTIONS, available_sections, get_section
+
+__all__ = ["main"]
+
+# Extra sub-commands living in their own modules: name -> module with ``add_arguments(parser)``
+# and ``run_cli(args) -> int``.  A module that is absent in this install is not offered.
+_EXTRA_COMMANDS: dict[str, tuple[str, str]] = {
+    "train": ("ocbf_gym.training", "train an SB3 agent with or without a safety filter"),
+}
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    names = args.sections or available_sections()
+    for name in names:
+        get_section(name)  # fail fast on a bad name, before any long run
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    index = []
+    for name in names:
+        t0 = time.perf_counter()
+        print(f"== {name}: {SECTIONS[name][1]}", flush=True)
+        summary = get_section(name)(out / name, quick=args.quick, jobs=args.jobs)
+        dt = time.perf_counter() - t0
+        print(f"   done in {dt:.1f} s -> {summary}", flush=True)
+        index.append(
+            f"- [{name}]({Path(summary).relative_to(out)}) ({SECTIONS[name][1]}), {dt:.1f} s"
+        )
+    (out / "index.md").write_text("# ocbf-gym reproduce\n\n" + "\n".join(index) + "\n")
+    print(f"index: {out / 'index.md'}")
+    return 0
+
+
+def _cmd_list(args: argparse.Namespace) -> int:
+    import gymnasium as gym
+
+    from . import envs, forms
+
+    print("environments:")
+    for env_id in envs.ENV_IDS:
+        print(f"  {env_id}" + ("" if env_id in gym.registry else "  (not registered)"))
+    print("forms: " + ", ".join(forms.available()))
+    print("sections: " + ", ".join(available_sections()))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ocbf-gym", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    rep = sub.add_parser("reproduce", help="reproduce the paper's figures and tables")
+    rep.add_argument(
+        "sections",
+        nargs="*",
+        help=f"sections to run (default: all available): {', '.join(SECTIONS)}",
+    )
+    rep.add_argument("--out", default="results", help="output directory (default: results)")
+    rep.add_argument("--quick", action="store_true", help="a small, fast version of each run")
+    rep.add_argument("--jobs", type=int, default=None, help="worker processes (default: cores)")
+    rep.set_defaults(func=_cmd_reproduce)
+    lst = sub.add_parser("list", help="list environments, forms and sections")
+    lst.set_defaults(func=_cmd_list)
+    for name, (module, helptext) in _EXTRA_COMMANDS.items():
+        if importlib.util.find_spec(module) is None:
+            continue
+        mod = importlib.import_module(module)
+        p = sub.add_parser(name, help=helptext)
+        mod.add_arguments(p)
+        p.set_defaults(func=mod.run_cli)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
