@@ -79,7 +79,7 @@ class MPCController:
         spec: the task's :class:`~ocbf_gym.spec.ControlSpec`.
         horizon: MPC horizon N >= 1.
         form: a CBF form or its registry name.
-        backend: MPC solver backend (see :data:`ocbf_gym.mpc.BACKENDS`).
+        backend: MPC solver backend (see :data:`ocbf_gym.mpc.BACKENDS`; None: the default).
         fallback: what to do when a solve fails, one of :data:`FALLBACKS`.
         warm_start: warm-start each solve from the previous solution shifted by one stage.
         solver_options: passed to the solver.
@@ -92,7 +92,7 @@ class MPCController:
         horizon: int = 8,
         form: CBFForm | str = "dcbf",
         *,
-        backend: str = "ipopt",
+        backend: str | None = None,
         fallback: str = "previous_plan",
         warm_start: bool = True,
         solver_options: dict[str, Any] | None = None,

@@ -35,10 +35,12 @@ from .forms import CBFForm
 from .objectives import Objective, StageTerm, TrackingObjective
 from .spec import ControlSpec
 
-__all__ = ["BACKENDS", "MPC", "MPCSolution"]
+__all__ = ["BACKENDS", "DEFAULT_BACKEND", "MPC", "MPCSolution"]
 
 #: Solver backends :class:`MPC` accepts.
 BACKENDS = ("ipopt",)
+#: Backend used when none is given.
+DEFAULT_BACKEND = "ipopt"
 
 _IPOPT_DEFAULTS: dict[str, Any] = {
     "ipopt.print_level": 0,
@@ -116,7 +118,7 @@ class MPC:
         form: a :class:`~ocbf_gym.forms.CBFForm` or a registry name.
         horizon: N >= 1.
         objective: the cost; default the spec's tracking cost of Eq. (23).
-        backend: solver backend, one of :data:`BACKENDS`.
+        backend: solver backend, one of :data:`BACKENDS` (None: :data:`DEFAULT_BACKEND`).
         solver_options: options passed to ``casadi.nlpsol`` (merged over the defaults).
         check_tol: largest constraint violation a successful solve may have.
         stage_terms: extra per-stage constraints with their own variables (e.g. a CLF with
@@ -134,13 +136,14 @@ class MPC:
         horizon: int = 8,
         *,
         objective: Objective | None = None,
-        backend: str = "ipopt",
+        backend: str | None = None,
         solver_options: dict[str, Any] | None = None,
         check_tol: float = 1e-6,
         stage_terms: tuple[StageTerm, ...] | list[StageTerm] = (),
     ) -> None:
         if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 1:
             raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
+        backend = DEFAULT_BACKEND if backend is None else backend
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
         if not (check_tol > 0):

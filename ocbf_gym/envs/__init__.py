@@ -8,12 +8,22 @@ from __future__ import annotations
 
 from gymnasium.envs.registration import register, registry
 
-__all__ = ["ENV_IDS", "register_envs"]
+__all__ = ["ENV_IDS", "available_env_ids", "register_envs"]
 
 #: Gymnasium ids this package registers, with their entry points.
 ENV_IDS: dict[str, str] = {
     "ocbf_gym/DoubleIntegrator-v0": "ocbf_gym.envs.double_integrator:DoubleIntegratorEnv",
+    "ocbf_gym/TripleIntegrator-v0": "ocbf_gym.envs.triple_integrator:TripleIntegratorEnv",
+    "ocbf_gym/AdaptiveCruise-v0": "ocbf_gym.envs.adaptive_cruise:AdaptiveCruiseEnv",
+    "ocbf_gym/UnicycleCrowd-v0": "ocbf_gym.envs.unicycle_crowd:UnicycleCrowdEnv",
 }
+
+
+def available_env_ids() -> list[str]:
+    """Registered ids whose module is present in this install."""
+    import importlib.util
+
+    return [i for i, ep in ENV_IDS.items() if importlib.util.find_spec(ep.split(":")[0])]
 
 
 def register_envs() -> None:
