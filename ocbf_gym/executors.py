@@ -1,0 +1,158 @@
+"""Run many independent tasks serially, in a local process pool, or on Ray.
+
+One small interface serves the feasibility maps (thousands of one-step solves) and the episode
+sweeps (thousands of closed-loop episodes)::
+
+    for index, outcome in run_tasks(fn, items, executor="process", jobs=2, desc="episodes"):
+        ...   # outcome is fn(items[index]) or a TaskError if fn raised
+
+Results arrive as they complete (not in order), so a caller can append each to a results file
+at once.  ``fn`` must be a picklable, module-level function for the process pool and for Ray.
+An exception inside ``fn`` never stops the run: it comes back as a :class:`TaskError` carrying
+its message and traceback.
+
+Executors:
+
+``"serial"``
+    in this process, in order (for debugging and for tiny runs);
+``"process"`` (default)
+    a ``concurrent.futures.ProcessPoolExecutor`` with ``jobs`` workers (default: every core),
+    items sent in chunks of ``chunksize`` to amortise the inter-process overhead;
+``"ray"``
+    Ray remote tasks (extra ``ray``).  ``ray_address`` is passed to ``ray.init`` (None starts a
+    local Ray; ``"auto"`` or ``"ray://host:10001"`` joins a cluster), so the same sweep runs on
+    one machine or many.
+"""
+
+from __future__ import annotations
+
+import os
+import traceback
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = ["EXECUTORS", "TaskError", "default_jobs", "run_tasks"]
+
+#: Accepted values of ``run_tasks(executor=...)``.
+EXECUTORS = ("serial", "process", "ray")
+
+
+@dataclass(frozen=True)
+class TaskError:
+    """What a task that raised returns instead of its result."""
+
+    error: str
+    traceback: str
+
+
+def default_jobs() -> int:
+    """Worker count when none is given: the cores this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - non-Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _call(fn: Callable[[Any], Any], item: Any) -> Any:
+    try:
+        return fn(item)
+    except Exception as exc:  # a failing task is data, not a crash of the sweep
+        return TaskError(f"{type(exc).__name__}: {exc}", traceback.format_exc())
+
+
+def _call_chunk(fn: Callable[[Any], Any], chunk: list[tuple[int, Any]]) -> list[tuple[int, Any]]:
+    return [(i, _call(fn, item)) for i, item in chunk]
+
+
+def _progress(total: int, desc: str, enabled: bool):
+    if not enabled:
+        return None
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:  # progress bars are optional (extra "progress")
+        return None
+    return tqdm(total=total, desc=desc, unit="task", dynamic_ncols=True)
+
+
+def run_tasks(
+    fn: Callable[[Any], Any],
+    items: Iterable[Any],
+    *,
+    executor: str = "process",
+    jobs: int | None = None,
+    chunksize: int = 1,
+    progress: bool = True,
+    desc: str = "",
+    ray_address: str | None = None,
+) -> Iterator[tuple[int, Any]]:
+    """Yield ``(index, fn(items[index]))`` as tasks complete.
+
+    Args:
+        fn: the task; module-level (picklable) for ``"process"`` and ``"ray"``.
+        items: task inputs.
+        executor: one of :data:`EXECUTORS`.
+        jobs: worker processes (default :func:`default_jobs`); ``jobs=1`` with ``"process"``
+            runs serially in this process (no pool start-up cost).
+        chunksize: items per inter-process message.
+        progress: show a tqdm bar (tasks done, rate, time left) when tqdm is installed.
+        desc: label of the bar.
+        ray_address: address for ``ray.init`` (executor ``"ray"`` only).
+
+    Raises:
+        ValueError: for an unknown executor or a bad ``jobs``/``chunksize``.
+        ImportError: for ``"ray"`` without Ray installed (names the extra).
+    """
+    if executor not in EXECUTORS:
+        raise ValueError(f"unknown executor {executor!r}; expected one of {EXECUTORS}")
+    if jobs is not None and (int(jobs) != jobs or jobs < 1):
+        raise ValueError(f"jobs must be an integer >= 1, got {jobs!r}")
+    if int(chunksize) != chunksize or chunksize < 1:
+        raise ValueError(f"chunksize must be an integer >= 1, got {chunksize!r}")
+    indexed: Sequence[tuple[int, Any]] = list(enumerate(items))
+    jobs = default_jobs() if jobs is None else int(jobs)
+    bar = _progress(len(indexed), desc, progress)
+    try:
+        if executor == "serial" or (executor == "process" and jobs == 1):
+            gen = ((i, _call(fn, item)) for i, item in indexed)
+        elif executor == "process":
+            gen = _run_pool(fn, indexed, jobs, chunksize)
+        else:
+            gen = _run_ray(fn, indexed, chunksize, ray_address)
+        for pair in gen:
+            if bar is not None:
+                bar.update(1)
+            yield pair
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _chunks(indexed: Sequence[tuple[int, Any]], size: int) -> list[list[tuple[int, Any]]]:
+    return [list(indexed[i : i + size]) for i in range(0, len(indexed), size)]
+
+
+def _run_pool(fn, indexed, jobs, chunksize) -> Iterator[tuple[int, Any]]:
+    if not indexed:
+        return
+    with ProcessPoolExecutor(max_workers=min(jobs, len(indexed))) as pool:
+        futures = [pool.submit(_call_chunk, fn, c) for c in _chunks(indexed, chunksize)]
+        for fut in as_completed(futures):
+            yield from fut.result()
+
+
+def _run_ray(fn, indexed, chunksize, address) -> Iterator[tuple[int, Any]]:
+    try:
+        import ray
+    except ImportError as exc:
+        raise ImportError("executor='ray' needs Ray: pip install 'ocbf_gym[ray]'") from exc
+    if not ray.is_initialized():
+        ray.init(address=address, ignore_reinit_error=True, log_to_driver=False,
+                 include_dashboard=False)
+    remote = ray.remote(_call_chunk)
+    pending = [remote.remote(fn, c) for c in _chunks(indexed, chunksize)]
+    while pending:
+        done, pending = ray.wait(pending, num_returns=1)
+        for ref in done:
+            yield from ray.get(ref)
