@@ -51,7 +51,8 @@ class DoubleIntegratorEnv(gym.Env):
     **Termination**: on a collision (``info["cost"] == 1``); on reaching the goal, i.e. position within
     ``goal_tolerance`` (default 0.1 m) of the goal and speed below ``goal_tolerance`` m/s (can be
     turned off with ``terminate_on_goal=False``, as the paper's figures run the full 20 s); on
-    leaving the state bounds |x_i| <= 5 (``info["out_of_bounds"]``).  **Truncation** after
+    leaving the state bounds |x_i| <= 5 by more than 1e-6 (``info["out_of_bounds"]``; the
+    tolerance absorbs the solver's, as for collisions).  **Truncation** after
     ``max_episode_steps`` steps (default 100: T = 20 s, 101 states, as in ref. [30]'s code).
 
     **Starting state**: ``start`` (default [-5, -5, 0, 0]).  With ``start_noise > 0`` the start
@@ -119,6 +120,7 @@ class DoubleIntegratorEnv(gym.Env):
         if not (np.isfinite(collision_tolerance) and collision_tolerance >= 0):
             raise ValueError(f"collision_tolerance must be >= 0, got {collision_tolerance!r}")
         self.collision_tolerance = float(collision_tolerance)
+        self.bounds_tolerance = 1e-6  # [m, m/s]: an MPC at an active state bound returns 5+1e-9
         self.terminate_on_goal = bool(terminate_on_goal)
         if not (np.isfinite(start_noise) and start_noise >= 0):
             raise ValueError(f"start_noise must be >= 0, got {start_noise!r}")
@@ -183,7 +185,10 @@ class DoubleIntegratorEnv(gym.Env):
             "cost": float(hit),
             "collision": bool(hit),
             "goal_reached": self._goal_reached(),
-            "out_of_bounds": bool(np.any(np.abs(self._state) > self.system.x_ub)),
+            "out_of_bounds": bool(
+                np.any(self._state > self.system.x_ub + self.bounds_tolerance)
+                or np.any(self._state < self.system.x_lb - self.bounds_tolerance)
+            ),
             "distance_to_goal": float(np.linalg.norm(self._state[:2] - self.goal)),
         }
 

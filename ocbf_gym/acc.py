@@ -1,0 +1,284 @@
+"""Adaptive cruise control as CLF-CBF-QP (ref. [5]; Sec. 5.2 (2) and Fig. 8 of the paper).
+
+This module holds what the ACC controllers of Fig. 8 need on top of the generic MPC: the QP
+cost of ref. [5] (:class:`ACCObjective`), the control Lyapunov function constraint with its
+slack (:class:`CLFConstraint`), the exact mapping of ref. [5]'s continuous-time CBF conditions
+onto the package's discrete forms, the three controllers of Fig. 8 (:func:`make_controller`)
+and an independent feasibility test of the horizon-1 QP (:func:`qp_feasible`).
+
+Model (Eq. 24, forward Euler, ``ocbf_gym.systems.AdaptiveCruise``), state x = [x1, v, z]:
+
+    v+ = v + dt (u - F_r(v)) / m,   z+ = z + dt (v_l - v),   F_r(v) = f0 + f1 v + f2 v^2
+
+Barrier and Lyapunov function (ref. [5]):
+
+    h(x) = z - 1.8 v                          [m]
+    L_f h = v_l - v + 1.8 F_r / m,  L_g h = -1.8 / m
+    V(x) = (v - v_d)^2                        [m^2/s^2]
+    L_f V = -2 (v - v_d) F_r / m,   L_g V = 2 (v - v_d) / m
+
+**The QP of ref. [5]** (one QP per step; decision variables u [N], delta, and omega for the
+optimal-decay variant)::
+
+    min  ((u - F_r)/m)^2 + p delta^2  [+ p_omega (omega - omega0)^2]
+    s.t. phi0 + phi1 u <= delta,  phi0 = L_f V + c V,  phi1 = L_g V      (CLF, c = 1, p = 1)
+         L_f h + L_g h u + gamma h >= 0                 (fixed rate, gamma = 0.5)
+      or L_f h + L_g h u + omega gamma h >= 0           (optimal decay, p_omega = 1e8, omega0 = 1)
+         -c_d m g <= u <= c_a m g
+
+**Mapping onto the package's discrete forms (exact, not an approximation).**  h is linear in
+x and the model is forward Euler, so along one step
+
+    h(x_{k+1}) = h(x_k) + dt (L_f h(x_k) + L_g h(x_k) u_k)                       (exact)
+
+and therefore, with a = gamma dt,
+
+    L_f h + L_g h u + gamma h >= 0   <=>   h_{k+1} >= (1 - a) h_k  = forms.DCBF(gamma=a)
+
+(the discrete row is dt times the continuous one: same feasible set, dual scaled by 1/dt).
+For the optimal-decay condition, write the continuous omega as omega_c and the package's
+``ODCBF`` variable (Eq. 13: h_{k+1} >= omega_d (1 - gamma_d) h_k) as omega_d.  With
+gamma_d = a the two constraints are the same set iff
+
+    omega_d (1 - a) = 1 - omega_c a,   i.e.   omega_c - 1 = -((1 - a)/a) (omega_d - 1),
+
+an affine one-to-one map with omega_c = 1 <=> omega_d = 1.  The discrete omega is therefore
+*not* the continuous one: it moves (1 - a)/a = 199 times less (dt = 0.01 s, gamma = 0.5), and
+in the opposite direction.  The cost p_omega (omega_c - 1)^2 equals
+p_omega ((1 - a)/a)^2 (omega_d - 1)^2, so ref. [5]'s p_omega = 1e8 becomes the ODCBF weight
+1e8 * 199^2 = 3.9601e12 (:func:`optimal_decay_form`).  Bounds: ``ODCBF`` keeps omega_d >= 0,
+i.e. omega_c <= 1/a = 200 (h_{k+1} >= 0 at the extreme), whereas ref. [5] leaves omega free;
+the reported omega_c of every run in the experiment stays far inside (the summary lists its
+range), so the bound is never active there.
+
+**GOCBF-CLF-QP** (the paper's Eq. 18-19 at N = 1): h_{k+1} >= S, S >= 0, cost
+W_S (S - s0)^2, W_S = 1e4, s0 in {25, 40} m; it is already discrete (``forms.GOCBF``).
+
+**CLF** (:class:`CLFConstraint`): kept in ref. [5]'s continuous-time form at x_k (V is not
+linear, so its Euler step is not exact; the continuous row is what ref. [5] solves), with v_d
+read from the objective's reference (the goal state [0, v_d, 0] the env's decoder provides).
+
+**Units and scaling.**  u is O(4000 N) while the other variables are O(1); IPOPT solves this
+small QP reliably with the tolerances :data:`SOLVER_OPTIONS` sets (tested against an
+independent qpOASES solve of the continuous-time QP written straight from the equations above,
+``tests/test_acc.py``).
+
+**Infeasibility.**  The CLF has a free slack, so the horizon-1 QP is infeasible exactly when
+the CBF row cannot be met inside the input bounds.  L_g h < 0, so the least restrictive input
+is full braking u = -c_d m g, and :func:`qp_feasible` checks the row there.  Controllers are
+built with ``fallback="backup"``: a failed solve applies the spec's backup, full braking
+u = -c_d m g (``ocbf_gym.envs.adaptive_cruise.FullBrake``), and the episode goes on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from . import forms
+from .controllers import MPCController
+from .forms import CBFForm
+from .objectives import Objective, StageTerm
+from .systems import AdaptiveCruise, System
+
+__all__ = [
+    "ACCObjective",
+    "CLFConstraint",
+    "CONTROLLERS",
+    "SOLVER_OPTIONS",
+    "fixed_rate_form",
+    "make_controller",
+    "omega_continuous",
+    "optimal_decay_form",
+    "qp_feasible",
+]
+
+#: IPOPT options of the ACC controllers (tight tolerances: the input is O(4000 N)).
+SOLVER_OPTIONS: dict[str, Any] = {
+    "ipopt.tol": 1e-10,
+    "ipopt.constr_viol_tol": 1e-9,
+    "ipopt.max_iter": 200,
+}
+
+#: Fig. 8's controllers: name -> (kind, parameters).  Rates and weights are ref. [5]'s.
+CONTROLLERS: dict[str, dict[str, Any]] = {
+    "cbf": {"kind": "fixed", "gamma": 0.5},
+    "odcbf": {"kind": "optimal_decay", "gamma": 0.5, "p_omega": 1e8, "omega0": 1.0},
+    "gocbf25": {"kind": "gocbf", "s0": 25.0, "weight": 1e4},
+    "gocbf40": {"kind": "gocbf", "s0": 40.0, "weight": 1e4},
+}
+
+
+@dataclass(frozen=True)
+class ACCObjective(Objective):
+    """Ref. [5]'s QP cost sum_k ((u_k - F_r(v_k)) / m)^2 [(m/s^2)^2]: the squared acceleration.
+
+    The reference (the goal state x_ref, (n_x,)) is accepted for compatibility with the env's
+    decoder and ``MPCController`` but not used by this term (the CLF uses v_d = x_ref[1]).
+
+    Args:
+        system: the :class:`~ocbf_gym.systems.AdaptiveCruise` model (m and F_r are read off it).
+    """
+
+    system: AdaptiveCruise
+
+    def reference_size(self, system: System) -> int:
+        return system.n_x
+
+    def expr(self, xs, us, ref):
+        total = 0
+        for x, u in zip(xs[:-1], us):
+            a = (u[0] - self.system.rolling_resistance(x[1])) / self.system.m
+            total += a**2
+        return total
+
+
+class CLFConstraint(StageTerm):
+    """CLF constraint of ref. [5] with slack: phi0 + phi1 u <= delta, cost p delta^2.
+
+    phi0 = -2 (v - v_d) F_r(v) / m + rate (v - v_d)^2 [m^2/s^3], phi1 = 2 (v - v_d) / m,
+    evaluated at x_k (continuous-time, as ref. [5] writes it); v_d = ref[1], the desired speed
+    [m/s] of the goal state.  One free slack delta per stage.
+
+    Args:
+        system: the ACC model (m, F_r).
+        rate: the CLF rate c of L_f V + L_g V u + c V <= delta (1 in ref. [5]).
+        weight: p of the slack cost p delta^2 (1 in ref. [5]).
+    """
+
+    n_var = 1
+    var_bounds = (-np.inf, np.inf)
+    name = "delta"
+
+    def __init__(self, system: AdaptiveCruise, rate: float = 1.0, weight: float = 1.0) -> None:
+        for label, val in (("rate", rate), ("weight", weight)):
+            if not (np.isfinite(val) and val >= 0):
+                raise ValueError(f"{label} must be finite and >= 0, got {val!r}")
+        self.system = system
+        self.rate = float(rate)
+        self.weight = float(weight)
+
+    def phi(self, x, v_d):
+        """(phi0, phi1) at state ``x`` for desired speed ``v_d`` (numpy or CasADi)."""
+        e = x[1] - v_d
+        m = self.system.m
+        phi0 = -2.0 * e * self.system.rolling_resistance(x[1]) / m + self.rate * e**2
+        phi1 = 2.0 * e / m
+        return phi0, phi1
+
+    def rows(self, k, x, u, x_next, v, ref):
+        phi0, phi1 = self.phi(x, ref[1])
+        return [(phi0 + phi1 * u[0] - v[0], -np.inf, 0.0)]
+
+    def cost(self, k, v):
+        return self.weight * v[0] ** 2
+
+    def __repr__(self) -> str:
+        return f"CLFConstraint(rate={self.rate}, weight={self.weight})"
+
+
+def fixed_rate_form(gamma: float, dt: float) -> forms.DCBF:
+    """``DCBF`` equal to L_f h + L_g h u + gamma h >= 0 under forward Euler: DCBF(gamma dt)."""
+    return forms.DCBF(gamma=gamma * dt)
+
+
+def optimal_decay_form(gamma: float, p_omega: float, omega0: float, dt: float) -> forms.ODCBF:
+    """``ODCBF`` equal to ref. [5]'s L_f h + L_g h u + omega gamma h >= 0, cost p_omega (omega-omega0)^2.
+
+    With a = gamma dt, omega_c - 1 = -((1-a)/a) (omega_d - 1); the preferred omega0 maps to
+    omega_d0 = (1 - omega0 a) / (1 - a) and the weight to p_omega ((1-a)/a)^2.
+    """
+    a = gamma * dt
+    if not (0.0 < a < 1.0):
+        raise ValueError(f"gamma * dt must lie in (0, 1), got gamma={gamma!r}, dt={dt!r}")
+    omega_d0 = (1.0 - omega0 * a) / (1.0 - a)
+    if omega_d0 < 0:
+        raise ValueError(f"omega0={omega0!r} maps to a negative discrete omega ({omega_d0})")
+    return forms.ODCBF(gamma=a, weight=p_omega * ((1.0 - a) / a) ** 2, omega0=omega_d0)
+
+
+def omega_continuous(omega_d, gamma: float, dt: float):
+    """Ref. [5]'s continuous omega_c from the ``ODCBF`` variable omega_d: (1 - omega_d (1-a))/a."""
+    a = gamma * dt
+    return (1.0 - np.asarray(omega_d, dtype=float) * (1.0 - a)) / a
+
+
+def make_form(name: str, dt: float) -> CBFForm:
+    """The CBF form of one of Fig. 8's controllers (a key of :data:`CONTROLLERS`)."""
+    if name not in CONTROLLERS:
+        raise ValueError(f"unknown ACC controller {name!r}; expected one of {list(CONTROLLERS)}")
+    c = CONTROLLERS[name]
+    if c["kind"] == "fixed":
+        return fixed_rate_form(c["gamma"], dt)
+    if c["kind"] == "optimal_decay":
+        return optimal_decay_form(c["gamma"], c["p_omega"], c["omega0"], dt)
+    return forms.GOCBF(s0=c["s0"], weight=c["weight"])
+
+
+def make_controller(
+    env: Any,
+    name: str,
+    *,
+    clf_rate: float = 1.0,
+    clf_weight: float = 1.0,
+    solver_options: dict[str, Any] | None = None,
+) -> MPCController:
+    """One of Fig. 8's CLF-CBF-QP controllers for an ``AdaptiveCruise-v0`` env (horizon 1).
+
+    Args:
+        env: the env (or a wrapper of it); its ``control_spec()`` is used.
+        name: ``"cbf"`` (fixed rate 0.5), ``"odcbf"`` (optimal decay, p_omega = 1e8,
+            omega0 = 1), ``"gocbf25"`` / ``"gocbf40"`` (GOCBF, W_S = 1e4, s0 = 25 / 40).
+        clf_rate, clf_weight: the CLF's rate c and slack weight p (ref. [5]: 1 and 1).
+        solver_options: IPOPT options over :data:`SOLVER_OPTIONS`.
+
+    Returns:
+        An :class:`~ocbf_gym.controllers.MPCController` with ``fallback="backup"`` (full
+        braking when a QP is infeasible).
+    """
+    from .controllers import spec_of
+
+    spec = spec_of(env)
+    system = spec.system
+    return MPCController(
+        spec,
+        horizon=1,
+        form=make_form(name, system.dt),
+        fallback="backup",
+        solver_options={**SOLVER_OPTIONS, **(solver_options or {})},
+        objective=ACCObjective(system),
+        stage_terms=(CLFConstraint(system, rate=clf_rate, weight=clf_weight),),
+    )
+
+
+def qp_feasible(system: AdaptiveCruise, x, form: CBFForm, tol: float = 0.0) -> tuple[bool, float]:
+    """Independent feasibility test of the horizon-1 ACC QP at state ``x`` (n_x,).
+
+    The CLF row has a free slack, and every ACC form's CBF row is increasing in h(x_1), which
+    is decreasing in u (L_g h < 0); so the QP is feasible iff the CBF row holds at full braking
+    u = -c_d m g.  Forms with a variable take its least restrictive value: omega_d = 0 for
+    ``ODCBF`` and S = 0 for ``GOCBF`` (both: h(x_1) >= 0 when h(x_0) >= 0).
+
+    Returns:
+        (feasible, margin): margin [m] is the CBF row's value at full braking (>= -tol means
+        feasible).
+    """
+    x = np.asarray(x, dtype=float)
+    h = x[2] - 1.8 * x[1]
+    x1 = system.step(x, system.u_lb)
+    h1 = x1[2] - 1.8 * x1[1]
+    if isinstance(form, forms.DCBF):
+        margin = h1 - (1.0 - form.gamma) * h
+    elif isinstance(form, forms.ODCBF):
+        # h1 >= omega_d (1-a) h, omega_d >= 0: least restrictive is omega_d = 0 when h >= 0;
+        # when h < 0 a large omega_d makes the right-hand side arbitrarily negative.
+        margin = h1 if h >= 0 else np.inf
+    elif isinstance(form, (forms.GOCBF, forms.DC)):
+        margin = h1
+    else:
+        raise TypeError(f"qp_feasible does not know the form {type(form).__name__}")
+    margin = float(margin)
+    return margin >= -tol, margin

@@ -1,0 +1,233 @@
+"""The MPC safety filter as a controller: the closest safe action to a proposed one.
+
+Each call solves (Eq. 6 when N = 1, its multi-step version otherwise)
+
+    min_{u_0..u_{N-1}}  ||u_0 - u_ref||^2 + rho sum_{k>=1} ||u_k||^2   (FilterObjective)
+    s.t.  x_{k+1} = f(x_k, u_k),  state and input bounds              (Eq. 7b, 7c)
+          the CBF form's rows on h(x_0..x_N)                          (Eq. 11/13/14e/17/19e)
+
+with u_ref the proposed action, and x_0 and the barrier parameters read off the observation by
+the task's :class:`~ocbf_gym.spec.ControlSpec` decoder.  With ``DCBF`` and N = 1 this is the
+classic CBF-QP; with ``OCBF``/``GOCBF`` the filter optimises its own restriction level
+(gamma_k / S_k), which is the paper's point.
+
+**Fallback** when a solve fails (solver failure or a returned point that violates a constraint,
+see :class:`~ocbf_gym.mpc.MPCSolution`): the next input of the last *successful* plan, shifted by
+the number of steps since it was computed, while that plan lasts (``age < N``; the standard
+recursive-feasibility argument of MPC); then the spec's backup action (``spec.backup``, e.g.
+braking); if the spec has none, the solver's last iterate clipped into the input bounds, with a
+warning.  The filter never raises on a failed solve.
+
+The proposed action is first clipped into the input bounds (the environments clip it anyway);
+the *correction* is ``||u_applied - clip(u_ref)||_2`` and the filter *intervened* when it
+exceeds ``intervention_tol`` (default 1e-5, above IPOPT's tolerance of 1e-8 on this problem),
+so clipping by the action box is not counted as an intervention.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from typing import Any
+
+import numpy as np
+
+from .forms import CBFForm
+from .mpc import MPC, MPCSolution
+from .objectives import FilterObjective
+from .spec import ControlSpec
+
+__all__ = ["FilterResult", "SafetyFilterController"]
+
+
+@dataclasses.dataclass(frozen=True)
+class FilterResult:
+    """What one filter call did.
+
+    Attributes:
+        proposed: the proposed action as given (n_u,).
+        applied: the action to apply (n_u,), within the input bounds.
+        intervened: ``correction > intervention_tol``.
+        correction: ``||applied - clip(proposed)||_2`` in action units.
+        fallback: None when the solve succeeded, else ``"previous_plan[i]"``, ``"backup"`` or
+            ``"solver_iterate"``.
+        solution: the :class:`~ocbf_gym.mpc.MPCSolution` of the solve (``applied`` and
+            ``fallback`` filled in).
+    """
+
+    proposed: np.ndarray
+    applied: np.ndarray
+    intervened: bool
+    correction: float
+    fallback: str | None
+    solution: MPCSolution
+
+    def as_info(self) -> dict[str, Any]:
+        """The ``info["safety"]`` dictionary of the wrappers.
+
+        Keys: ``proposed``, ``applied`` (n_u,); ``intervened`` (bool); ``correction`` (float);
+        ``status`` (solver status), ``success`` (bool), ``infeasible`` (not success),
+        ``solve_time`` [s], ``iterations``; ``variable`` (the form's variable name or None)
+        and ``gamma`` / ``S`` / ``omega`` (n_barriers, N) for the form that has it, else None;
+        ``h`` (n_barriers, N+1) barrier values along the filter's plan; ``h0`` (n_barriers,)
+        at the current state; ``fallback`` (None or which fallback); ``fallback_used`` (bool).
+        """
+        sol = self.solution
+        return {
+            "proposed": self.proposed,
+            "applied": self.applied,
+            "intervened": self.intervened,
+            "correction": self.correction,
+            "status": sol.status,
+            "success": sol.success,
+            "infeasible": not sol.success,
+            "solve_time": sol.solve_time,
+            "iterations": sol.iterations,
+            "variable": sol.variable,
+            "gamma": sol.gamma,
+            "S": sol.S,
+            "omega": sol.omega,
+            "h": sol.h,
+            "h0": sol.h[:, 0].copy() if sol.h.size else np.zeros(0),
+            "fallback": self.fallback,
+            "fallback_used": self.fallback is not None,
+        }
+
+
+class SafetyFilterController:
+    """Minimal-intervention MPC filter built from a task's :class:`ControlSpec`.
+
+    Args:
+        spec: the task (system, barrier, decoder, backup).
+        form: a CBF form or its registry name (``"dcbf"``, ``"gocbf"``, ...).
+        horizon: N >= 1 (1 with ``DCBF`` is the CBF-QP of Eq. 6).
+        backend: MPC backend (None: :data:`ocbf_gym.mpc.DEFAULT_BACKEND`).
+        tail_weight: rho of :class:`~ocbf_gym.objectives.FilterObjective`.
+        intervention_tol: correction [action units] above which the filter counts as
+            intervening.
+        warm_start: warm-start each solve from the previous one shifted by one stage.
+        solver_options: passed to the solver.
+        mpc_kwargs: further keyword arguments of :class:`~ocbf_gym.mpc.MPC` (``check_tol``,
+            ``stage_terms``).
+    """
+
+    def __init__(
+        self,
+        spec: ControlSpec,
+        form: CBFForm | str = "dcbf",
+        horizon: int = 1,
+        *,
+        backend: str | None = None,
+        tail_weight: float = 1e-3,
+        intervention_tol: float = 1e-5,
+        warm_start: bool = True,
+        solver_options: dict[str, Any] | None = None,
+        mpc: MPC | None = None,
+        **mpc_kwargs: Any,
+    ) -> None:
+        if not (np.isfinite(intervention_tol) and intervention_tol >= 0):
+            raise ValueError(f"intervention_tol must be finite and >= 0, got {intervention_tol!r}")
+        self.spec = spec
+        if mpc is None:
+            mpc = MPC(
+                spec,
+                form,
+                horizon,
+                objective=FilterObjective(tail_weight=tail_weight),
+                backend=backend,
+                solver_options=solver_options,
+                **mpc_kwargs,
+            )
+        elif not isinstance(mpc.objective, FilterObjective):
+            raise TypeError("a shared mpc must use a FilterObjective")
+        self.mpc = mpc
+        self.intervention_tol = float(intervention_tol)
+        self.warm_start = bool(warm_start)
+        self._plan: MPCSolution | None = None  # last successful solution
+        self._age = 0  # steps since _plan was computed
+        self._last: MPCSolution | None = None
+        self.last_result: FilterResult | None = None
+
+    @property
+    def horizon(self) -> int:
+        return self.mpc.horizon
+
+    @property
+    def form(self) -> CBFForm:
+        return self.mpc.form
+
+    def reset(self) -> None:
+        """Forget plans and warm starts (call at every episode start)."""
+        self._plan, self._age, self._last = None, 0, None
+        self.last_result = None
+
+    def filter(self, obs: np.ndarray, proposed: np.ndarray) -> FilterResult:
+        """The safe action closest to ``proposed`` at the state ``obs`` describes.
+
+        Args:
+            obs: the environment's observation (what ``spec.decoder`` reads).
+            proposed: proposed action (n_u,), physical units; finite.
+
+        Returns:
+            A :class:`FilterResult`; its ``applied`` is what to send to the environment.
+
+        Raises:
+            ValueError: for a proposed action of the wrong size or not finite (a caller bug,
+                not a solver failure).
+        """
+        sys = self.spec.system
+        u_ref = np.asarray(proposed, dtype=float).ravel()
+        if u_ref.shape != (sys.n_u,) or not np.all(np.isfinite(u_ref)):
+            raise ValueError(f"proposed action must be {sys.n_u} finite numbers, got {proposed!r}")
+        u_clip = sys.clip_input(u_ref)
+        inputs = self.spec.decoder.decode(obs, self.horizon)
+        if not self.warm_start or self._last is None:
+            w0 = None
+        elif self._last.success:
+            w0 = self._last
+        else:  # a failed iterate is a poor warm start; shift the last good plan instead
+            w0 = self.mpc.shifted_guess(self._plan, self._age + 1) if self._plan else None
+        sol = self.mpc.solve(inputs.x0, u_clip, inputs.barrier_params, warm_start=w0)
+        self._last = sol
+        if sol.success:
+            self._plan, self._age = sol, 0
+            applied, how = sys.clip_input(sol.u0), None
+        else:
+            self._age += 1
+            applied, how = self._fallback(sol, inputs.x0)
+        applied = np.asarray(applied, dtype=float)
+        sol = dataclasses.replace(sol, fallback=how, applied=applied)
+        correction = float(np.linalg.norm(applied - u_clip))
+        result = FilterResult(
+            proposed=u_ref,
+            applied=applied,
+            intervened=correction > self.intervention_tol,
+            correction=correction,
+            fallback=how,
+            solution=sol,
+        )
+        self.last_result = result
+        return result
+
+    def _fallback(self, sol: MPCSolution, x0: np.ndarray) -> tuple[np.ndarray, str]:
+        if self._plan is not None and self._age < self.horizon:
+            return self._plan.u[self._age].copy(), f"previous_plan[{self._age}]"
+        if self.spec.backup is not None:
+            return self.spec.system.clip_input(self.spec.backup(x0)), "backup"
+        warnings.warn(
+            f"safety filter solve failed ({sol.status}) and the spec has no backup action; "
+            "applying the solver's last iterate clipped to the input bounds",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        u = sol.u0 if np.all(np.isfinite(sol.u0)) else np.zeros(self.spec.system.n_u)
+        return self.spec.system.clip_input(u), "solver_iterate"
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_plan"] = state["_last"] = state["last_result"] = None
+        state["_age"] = 0
+        return state
+
+    def __repr__(self) -> str:
+        return f"SafetyFilterController({self.mpc!r})"

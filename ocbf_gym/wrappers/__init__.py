@@ -1,0 +1,23 @@
+"""Wrappers: the MPC safety filter (Gymnasium and PettingZoo) and safety episode metrics.
+
+- :class:`SafetyFilter`: ``gymnasium.ActionWrapper``; each step applies the safe action closest
+  to the proposed one (``info["safety"]`` says what it did).
+- :class:`ParallelSafetyFilter`: its PettingZoo twin, decentralized (one filter per agent).
+- :class:`SafetyMetrics`: per-episode violations, interventions, fallbacks, solve times in
+  ``info["episode"]`` and flat :data:`METRIC_KEYS` for SB3's ``Monitor``.
+"""
+
+from __future__ import annotations
+
+from .metrics import METRIC_KEYS, SafetyMetrics, episode_summary
+from .parallel_safety_filter import ParallelSafetyFilter
+from .safety_filter import PENALTY_TYPES, SafetyFilter
+
+__all__ = [
+    "METRIC_KEYS",
+    "PENALTY_TYPES",
+    "ParallelSafetyFilter",
+    "SafetyFilter",
+    "SafetyMetrics",
+    "episode_summary",
+]

@@ -1,0 +1,169 @@
+"""``ParallelSafetyFilter``: the MPC safety filter for PettingZoo parallel environments."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo.utils.env import ParallelEnv
+from pettingzoo.utils.wrappers import BaseParallelWrapper
+
+from ..forms import CBFForm
+from ..mpc import MPC
+from ..objectives import FilterObjective
+from ..safety import FilterResult, SafetyFilterController
+from ..spec import ControlSpec
+
+__all__ = ["ParallelSafetyFilter"]
+
+
+class ParallelSafetyFilter(BaseParallelWrapper):
+    """Filter every agent's proposed action with its own MPC, decentralized.
+
+    **Convention**: the parallel environment (its ``unwrapped``) exposes
+    ``control_spec(agent) -> ControlSpec`` whose decoder reads *that agent's* observation; the
+    other agents appear in it as barrier instances (e.g. ``CircleObstacle`` of the combined
+    radius) whose parameters at every step of the horizon are their *predicted* positions.
+
+    **Decentralized**: each agent solves its own filter problem
+    (:class:`~ocbf_gym.safety.SafetyFilterController`) from its own observation only, treating
+    the others as moving obstacles that follow the prediction its decoder returns; it does not
+    know the others' proposed or filtered actions.  The prediction is the environment's choice
+    (the decoder's); the convention in this package is a constant-velocity prediction
+    p_j(k) = p_j + k dt v_j over the horizon, which is what the test stub and
+    ``unicycle_swarm_v0`` use.  Because every agent keeps its own CBF condition against the
+    others' predicted motion, pairwise safety rests on that prediction; the filter reports
+    ``info[agent]["cost"]`` from the environment, and the tests check it is 0.
+
+    One compiled MPC is shared by every agent whose ``control_spec(agent)`` returns the *same*
+    object (return one spec object for identical agents to compile once); each agent keeps its
+    own warm start and fallback plan.
+
+    ``infos[agent]["safety"]`` holds what :class:`~ocbf_gym.wrappers.SafetyFilter` reports
+    (:meth:`~ocbf_gym.safety.FilterResult.as_info`).  Fallbacks are those of the single-agent
+    filter; ``step`` never raises on a solver failure.
+
+    Args:
+        env: a PettingZoo ``ParallelEnv`` with ``control_spec(agent)`` and ``Box`` action
+            spaces in physical units.
+        form: CBF form or its name (default ``"dcbf"``).
+        horizon: N >= 1.
+        backend: MPC backend (None: the default).
+        intervention_penalty: c >= 0; ``c * correction`` is subtracted from the agent's reward
+            on a corrected step (off by default).
+        intervention_tol, tail_weight, solver_options, mpc_kwargs: as in
+            :class:`~ocbf_gym.wrappers.SafetyFilter`.
+
+    Raises:
+        TypeError: if the env is not a ``ParallelEnv``, has no ``control_spec(agent)``, or an
+            agent's action space is not a ``Box``.
+    """
+
+    def __init__(
+        self,
+        env: ParallelEnv,
+        form: CBFForm | str = "dcbf",
+        horizon: int = 1,
+        *,
+        backend: str | None = None,
+        intervention_penalty: float = 0.0,
+        intervention_tol: float = 1e-5,
+        tail_weight: float = 1e-3,
+        solver_options: dict[str, Any] | None = None,
+        **mpc_kwargs: Any,
+    ) -> None:
+        if not isinstance(env, ParallelEnv):
+            raise TypeError(f"ParallelSafetyFilter needs a PettingZoo ParallelEnv, got {env!r}")
+        super().__init__(env)
+        fn = getattr(env.unwrapped, "control_spec", None)
+        if not callable(fn):
+            raise TypeError(
+                f"{type(env.unwrapped).__name__} has no control_spec(agent) method; a parallel "
+                "safety filter needs one returning each agent's ControlSpec"
+            )
+        if not (np.isfinite(intervention_penalty) and intervention_penalty >= 0):
+            raise ValueError(
+                f"intervention_penalty must be finite and >= 0, got {intervention_penalty!r}"
+            )
+        self.intervention_penalty = float(intervention_penalty)
+        self._mpcs: dict[int, tuple[ControlSpec, MPC]] = {}
+        self._controllers: dict[Any, SafetyFilterController] = {}
+        for agent in env.possible_agents:
+            space = env.action_space(agent)
+            if not isinstance(space, spaces.Box):
+                raise TypeError(
+                    f"agent {agent!r} has a {type(space).__name__} action space; the filter "
+                    "needs a Box"
+                )
+            spec = fn(agent)
+            if not isinstance(spec, ControlSpec):
+                raise TypeError(
+                    f"control_spec({agent!r}) returned {type(spec).__name__}, expected ControlSpec"
+                )
+            if int(np.prod(space.shape)) != spec.system.n_u:
+                raise ValueError(
+                    f"agent {agent!r}: action space of shape {space.shape} does not match the "
+                    f"spec's {spec.system.n_u} inputs"
+                )
+            key = id(spec)
+            if key not in self._mpcs:  # keep the spec alive so its id stays unique
+                mpc = MPC(
+                    spec,
+                    form,
+                    horizon,
+                    objective=FilterObjective(tail_weight=tail_weight),
+                    backend=backend,
+                    solver_options=solver_options,
+                    **mpc_kwargs,
+                )
+                self._mpcs[key] = (spec, mpc)
+            self._controllers[agent] = SafetyFilterController(
+                spec, mpc=self._mpcs[key][1], intervention_tol=intervention_tol
+            )
+        self._obs: dict[Any, np.ndarray] = {}
+        self.last_results: dict[Any, FilterResult] = {}
+
+    @property
+    def n_compiled(self) -> int:
+        """Number of distinct compiled MPCs."""
+        return len(self._mpcs)
+
+    def controller(self, agent: Any) -> SafetyFilterController:
+        """The filter controller of ``agent``."""
+        return self._controllers[agent]
+
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
+        obs, infos = self.env.reset(seed=seed, options=options)
+        for ctrl in self._controllers.values():
+            ctrl.reset()
+        self._obs = dict(obs)
+        self.last_results = {}
+        return obs, infos
+
+    def filter_actions(self, actions: dict[Any, Any]) -> dict[Any, np.ndarray]:
+        """Filtered actions for the latest observations (results in ``last_results``)."""
+        if not self._obs:
+            raise RuntimeError("call reset() before step()")
+        out: dict[Any, np.ndarray] = {}
+        self.last_results = {}
+        for agent, action in actions.items():
+            result = self._controllers[agent].filter(self._obs[agent], action)
+            self.last_results[agent] = result
+            out[agent] = result.applied.reshape(self.env.action_space(agent).shape)
+        return out
+
+    def step(self, actions: dict[Any, Any]):
+        applied = self.filter_actions(actions)
+        obs, rewards, terms, truncs, infos = self.env.step(applied)
+        self._obs = dict(obs)
+        rewards = dict(rewards)
+        infos = {agent: dict(info) for agent, info in infos.items()}
+        for agent, result in self.last_results.items():
+            if agent in infos:
+                infos[agent]["safety"] = result.as_info()
+            if self.intervention_penalty > 0 and result.intervened and agent in rewards:
+                rewards[agent] = float(rewards[agent]) - self.intervention_penalty * (
+                    result.correction
+                )
+        return obs, rewards, terms, truncs, infos

@@ -1,0 +1,183 @@
+"""``SafetyFilter``: the MPC safety filter as a Gymnasium action wrapper."""
+
+from __future__ import annotations
+
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from ..controllers import spec_of
+from ..forms import CBFForm
+from ..safety import FilterResult, SafetyFilterController
+
+__all__ = ["PENALTY_TYPES", "SafetyFilter"]
+
+#: Accepted values of ``SafetyFilter(penalty_type=...)``.
+PENALTY_TYPES = ("correction", "indicator")
+
+
+class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
+    """Replace each proposed action by the closest safe one (MPC with a CBF form).
+
+    Works on any environment whose ``unwrapped`` exposes ``control_spec()``
+    (:class:`~ocbf_gym.spec.ControlSpec`); the filter is built from it, and each step its decoder
+    reads x_0 and the barrier parameters off the latest observation.  Each step solves
+
+        min ||u_0 - u_ref||^2 + rho sum_{k>=1} ||u_k||^2   s.t. dynamics, bounds, CBF form rows
+
+    (:class:`~ocbf_gym.safety.SafetyFilterController`; horizon 1 with ``DCBF`` is the CBF-QP of
+    Eq. 6) and applies u_0.
+
+    ``info["safety"]`` of every step holds the proposed and applied action, ``intervened``,
+    ``correction``, the solver ``status``/``success``/``solve_time``, the form's variables
+    (``gamma``/``S``/``omega``, (n_barriers, N) or None), ``h`` along the plan, and ``fallback``
+    (see :meth:`~ocbf_gym.safety.FilterResult.as_info`).
+
+    **Fallback**: on a failed solve, the next input of the last successful plan while it lasts,
+    then the spec's backup action (braking for the double integrator); reported in
+    ``info["safety"]["fallback"]``.  ``step`` never raises on a solver failure (a malformed
+    proposed action still raises ``ValueError``, as the base environments do).
+
+    Args:
+        env: the environment; its action space must be a ``Box`` in the physical units of its
+            spec (put ``RescaleAction`` *outside* the filter).
+        form: CBF form or its name (default ``"dcbf"``, gamma = 0.1).
+        horizon: filter horizon N >= 1.
+        backend: MPC backend (None: the default).
+        intervention_penalty: coefficient c >= 0 of a penalty subtracted from the reward,
+            ``c * correction`` (``penalty_type="correction"``) or ``c`` per corrected step
+            (``"indicator"``).  0 (off) by default.
+        penalty_type: one of :data:`PENALTY_TYPES`.
+        observe_intervention: append ``[intervened (0/1), applied - proposed (n_u)]`` of the
+            previous step to the observation (zeros after reset).  The observation is then no
+            longer what ``control_spec().decoder`` reads; the filter keeps the base one.
+        intervention_tol: correction above which a step counts as an intervention.
+        tail_weight: rho of the filter objective.
+        solver_options, mpc_kwargs: passed to :class:`~ocbf_gym.mpc.MPC`.
+
+    Raises:
+        TypeError: if the action space is not a ``Box`` or the env has no ``control_spec()``.
+        ValueError: if the action space does not match the spec's input size, or for bad
+            options.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        form: CBFForm | str = "dcbf",
+        horizon: int = 1,
+        *,
+        backend: str | None = None,
+        intervention_penalty: float = 0.0,
+        penalty_type: str = "correction",
+        observe_intervention: bool = False,
+        intervention_tol: float = 1e-5,
+        tail_weight: float = 1e-3,
+        solver_options: dict[str, Any] | None = None,
+        **mpc_kwargs: Any,
+    ) -> None:
+        gym.utils.RecordConstructorArgs.__init__(
+            self,
+            form=form,
+            horizon=horizon,
+            backend=backend,
+            intervention_penalty=intervention_penalty,
+            penalty_type=penalty_type,
+            observe_intervention=observe_intervention,
+            intervention_tol=intervention_tol,
+            tail_weight=tail_weight,
+            solver_options=solver_options,
+            **mpc_kwargs,
+        )
+        gym.ActionWrapper.__init__(self, env)
+        if not isinstance(env.action_space, spaces.Box):
+            raise TypeError(
+                f"SafetyFilter needs a Box action space, got {type(env.action_space).__name__}"
+            )
+        spec = spec_of(env)
+        n_u = spec.system.n_u
+        if int(np.prod(env.action_space.shape)) != n_u:
+            raise ValueError(
+                f"action space of shape {env.action_space.shape} does not match the spec's "
+                f"{n_u} inputs"
+            )
+        if not (np.isfinite(intervention_penalty) and intervention_penalty >= 0):
+            raise ValueError(
+                f"intervention_penalty must be finite and >= 0, got {intervention_penalty!r}"
+            )
+        if penalty_type not in PENALTY_TYPES:
+            raise ValueError(f"penalty_type {penalty_type!r} not in {PENALTY_TYPES}")
+        self.controller = SafetyFilterController(
+            spec,
+            form,
+            horizon,
+            backend=backend,
+            tail_weight=tail_weight,
+            intervention_tol=intervention_tol,
+            solver_options=solver_options,
+            **mpc_kwargs,
+        )
+        self.intervention_penalty = float(intervention_penalty)
+        self.penalty_type = penalty_type
+        self.observe_intervention = bool(observe_intervention)
+        if self.observe_intervention:
+            base = env.observation_space
+            if not isinstance(base, spaces.Box) or len(base.shape) != 1:
+                raise TypeError(
+                    "observe_intervention needs a flat Box observation space, got "
+                    f"{base!r}"
+                )
+            self.observation_space = spaces.Box(
+                np.concatenate([base.low, [0.0], np.full(n_u, -np.inf)]).astype(base.dtype),
+                np.concatenate([base.high, [1.0], np.full(n_u, np.inf)]).astype(base.dtype),
+                dtype=base.dtype,
+            )
+        self._obs: np.ndarray | None = None
+        self.last_result: FilterResult | None = None
+
+    @property
+    def spec_(self):  # the ControlSpec (``spec`` is Gymnasium's EnvSpec)
+        return self.controller.spec
+
+    # ------------------------------------------------------------------ API
+    def _augment(self, obs: np.ndarray, result: FilterResult | None) -> np.ndarray:
+        if not self.observe_intervention:
+            return obs
+        n_u = self.controller.spec.system.n_u
+        if result is None:
+            extra = np.zeros(1 + n_u)
+        else:
+            extra = np.concatenate(
+                [[float(result.intervened)], result.applied - result.proposed]
+            )
+        return np.concatenate([obs, extra]).astype(self.observation_space.dtype)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self.controller.reset()
+        self._obs = obs
+        self.last_result = None
+        return self._augment(obs, None), info
+
+    def action(self, action: Any) -> np.ndarray:
+        """The filtered action for the latest observation (also stored in ``last_result``)."""
+        if self._obs is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        result = self.controller.filter(self._obs, action)
+        self.last_result = result
+        # float64, not the space's float32: the environment sees the exact solver output
+        return result.applied.reshape(self.env.action_space.shape)
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        applied = self.action(action)
+        obs, reward, terminated, truncated, info = self.env.step(applied)
+        result = self.last_result
+        self._obs = obs
+        info = dict(info)
+        info["safety"] = result.as_info()
+        if self.intervention_penalty > 0 and result.intervened:
+            amount = result.correction if self.penalty_type == "correction" else 1.0
+            reward = float(reward) - self.intervention_penalty * amount
+        return self._augment(obs, result), reward, terminated, truncated, info
