@@ -148,8 +148,9 @@ def _run_ray(fn, indexed, chunksize, address) -> Iterator[tuple[int, Any]]:
     except ImportError as exc:
         raise ImportError("executor='ray' needs Ray: pip install 'ocbf_gym[ray]'") from exc
     if not ray.is_initialized():
-        ray.init(address=address, ignore_reinit_error=True, log_to_driver=False,
-                 include_dashboard=False)
+        ray.init(
+            address=address, ignore_reinit_error=True, log_to_driver=False, include_dashboard=False
+        )
     remote = ray.remote(_call_chunk)
     pending = [remote.remote(fn, c) for c in _chunks(indexed, chunksize)]
     while pending:

@@ -6,16 +6,16 @@ a solution), and optionally one decision variable v_k of its own (gamma_k, omega
 returns a constraint row that must be >= 0 and a cost term.  The MPC builder knows nothing about
 any particular form, and a form knows nothing about any particular system.
 
-=================  ===================  =========================================  ====================
-form               variable v_k         constraint (>= 0), k = 0..N-1              cost per stage
-=================  ===================  =========================================  ====================
-``DC``             --                   h_{k+1}                                    --
-``DCBF(g)``        --                   h_{k+1} - (1-g) h_k            Eq. (11)    --
-``GCBF(g, m)``     --                   h_m - (1-g)^m h_0 (k = m-1 only) Eq. (17)  --
-``ODCBF(g,W,w0)``  omega_k >= 0         h_{k+1} - omega_k (1-g) h_k    Eq. (13)    W (omega_k - w0)^2
-``OCBF(pref,W)``   0 <= gamma_k <= 1    h_{k+1} - (1-gamma_k) h_k      Eq. (14e)   (15a)/(15b)/(15c)
-``GOCBF(s0, W)``   S_k >= 0             h_{k+1} - S_k                  Eq. (19e)   W (S_k - s0)^2
-=================  ===================  =========================================  ====================
+=================  =================  ======================================  ===================
+form               variable v_k       constraint (>= 0), k = 0..N-1           cost per stage
+=================  =================  ======================================  ===================
+``DC``             --                 h_{k+1}                                 --
+``DCBF(g)``        --                 h_{k+1} - (1-g) h_k          Eq. (11)   --
+``GCBF(g, m)``     --                 h_m - (1-g)^m h_0 (k=m-1)    Eq. (17)   --
+``ODCBF(g,W,w0)``  omega_k >= 0       h_{k+1} - omega_k (1-g) h_k  Eq. (13)   W (omega_k - w0)^2
+``OCBF(pref,W)``   0 <= gamma_k <= 1  h_{k+1} - (1-gamma_k) h_k    Eq. (14e)  (15a)/(15b)/(15c)
+``GOCBF(s0, W)``   S_k >= 0           h_{k+1} - S_k                Eq. (19e)  W (S_k - s0)^2
+=================  =================  ======================================  ===================
 
 The paper writes 0 < gamma <= 1; here gamma (fixed or optimised) lies in the closed interval
 [0, 1], which a solver needs (an open bound is not a constraint it can enforce) and which only
@@ -79,7 +79,7 @@ class CBFForm(ABC):
         """Initial guess of the per-stage variable for a cold start."""
         return 0.0
 
-    def check_horizon(self, horizon: int) -> None:
+    def check_horizon(self, horizon: int) -> None:  # noqa: B027 - optional hook
         """Raise ``ValueError`` if the form cannot be used with this horizon N."""
 
     @abstractmethod
@@ -203,7 +203,7 @@ _PREFERENCES = ("conservative", "aggressive", "target")
 
 @dataclass(frozen=True)
 class OCBF(CBFForm):
-    """The paper's optimizable CBF, Eq. (14e): h(x_{k+1}) >= (1 - gamma_k) h(x_k), 0 <= gamma_k <= 1.
+    """The paper's optimizable CBF of Eq. (14e): h(x_{k+1}) >= (1 - gamma_k) h(x_k).
 
     Args:
         preference: the decay-rate cost Phi(gamma_k) of Eq. (14a):

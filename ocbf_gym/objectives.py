@@ -50,7 +50,7 @@ class TrackingObjective(Objective):
     def expr(self, xs, us, ref):
         Q, R, P = (ca.DM(m) for m in (self.cost.Q, self.cost.R, self.cost.P))
         total = 0
-        for x, u in zip(xs[:-1], us):
+        for x, u in zip(xs[:-1], us, strict=True):
             e = x - ref
             total += ca.bilin(Q, e, e) + ca.bilin(R, u, u)
         e = xs[-1] - ref

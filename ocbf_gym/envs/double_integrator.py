@@ -36,7 +36,7 @@ class DoubleIntegratorEnv(gym.Env):
     ``ValueError``.
 
     **Observation**: ``Box((6 + 3 n_obs,), float64)`` (float64 so that a controller reading it
-    sees the exact state):
+    sees the exact state; state entries bounded by +-2 x_bound, the rest constant):
     ``[p_x, p_y, v_x, v_y, goal_x, goal_y, x_obs_1, y_obs_1, r_obs_1, ...]``, so a controller
     needs nothing but the observation (``control_spec().decoder`` reads it).
 
@@ -48,9 +48,9 @@ class DoubleIntegratorEnv(gym.Env):
     0.0.  The tolerance (default 1e-6 m^2) absorbs the solver tolerance: an MPC whose
     constraint h >= 0 is active returns h = -1e-9, which is touching, not entering, the obstacle.
 
-    **Termination**: on a collision (``info["cost"] == 1``); on reaching the goal, i.e. position within
-    ``goal_tolerance`` (default 0.1 m) of the goal and speed below ``goal_tolerance`` m/s (can be
-    turned off with ``terminate_on_goal=False``, as the paper's figures run the full 20 s); on
+    **Termination**: on a collision (``info["cost"] == 1``); on reaching the goal, i.e. position
+    within ``goal_tolerance`` (default 0.1 m) of the goal and speed below ``goal_tolerance`` m/s
+    (turned off by ``terminate_on_goal=False``, as the paper's figures run the full 20 s); on
     leaving the state bounds |x_i| <= 5 by more than 1e-6 (``info["out_of_bounds"]``; the
     tolerance absorbs the solver's, as for collisions).  **Truncation** after
     ``max_episode_steps`` steps (default 100: T = 20 s, 101 states, as in ref. [30]'s code).
@@ -129,13 +129,20 @@ class DoubleIntegratorEnv(gym.Env):
             raise ValueError(f"render_mode {render_mode!r} not in {self.metadata['render_modes']}")
         self.render_mode = render_mode
 
-        n_obs = len(obs_arr)
         self.action_space = spaces.Box(
             self.system.u_lb.astype(np.float32),
             self.system.u_ub.astype(np.float32),
             dtype=np.float32,
         )
-        self.observation_space = spaces.Box(-np.inf, np.inf, (6 + 3 * n_obs,), dtype=np.float64)
+        # The state can leave |x_i| <= x_bound by at most one step before the episode ends
+        # (|dp| <= (x_bound + u_bound dt) dt < x_bound): 2 x_bound bounds it.  The goal and the
+        # obstacles are constants of the episode.
+        consts = np.concatenate([self.goal, obs_arr.ravel()])
+        self.observation_space = spaces.Box(
+            np.concatenate([np.full(4, -2 * x_bound), consts]),
+            np.concatenate([np.full(4, 2 * x_bound), consts]),
+            dtype=np.float64,
+        )
         self._state = self.start.copy()
         self._steps = 0
         self._renderer: PlanarRenderer | None = None

@@ -57,38 +57,58 @@ def _w(w: float) -> str:
 
 #: comparison name -> (paper figure, runs)
 COMPARISONS: dict[str, tuple[str, tuple[Run, ...]]] = {
-    "conservative": ("Fig. 1", (
-        Run("MPC-CBF g=0.01", "dcbf", {"gamma": 0.01}),
-        Run("MPC-CBF g=0.1", "dcbf", {"gamma": 0.1}),
-        *(Run(f"MPC-OCBF W={_w(w)}", "ocbf-conservative", {"weight": w}) for w in WEIGHTS),
-    )),
-    "horizon2": ("Fig. 2", (
-        Run("MPC-CBF g=0.01 N=8", "dcbf", {"gamma": 0.01}),
-        Run("MPC-CBF g=0.1 N=8", "dcbf", {"gamma": 0.1}),
-        Run("MPC-CBF g=0.01 N=2", "dcbf", {"gamma": 0.01}, horizon=2),
-        Run("MPC-CBF g=0.1 N=2", "dcbf", {"gamma": 0.1}, horizon=2),
-        *(Run(f"MPC-OCBF W={_w(w)} N=2", "ocbf-conservative", {"weight": w}, horizon=2)
-          for w in WEIGHTS),
-    )),
-    "aggressive": ("Fig. 3", (
-        Run("MPC-CBF g=0.9", "dcbf", {"gamma": 0.9}),
-        Run("MPC-CBF g=1.0", "dcbf", {"gamma": 1.0}),
-        *(Run(f"MPC-OCBF W={_w(w)}", "ocbf-aggressive", {"weight": w}) for w in WEIGHTS),
-    )),
-    "user-defined": ("Fig. 4", (
-        Run("MPC-CBF g=0.5", "dcbf", {"gamma": 0.5}),
-        Run("MPC-OCBF g0=0.5 W=1e2", "ocbf-target", {"gamma0": 0.5, "weight": 1e2}),
-    )),
-    "odcbf": ("Fig. 5", (
-        Run("MPC-ODCBF g=0.3", "odcbf", {"gamma": 0.3, "weight": 1e2, "omega0": 1.0}),
-        Run("MPC-OCBF g0=0.3", "ocbf-target", {"gamma0": 0.3, "weight": 1e2}),
-        Run("MPC-ODCBF g=0.8", "odcbf", {"gamma": 0.8, "weight": 1e2, "omega0": 1.0}),
-        Run("MPC-OCBF g0=0.8", "ocbf-target", {"gamma0": 0.8, "weight": 1e2}),
-    )),
-    "gocbf": ("Fig. 6", (
-        Run("MPC-DC", "dc"),
-        *(Run(f"MPC-GOCBF S0={s0:g}", "gocbf", {"s0": s0, "weight": 1e2}) for s0 in (0, 1, 2)),
-    )),
+    "conservative": (
+        "Fig. 1",
+        (
+            Run("MPC-CBF g=0.01", "dcbf", {"gamma": 0.01}),
+            Run("MPC-CBF g=0.1", "dcbf", {"gamma": 0.1}),
+            *(Run(f"MPC-OCBF W={_w(w)}", "ocbf-conservative", {"weight": w}) for w in WEIGHTS),
+        ),
+    ),
+    "horizon2": (
+        "Fig. 2",
+        (
+            Run("MPC-CBF g=0.01 N=8", "dcbf", {"gamma": 0.01}),
+            Run("MPC-CBF g=0.1 N=8", "dcbf", {"gamma": 0.1}),
+            Run("MPC-CBF g=0.01 N=2", "dcbf", {"gamma": 0.01}, horizon=2),
+            Run("MPC-CBF g=0.1 N=2", "dcbf", {"gamma": 0.1}, horizon=2),
+            *(
+                Run(f"MPC-OCBF W={_w(w)} N=2", "ocbf-conservative", {"weight": w}, horizon=2)
+                for w in WEIGHTS
+            ),
+        ),
+    ),
+    "aggressive": (
+        "Fig. 3",
+        (
+            Run("MPC-CBF g=0.9", "dcbf", {"gamma": 0.9}),
+            Run("MPC-CBF g=1.0", "dcbf", {"gamma": 1.0}),
+            *(Run(f"MPC-OCBF W={_w(w)}", "ocbf-aggressive", {"weight": w}) for w in WEIGHTS),
+        ),
+    ),
+    "user-defined": (
+        "Fig. 4",
+        (
+            Run("MPC-CBF g=0.5", "dcbf", {"gamma": 0.5}),
+            Run("MPC-OCBF g0=0.5 W=1e2", "ocbf-target", {"gamma0": 0.5, "weight": 1e2}),
+        ),
+    ),
+    "odcbf": (
+        "Fig. 5",
+        (
+            Run("MPC-ODCBF g=0.3", "odcbf", {"gamma": 0.3, "weight": 1e2, "omega0": 1.0}),
+            Run("MPC-OCBF g0=0.3", "ocbf-target", {"gamma0": 0.3, "weight": 1e2}),
+            Run("MPC-ODCBF g=0.8", "odcbf", {"gamma": 0.8, "weight": 1e2, "omega0": 1.0}),
+            Run("MPC-OCBF g0=0.8", "ocbf-target", {"gamma0": 0.8, "weight": 1e2}),
+        ),
+    ),
+    "gocbf": (
+        "Fig. 6",
+        (
+            Run("MPC-DC", "dc"),
+            *(Run(f"MPC-GOCBF S0={s0:g}", "gocbf", {"s0": s0, "weight": 1e2}) for s0 in (0, 1, 2)),
+        ),
+    ),
 }
 
 
@@ -142,8 +162,14 @@ class ClosedLoop:
         return float(hit[0] * self.dt) if hit.size else float("nan")
 
 
-def run_closed_loop(form: forms.CBFForm | str, horizon: int = 8, steps: int = 100, *,
-                    backend: str | None = None, env_kwargs: dict | None = None) -> ClosedLoop:
+def run_closed_loop(
+    form: forms.CBFForm | str,
+    horizon: int = 8,
+    steps: int = 100,
+    *,
+    backend: str | None = None,
+    env_kwargs: dict | None = None,
+) -> ClosedLoop:
     """Run ``MPCController`` with ``form`` on ``DoubleIntegrator-v0`` for ``steps`` steps.
 
     The episode runs the full ``steps`` (``terminate_on_goal=False``) unless it collides.
@@ -155,7 +181,7 @@ def run_closed_loop(form: forms.CBFForm | str, horizon: int = 8, steps: int = 10
     states, inputs, hs = [env.unwrapped.state], [], [info["h_min"]]
     v0, decay, ok, fb, st, it = [], [], [], [], [], []
     for _ in range(steps):
-        action, _ = ctrl.predict(obs)
+        ctrl.predict(obs)
         sol = ctrl.last_solution
         obs, _, terminated, truncated, info = env.step(sol.applied)
         states.append(env.unwrapped.state)
@@ -173,10 +199,17 @@ def run_closed_loop(form: forms.CBFForm | str, horizon: int = 8, steps: int = 10
             break
     env.close()
     return ClosedLoop(
-        states=np.array(states), inputs=np.array(inputs), h=np.array(hs),
-        variable=ctrl.form.variable, v0=np.array(v0), decay=np.array(decay),
-        success=np.array(ok, dtype=bool), fallback=fb, solve_time=np.array(st),
-        iterations=np.array(it), dt=env.unwrapped.system.dt,
+        states=np.array(states),
+        inputs=np.array(inputs),
+        h=np.array(hs),
+        variable=ctrl.form.variable,
+        v0=np.array(v0),
+        decay=np.array(decay),
+        success=np.array(ok, dtype=bool),
+        fallback=fb,
+        solve_time=np.array(st),
+        iterations=np.array(it),
+        dt=env.unwrapped.system.dt,
     )
 
 
@@ -188,17 +221,19 @@ def _task(item: tuple[str, Run, int]) -> ClosedLoop:
 def _summary_rows(runs: tuple[Run, ...], loops: list[ClosedLoop]) -> list[dict]:
     rows = []
     for r, cl in zip(runs, loops, strict=True):
-        rows.append({
-            "run": r.label,
-            "N": r.horizon,
-            "min h [m^2]": float(np.min(cl.h)),
-            "time to goal [s]": cl.time_to_goal(),
-            "path length [m]": cl.path_length,
-            "infeasible steps": cl.infeasible_steps,
-            "steps": len(cl.inputs),
-            "mean solve [ms]": 1e3 * float(np.mean(cl.solve_time)),
-            "median solve [ms]": 1e3 * float(np.median(cl.solve_time)),
-        })
+        rows.append(
+            {
+                "run": r.label,
+                "N": r.horizon,
+                "min h [m^2]": float(np.min(cl.h)),
+                "time to goal [s]": cl.time_to_goal(),
+                "path length [m]": cl.path_length,
+                "infeasible steps": cl.infeasible_steps,
+                "steps": len(cl.inputs),
+                "mean solve [ms]": 1e3 * float(np.mean(cl.solve_time)),
+                "median solve [ms]": 1e3 * float(np.median(cl.solve_time)),
+            }
+        )
     return rows
 
 
@@ -219,10 +254,11 @@ def _markdown_table(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
-def _plot(name: str, fig_name: str, runs: tuple[Run, ...], loops: list[ClosedLoop],
-          path: Path) -> None:
-    from ..envs.rendering import require_matplotlib
+def _plot(
+    name: str, fig_name: str, runs: tuple[Run, ...], loops: list[ClosedLoop], path: Path
+) -> None:
     from ..envs.double_integrator import DEFAULT_OBSTACLES
+    from ..envs.rendering import require_matplotlib
 
     plt = require_matplotlib()
     from matplotlib.patches import Circle
@@ -305,14 +341,28 @@ def run(out_dir: Path, *, quick: bool = False, jobs: int | None = None) -> Path:
         k += len(runs)
         rows = _summary_rows(runs, loops)
         _plot(name, fig_name, runs, loops, out_dir / f"{name}.png")
-        data = {r.label: {**asdict(r), "states": cl.states.tolist(), "h": cl.h.tolist(),
-                          "v0": cl.v0.tolist(), "decay": cl.decay.tolist(),
-                          "success": cl.success.tolist(), "fallback": cl.fallback,
-                          "solve_time": cl.solve_time.tolist()}
-                for r, cl in zip(runs, loops, strict=True)}
+        data = {
+            r.label: {
+                **asdict(r),
+                "states": cl.states.tolist(),
+                "h": cl.h.tolist(),
+                "v0": cl.v0.tolist(),
+                "decay": cl.decay.tolist(),
+                "success": cl.success.tolist(),
+                "fallback": cl.fallback,
+                "solve_time": cl.solve_time.tolist(),
+            }
+            for r, cl in zip(runs, loops, strict=True)
+        }
         (out_dir / f"{name}.json").write_text(json.dumps(data, default=float))
-        lines += [f"## {name} ({fig_name})", "", f"![{name}]({name}.png)", "",
-                  _markdown_table(rows), ""]
+        lines += [
+            f"## {name} ({fig_name})",
+            "",
+            f"![{name}]({name}.png)",
+            "",
+            _markdown_table(rows),
+            "",
+        ]
     summary = out_dir / "summary.md"
     summary.write_text("\n".join(lines))
     return summary

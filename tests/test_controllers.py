@@ -1,0 +1,86 @@
+"""MPCController: the SB3 predict protocol, batching, and explicit fallbacks."""
+
+import dataclasses
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from ocbf_gym import MPCController, MPCFailure, forms
+from ocbf_gym.envs.double_integrator import DoubleIntegratorEnv
+
+ENV_ID = "ocbf_gym/DoubleIntegrator-v0"
+
+
+def test_evaluate_policy_runs_the_controller():
+    evaluation = pytest.importorskip("stable_baselines3.common.evaluation")
+    from stable_baselines3.common.monitor import Monitor
+
+    env = Monitor(gym.make(ENV_ID, max_episode_steps=60))
+    ctrl = MPCController.from_env(env, horizon=8, form=forms.DCBF(0.1))
+    mean_reward, _ = evaluation.evaluate_policy(ctrl, env, n_eval_episodes=1)
+    assert mean_reward > 40  # 10 per metre of progress: ~7 m of ~7.1 m plus the goal bonus
+
+
+def test_batched_predict_and_episode_start():
+    env = DoubleIntegratorEnv()
+    ctrl = MPCController.from_env(env, horizon=4, form="dcbf")
+    obs, _ = env.reset(seed=0)
+    single, _ = ctrl.predict(obs)
+    batch, state = ctrl.predict(np.stack([obs, obs]), state="s", episode_start=[True, True])
+    assert batch.shape == (2, 2) and state == "s"
+    np.testing.assert_allclose(batch[0], single, atol=1e-6)
+    np.testing.assert_allclose(batch[1], single, atol=1e-6)
+
+
+def _always_fail(ctrl):
+    solve = ctrl.mpc.solve
+
+    def failing(*args, **kwargs):
+        return dataclasses.replace(solve(*args, **kwargs), success=False, status="forced")
+
+    ctrl.mpc.solve = failing
+
+
+def test_previous_plan_fallback_then_backup():
+    env = DoubleIntegratorEnv()
+    ctrl = MPCController.from_env(env, horizon=3, form="dcbf", fallback="previous_plan")
+    obs, _ = env.reset(seed=0)
+    ctrl.predict(obs)
+    plan = ctrl.last_solution
+    assert plan.fallback is None and plan.success
+    _always_fail(ctrl)
+    used = []
+    for _ in range(4):
+        obs, *_ = env.step(ctrl.last_solution.applied)
+        action, _ = ctrl.predict(obs)
+        used.append(ctrl.last_solution.fallback)
+        np.testing.assert_array_equal(action, ctrl.last_solution.applied.astype(np.float32))
+    assert used == ["previous_plan[1]", "previous_plan[2]", "backup", "backup"]
+    assert ctrl.n_failures == 4 and ctrl.n_fallbacks == 4
+
+
+def test_backup_fallback_brakes():
+    env = DoubleIntegratorEnv(start=[-4.5, 4.0, 0.5, -0.1])
+    ctrl = MPCController.from_env(env, horizon=3, form="dcbf", fallback="backup")
+    _always_fail(ctrl)
+    obs, _ = env.reset(seed=0)
+    action, _ = ctrl.predict(obs)
+    assert ctrl.last_solution.fallback == "backup"
+    np.testing.assert_allclose(action, [-1.0, 0.5])  # clip(-v / dt) = clip([-2.5, 0.5])
+
+
+def test_raise_fallback():
+    env = DoubleIntegratorEnv()
+    ctrl = MPCController.from_env(env, horizon=3, form="dcbf", fallback="raise")
+    _always_fail(ctrl)
+    obs, _ = env.reset(seed=0)
+    with pytest.raises(MPCFailure, match="forced"):
+        ctrl.predict(obs)
+
+
+def test_bad_fallback_and_env_without_spec():
+    with pytest.raises(ValueError, match="unknown fallback"):
+        MPCController.from_env(DoubleIntegratorEnv(), fallback="pray")
+    with pytest.raises(TypeError, match="control_spec"):
+        MPCController.from_env(gym.make("CartPole-v1"))

@@ -1,0 +1,164 @@
+"""The MPC builder: LQR equivalence, form constraints along the horizon, failures as data."""
+
+import pickle
+
+import numpy as np
+import pytest
+
+from ocbf_gym import MPC, forms
+from ocbf_gym.envs.double_integrator import DoubleIntegratorEnv
+
+OBSTACLE = np.array([[-2.0, -2.25, 1.5]])
+
+
+@pytest.fixture(scope="module")
+def spec():
+    return DoubleIntegratorEnv().control_spec()
+
+
+def finite_horizon_lqr_gain(A, B, Q, R, P, N):
+    """K_0 of the backward Riccati recursion with terminal weight P (u_0 = -K_0 x_0)."""
+    Pk = P
+    for _ in range(N):
+        K = np.linalg.solve(R + B.T @ Pk @ B, B.T @ Pk @ A)
+        Pk = Q + A.T @ Pk @ (A - B @ K)
+    return K
+
+
+@pytest.mark.parametrize("N", [1, 3, 8])
+def test_unconstrained_mpc_is_lqr(N):
+    spec = DoubleIntegratorEnv(obstacles=[]).control_spec()
+    mpc = MPC(spec, "dc", N)
+    x0 = np.array([0.03, -0.02, 0.01, 0.005])  # small enough that no bound is active
+    sol = mpc.solve(x0, np.zeros(4), np.zeros((0, 3)))
+    assert sol.success, sol.status
+    sys, c = spec.system, spec.cost
+    K = finite_horizon_lqr_gain(sys.A, sys.B, c.Q, c.R, c.P, N)
+    np.testing.assert_allclose(sol.u0, -K @ x0, atol=1e-6)
+    assert np.all(np.abs(sol.u) < 1)  # bounds inactive, as the comparison assumes
+
+
+def test_far_obstacle_mpc_is_lqr(spec):
+    """A CBF that is inactive changes nothing: the MPC equals LQR far from the obstacle."""
+    mpc = MPC(spec, forms.DCBF(0.5), 8)
+    x0 = np.array([0.03, -0.02, 0.01, 0.005])
+    sol = mpc.solve(x0, np.zeros(4), [[-4.5, 4.5, 0.2]])
+    K = finite_horizon_lqr_gain(
+        spec.system.A, spec.system.B, spec.cost.Q, spec.cost.R, spec.cost.P, 8
+    )
+    np.testing.assert_allclose(sol.u0, -K @ x0, atol=1e-6)
+
+
+ALL_FORMS = [
+    forms.DC(),
+    forms.DCBF(0.1),
+    forms.DCBF(1.0),
+    forms.GCBF(0.1, m=3),
+    forms.ODCBF(0.3, weight=1e2),
+    forms.OCBF("conservative", 1e3),
+    forms.OCBF("aggressive", 1e2),
+    forms.OCBF("target", 1e2, gamma0=0.5),
+    forms.GOCBF(1.0, 1e2),
+    forms.GOCBF(0.0, 1e2),
+]
+
+# the paper's start, and states near the obstacle moving toward it (feasible for every form)
+STATES = [
+    np.array([-5.0, -5.0, 0.0, 0.0]),
+    np.array([-4.2, -3.4, 0.3, 0.5]),
+    np.array([-3.2, -0.6, 0.3, -0.1]),
+]
+
+
+@pytest.mark.parametrize("form", ALL_FORMS, ids=repr)
+def test_returned_solution_satisfies_the_forms_inequality(spec, form):
+    mpc = MPC(spec, form, 8)
+    lo, hi = form.variable_bounds
+    for x0 in STATES:
+        sol = mpc.solve(x0, np.zeros(4), OBSTACLE)
+        assert sol.success, sol.status
+        assert sol.x.shape == (9, 4) and sol.u.shape == (8, 2) and sol.h.shape == (1, 9)
+        # the h values are those of the returned states
+        np.testing.assert_allclose(
+            sol.h[0], [spec.barrier(x, OBSTACLE[0]) for x in sol.x], rtol=1e-9, atol=1e-9
+        )
+        # the dynamics hold along the prediction
+        for k in range(8):
+            np.testing.assert_allclose(
+                sol.x[k + 1], spec.system.step(sol.x[k], sol.u[k]), atol=1e-7
+            )
+        h = sol.h[0]
+        for k in range(8):
+            v = sol.v[0, k] if form.variable else None
+            row = form.constraint(k, h[0], h[k], h[k + 1], v)
+            if row is not None:
+                assert row >= -1e-6, (k, row)
+            if v is not None:
+                assert lo - 1e-8 <= v <= hi + 1e-8
+        assert np.all(np.abs(sol.u) <= 1 + 1e-8)
+        assert np.all(np.abs(sol.x) <= 5 + 1e-8)
+        assert sol.variable == form.variable
+        if form.variable == "gamma":
+            assert sol.gamma is sol.v and sol.S is None
+
+
+def test_infeasible_problem_is_data_not_an_exception(spec):
+    """Moving at 3 m/s at an obstacle 0.1 m away with |u| <= 1: no input avoids it."""
+    mpc = MPC(spec, "dc", 1)
+    sol = mpc.solve([-3.6, -2.25, 3.0, 0.0], np.zeros(4), OBSTACLE)
+    assert not sol.success
+    assert isinstance(sol.status, str) and sol.status
+    assert sol.max_violation > 1e-6
+
+
+def test_iteration_limit_is_reported(spec):
+    mpc = MPC(spec, forms.DCBF(0.1), 8, solver_options={"ipopt.max_iter": 1})
+    sol = mpc.solve([-5.0, -5.0, 0.0, 0.0], np.zeros(4), OBSTACLE)
+    assert not sol.success
+    assert sol.status == "Maximum_Iterations_Exceeded"
+
+
+def test_warm_start_gives_the_same_answer(spec):
+    mpc = MPC(spec, forms.OCBF("conservative", 1e3), 8)
+    x0 = np.array([-5.0, -5.0, 0.0, 0.0])
+    first = mpc.solve(x0, np.zeros(4), OBSTACLE)
+    x1 = spec.system.step(x0, first.u0)
+    cold = mpc.solve(x1, np.zeros(4), OBSTACLE)
+    warm = mpc.solve(x1, np.zeros(4), OBSTACLE, warm_start=first)
+    assert warm.success and cold.success
+    np.testing.assert_allclose(warm.u0, cold.u0, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"horizon": 0}, "horizon must be an integer >= 1"),
+        ({"horizon": -3}, "horizon"),
+        ({"horizon": 2.5}, "horizon"),
+        ({"horizon": 2, "form": forms.GCBF(0.1, m=3)}, "horizon >= m"),
+        ({"backend": "matlab"}, "unknown backend"),
+    ],
+)
+def test_bad_construction_raises(spec, kwargs, match):
+    kwargs = {"form": "dcbf", "horizon": 8, **kwargs}
+    with pytest.raises(ValueError, match=match):
+        MPC(spec, kwargs.pop("form"), kwargs.pop("horizon"), **kwargs)
+
+
+def test_bad_solve_inputs_raise(spec):
+    mpc = MPC(spec, "dcbf", 2)
+    with pytest.raises(ValueError, match="x0"):
+        mpc.solve([0.0, np.nan, 0, 0], None, OBSTACLE)
+    with pytest.raises(ValueError, match="x0"):
+        mpc.solve([0.0, 0.0], None, OBSTACLE)
+    with pytest.raises(ValueError, match="barrier_params"):
+        mpc.solve([0.0, 0, 0, 0], None, [[1.0, 2.0]])
+
+
+def test_mpc_pickles(spec):
+    mpc = MPC(spec, forms.GOCBF(1.0), 4)
+    clone = pickle.loads(pickle.dumps(mpc))
+    x0 = np.array([-4.0, -3.8, 0.6, 0.9])
+    a = mpc.solve(x0, np.zeros(4), OBSTACLE)
+    b = clone.solve(x0, np.zeros(4), OBSTACLE)
+    np.testing.assert_allclose(a.u0, b.u0, atol=1e-9)

@@ -1,0 +1,96 @@
+"""Dynamics: the CasADi model and its numpy twin agree, and match closed-form answers."""
+
+import casadi as ca
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ocbf_gym.systems import (
+    AdaptiveCruise,
+    DoubleIntegrator2D,
+    LinearSystem,
+    TripleIntegrator,
+    Unicycle,
+)
+
+SYSTEMS = [DoubleIntegrator2D(), TripleIntegrator(), AdaptiveCruise(), Unicycle()]
+
+finite = st.floats(-50, 50, allow_nan=False)
+
+
+@pytest.mark.parametrize("system", SYSTEMS, ids=lambda s: type(s).__name__)
+@settings(max_examples=30, deadline=None)
+@given(data=st.data())
+def test_numpy_twin_matches_casadi(system, data):
+    x = np.array(data.draw(st.lists(finite, min_size=system.n_x, max_size=system.n_x)))
+    u = np.array(data.draw(st.lists(finite, min_size=system.n_u, max_size=system.n_u)))
+    expected = np.asarray(system.f(x, u)).ravel()
+    np.testing.assert_allclose(system.step(x, u), expected, rtol=1e-12, atol=1e-12)
+
+
+def test_double_integrator_matrices_are_eq20():
+    dt = 0.2
+    sys = DoubleIntegrator2D()
+    A = [[1, 0, dt, 0], [0, 1, 0, dt], [0, 0, 1, 0], [0, 0, 0, 1]]
+    B = [[dt**2 / 2, 0], [0, dt**2 / 2], [dt, 0], [0, dt]]
+    np.testing.assert_array_equal(sys.A, A)
+    np.testing.assert_array_equal(sys.B, B)
+    assert sys.dt == dt
+    np.testing.assert_array_equal(sys.x_ub, [5, 5, 5, 5])
+    np.testing.assert_array_equal(sys.u_lb, [-1, -1])
+
+
+def test_double_integrator_constant_acceleration_is_exact():
+    """Zero-order hold is exact: p(t) = p0 + v0 t + a t^2 / 2, v(t) = v0 + a t."""
+    sys = DoubleIntegrator2D()
+    x = np.array([1.0, -2.0, 0.3, 0.1])
+    a = np.array([0.5, -0.25])
+    for _ in range(37):
+        x = sys.step(x, a)
+    t = 37 * sys.dt
+    np.testing.assert_allclose(x[:2], [1 + 0.3 * t + 0.25 * t**2, -2 + 0.1 * t - 0.125 * t**2])
+    np.testing.assert_allclose(x[2:], [0.3 + 0.5 * t, 0.1 - 0.25 * t])
+
+
+def test_triple_integrator_matrices():
+    sys = TripleIntegrator()
+    np.testing.assert_array_equal(sys.A, [[1, 0.1, 0], [0, 1, 0.1], [0, 0, 1]])
+    np.testing.assert_array_equal(sys.B.ravel(), [0, 0, 0.1])
+
+
+def test_acc_euler_step_by_hand():
+    sys = AdaptiveCruise()
+    x = np.array([0.0, 30.0, 100.0])
+    u = np.array([1000.0])
+    fr = 0.1 + 5 * 30 + 0.25 * 30**2
+    np.testing.assert_allclose(
+        sys.step(x, u), [0.3, 30 + 0.01 * (1000 - fr) / 1650, 100 + 0.01 * (16 - 30)]
+    )
+    assert sys.u_ub[0] == pytest.approx(0.25 * 1650 * 9.81)
+
+
+def test_unicycle_straight_and_turn():
+    sys = Unicycle(dt=0.1)
+    x = sys.step(np.array([0.0, 0.0, np.pi / 2]), np.array([0.2, 1.0]))
+    np.testing.assert_allclose(x, [0.0, 0.02, np.pi / 2 + 0.1], atol=1e-15)
+
+
+def test_f_is_a_casadi_function_built_once():
+    sys = DoubleIntegrator2D()
+    assert isinstance(sys.f, ca.Function)
+    assert sys.f is sys.f
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [({"dt": 0.0}, "dt"), ({"dt": float("nan")}, "dt"), ({"u_bound": -1.0}, "bounds")],
+)
+def test_bad_parameters_raise(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        DoubleIntegrator2D(**kwargs)
+
+
+def test_linear_system_shape_mismatch_raises():
+    with pytest.raises(ValueError, match="A must be"):
+        LinearSystem(np.eye(3), np.ones((2, 1)), 0.1)
