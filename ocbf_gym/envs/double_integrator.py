@@ -36,7 +36,7 @@ class DoubleIntegratorEnv(gym.Env):
     ``ValueError``.
 
     **Observation**: ``Box((6 + 3 n_obs,), float64)`` (float64 so that a controller reading it
-    sees the exact state; state entries bounded by +-2 x_bound, the rest constant):
+    sees the exact state; entries bounded by +-2 x_bound, or by the obstacle's own values):
     ``[p_x, p_y, v_x, v_y, goal_x, goal_y, x_obs_1, y_obs_1, r_obs_1, ...]``, so a controller
     needs nothing but the observation (``control_spec().decoder`` reads it).
 
@@ -135,12 +135,13 @@ class DoubleIntegratorEnv(gym.Env):
             dtype=np.float32,
         )
         # The state can leave |x_i| <= x_bound by at most one step before the episode ends
-        # (|dp| <= (x_bound + u_bound dt) dt < x_bound): 2 x_bound bounds it.  The goal and the
-        # obstacles are constants of the episode.
+        # (|dp| <= (x_bound + u_bound dt) dt < x_bound): 2 x_bound bounds it.
+        # The goal lies in the state box; obstacle parameters are bounded by theirs or 2 x_bound.
         consts = np.concatenate([self.goal, obs_arr.ravel()])
+        wide = np.full(consts.shape, 2 * x_bound)
         self.observation_space = spaces.Box(
-            np.concatenate([np.full(4, -2 * x_bound), consts]),
-            np.concatenate([np.full(4, 2 * x_bound), consts]),
+            np.concatenate([np.full(4, -2 * x_bound), np.minimum(-wide, consts)]),
+            np.concatenate([np.full(4, 2 * x_bound), np.maximum(wide, consts)]),
             dtype=np.float64,
         )
         self._state = self.start.copy()
@@ -254,7 +255,7 @@ class DoubleIntegratorEnv(gym.Env):
                 ),
                 human=self.render_mode == "human",
             )
-        return self._renderer.draw(
+        frame = self._renderer.draw(
             robot=self._state[:2],
             goal=self.goal,
             circles=self.obstacles,
@@ -262,6 +263,7 @@ class DoubleIntegratorEnv(gym.Env):
             start=self.start[:2],
             title=f"t = {self._steps * self.system.dt:.1f} s",
         )
+        return frame if self.render_mode == "rgb_array" else None
 
     def close(self) -> None:
         if self._renderer is not None:
