@@ -37,19 +37,29 @@ and therefore, with a = gamma dt,
 
 (the discrete row is dt times the continuous one: same feasible set, dual scaled by 1/dt).
 For the optimal-decay condition, write the continuous omega as omega_c and the package's
-``ODCBF`` variable (Eq. 13: h_{k+1} >= omega_d (1 - gamma_d) h_k) as omega_d.  With
-gamma_d = a the two constraints are the same set iff
+``ODCBF`` variable (Eq. 13: h_{k+1} >= omega_d (1 - gamma_d) h_k) as omega_d.  The
+continuous condition is h_{k+1} >= (1 - a omega_c) h_k, so the two are the same set iff
 
-    omega_d (1 - a) = 1 - omega_c a,   i.e.   omega_c - 1 = -((1 - a)/a) (omega_d - 1),
+    omega_d (1 - gamma_d) = 1 - a omega_c.
 
-an affine one-to-one map with omega_c = 1 <=> omega_d = 1.  The discrete omega is therefore
-*not* the continuous one: it moves (1 - a)/a = 199 times less (dt = 0.01 s, gamma = 0.5), and
-in the opposite direction.  The cost p_omega (omega_c - 1)^2 equals
-p_omega ((1 - a)/a)^2 (omega_d - 1)^2, so ref. [5]'s p_omega = 1e8 becomes the ODCBF weight
-1e8 * 199^2 = 3.9601e12 (:func:`optimal_decay_form`).  Bounds: ``ODCBF`` keeps omega_d >= 0,
-i.e. omega_c <= 1/a = 200 (h_{k+1} >= 0 at the extreme), whereas ref. [5] leaves omega free;
-the reported omega_c of every run in the experiment stays far inside (the summary lists its
-range), so the bound is never active there.
+Any gamma_d in [0, 1) gives an exact map; write 1 - gamma_d = sigma a.  Then
+
+    omega_c = 1/a - sigma omega_d,   p_omega (omega_c - omega0)^2
+            = p_omega sigma^2 (omega_d - (1/a - omega0)/sigma)^2,
+
+so ``ODCBF(gamma=1 - sigma a, weight=p_omega sigma^2, omega0=(1/a - omega0)/sigma)`` is
+ref. [5]'s QP exactly (same feasible set, same minimiser, the cost differs by nothing).  The
+discrete omega is therefore *not* the continuous one: it is an affine, decreasing function of
+it.  The obvious choice gamma_d = a (omega_c = 1 <=> omega_d = 1) needs the weight
+p_omega ((1-a)/a)^2 = 3.96e12, and sigma = 1 keeps p_omega = 1e8 itself; with either, IPOPT
+fails on most steps of the critical phase (``Search_Direction_Becomes_Too_Small``,
+``Error_In_Step_Computation``: a Hessian ratio of 1e14-1e19 against the 1/m^2 = 3.7e-7 of the
+input).  :func:`optimal_decay_form` therefore uses sigma = 1e-2 (weight 1e4, the same
+conditioning as the GOCBF controller), which changes nothing but the conditioning.  Bounds:
+``ODCBF`` keeps omega_d >= 0, i.e. omega_c <= 1/a = 200 (h_{k+1} >= 0 at the extreme),
+whereas ref. [5]'s QP (as issue 6 states it) has no bound on omega; the omega_c of every run
+of the experiment stays far inside (within [1, 1.343]; the summary lists its range), so that
+bound is never active there.
 
 **GOCBF-CLF-QP** (the paper's Eq. 18-19 at N = 1): h_{k+1} >= S, S >= 0, cost
 W_S (S - s0)^2, W_S = 1e4, s0 in {25, 40} m; it is already discrete (``forms.GOCBF``).
@@ -58,10 +68,14 @@ W_S (S - s0)^2, W_S = 1e4, s0 in {25, 40} m; it is already discrete (``forms.GOC
 linear, so its Euler step is not exact; the continuous row is what ref. [5] solves), with v_d
 read from the objective's reference (the goal state [0, v_d, 0] the env's decoder provides).
 
-**Units and scaling.**  u is O(4000 N) while the other variables are O(1); IPOPT solves this
-small QP reliably with the tolerances :data:`SOLVER_OPTIONS` sets (tested against an
-independent qpOASES solve of the continuous-time QP written straight from the equations above,
-``tests/test_acc.py``).
+**Units and scaling.**  u is O(4000 N) while the other variables are O(1).  IPOPT solves this
+small QP reliably with :data:`SOLVER_OPTIONS` (tol 1e-8, constraint tolerance 1e-9, adaptive
+barrier parameter; IPOPT's default constraint tolerance 1e-4 reports success at points the
+MPC's own 1e-6 check rejects) and one cold-start retry when a warm-started solve fails.
+``tests/test_acc.py`` compares the solutions with an independent solve of ref. [5]'s
+continuous-time QP written straight from the equations above (exact active-set enumeration).
+A safety filter's cost is in N^2 rather than (m/s^2)^2, so :func:`filter_form` multiplies the
+form weights by m^2.
 
 **Infeasibility.**  The CLF has a free slack, so the horizon-1 QP is infeasible exactly when
 the CBF row cannot be met inside the input bounds.  L_g h < 0, so the least restrictive input
@@ -72,25 +86,28 @@ u = -c_d m g (``ocbf_gym.envs.adaptive_cruise.FullBrake``), and the episode goes
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-import casadi as ca
 import numpy as np
 
 from . import forms
 from .controllers import MPCController
 from .forms import CBFForm
+from .mpc import MPC
 from .objectives import Objective, StageTerm
 from .systems import AdaptiveCruise, System
 
 __all__ = [
-    "ACCObjective",
-    "CLFConstraint",
     "CONTROLLERS",
     "SOLVER_OPTIONS",
+    "ACCObjective",
+    "CLFConstraint",
+    "filter_form",
     "fixed_rate_form",
     "make_controller",
+    "make_form",
     "omega_continuous",
     "optimal_decay_form",
     "qp_feasible",
@@ -98,8 +115,9 @@ __all__ = [
 
 #: IPOPT options of the ACC controllers (tight tolerances: the input is O(4000 N)).
 SOLVER_OPTIONS: dict[str, Any] = {
-    "ipopt.tol": 1e-10,
+    "ipopt.tol": 1e-8,
     "ipopt.constr_viol_tol": 1e-9,
+    "ipopt.mu_strategy": "adaptive",
     "ipopt.max_iter": 200,
 }
 
@@ -130,7 +148,7 @@ class ACCObjective(Objective):
 
     def expr(self, xs, us, ref):
         total = 0
-        for x, u in zip(xs[:-1], us):
+        for x, u in zip(xs[:-1], us, strict=True):
             a = (u[0] - self.system.rolling_resistance(x[1])) / self.system.m
             total += a**2
         return total
@@ -185,25 +203,29 @@ def fixed_rate_form(gamma: float, dt: float) -> forms.DCBF:
     return forms.DCBF(gamma=gamma * dt)
 
 
-def optimal_decay_form(gamma: float, p_omega: float, omega0: float, dt: float) -> forms.ODCBF:
-    """``ODCBF`` equal to ref. [5]'s L_f h + L_g h u + omega gamma h >= 0, cost p_omega (omega-omega0)^2.
+def optimal_decay_form(
+    gamma: float, p_omega: float, omega0: float, dt: float, sigma: float = 1e-2
+) -> forms.ODCBF:
+    """``ODCBF`` equal to ref. [5]'s L_f h + L_g h u + omega gamma h >= 0, cost p_omega (w - w0)^2.
 
-    With a = gamma dt, omega_c - 1 = -((1-a)/a) (omega_d - 1); the preferred omega0 maps to
-    omega_d0 = (1 - omega0 a) / (1 - a) and the weight to p_omega ((1-a)/a)^2.
+    With a = gamma dt and 1 - gamma_d = sigma a: omega_c = 1/a - sigma omega_d, weight
+    p_omega sigma^2, preferred omega_d0 = (1/a - omega0) / sigma (see the module docstring;
+    sigma only changes the solver's conditioning, not the QP).
     """
     a = gamma * dt
     if not (0.0 < a < 1.0):
         raise ValueError(f"gamma * dt must lie in (0, 1), got gamma={gamma!r}, dt={dt!r}")
-    omega_d0 = (1.0 - omega0 * a) / (1.0 - a)
+    if not (0.0 < sigma * a <= 1.0):
+        raise ValueError(f"sigma must lie in (0, 1/(gamma dt)], got {sigma!r}")
+    omega_d0 = (1.0 / a - omega0) / sigma
     if omega_d0 < 0:
-        raise ValueError(f"omega0={omega0!r} maps to a negative discrete omega ({omega_d0})")
-    return forms.ODCBF(gamma=a, weight=p_omega * ((1.0 - a) / a) ** 2, omega0=omega_d0)
+        raise ValueError(f"omega0={omega0!r} > 1/(gamma dt) maps to a negative discrete omega")
+    return forms.ODCBF(gamma=1.0 - sigma * a, weight=p_omega * sigma**2, omega0=omega_d0)
 
 
-def omega_continuous(omega_d, gamma: float, dt: float):
-    """Ref. [5]'s continuous omega_c from the ``ODCBF`` variable omega_d: (1 - omega_d (1-a))/a."""
-    a = gamma * dt
-    return (1.0 - np.asarray(omega_d, dtype=float) * (1.0 - a)) / a
+def omega_continuous(omega_d, form: forms.ODCBF, gamma: float, dt: float):
+    """Ref. [5]'s omega_c from the ``ODCBF`` variable: (1 - omega_d (1 - gamma_d)) / (gamma dt)."""
+    return (1.0 - np.asarray(omega_d, dtype=float) * (1.0 - form.gamma)) / (gamma * dt)
 
 
 def make_form(name: str, dt: float) -> CBFForm:
@@ -218,12 +240,47 @@ def make_form(name: str, dt: float) -> CBFForm:
     return forms.GOCBF(s0=c["s0"], weight=c["weight"])
 
 
+class _MPC(MPC):
+    """:class:`~ocbf_gym.mpc.MPC` with one cold-start retry of a failed warm-started solve."""
+
+    def solve(self, x0, reference=None, barrier_params=None, *, warm_start=None):
+        """As :meth:`MPC.solve`, with one cold-start retry when a warm-started solve fails."""
+        sol = super().solve(x0, reference, barrier_params, warm_start=warm_start)
+        if sol.success or warm_start is None:
+            return sol
+        retry = super().solve(x0, reference, barrier_params, warm_start=None)
+        total = sol.solve_time + retry.solve_time
+        return dataclasses.replace(retry if retry.success else sol, solve_time=total)
+
+
+def filter_form(name: str, system: AdaptiveCruise) -> CBFForm:
+    """The form of one of Fig. 8's controllers for a *safety filter* on ``AdaptiveCruise-v0``.
+
+    A safety filter's cost is ||u - u_ref||^2 in N^2, ref. [5]'s is ((u - F_r)/m)^2 in
+    (m/s^2)^2; to keep ref. [5]'s balance between the input and the form's own cost, the form's
+    weights are multiplied by m^2 (2.72e6): p_omega = 1e8 m^2 and W_S = 1e4 m^2.  (With the
+    unscaled weights the filter hardly weighs S or omega against a newton of correction, keeps
+    a full-throttle proposal until h_1 >= 0 binds, and then cannot stop in time.)  The fixed
+    rate has no weight.  For the optimal decay sigma = 1e-4 keeps the weight moderate.
+    """
+    c = CONTROLLERS.get(name)
+    if c is None:
+        raise ValueError(f"unknown ACC controller {name!r}; expected one of {list(CONTROLLERS)}")
+    m2, dt = system.m**2, system.dt
+    if c["kind"] == "fixed":
+        return fixed_rate_form(c["gamma"], dt)
+    if c["kind"] == "optimal_decay":
+        return optimal_decay_form(c["gamma"], c["p_omega"] * m2, c["omega0"], dt, sigma=1e-4)
+    return forms.GOCBF(s0=c["s0"], weight=c["weight"] * m2)
+
+
 def make_controller(
     env: Any,
     name: str,
     *,
     clf_rate: float = 1.0,
     clf_weight: float = 1.0,
+    backend: str | None = None,
     solver_options: dict[str, Any] | None = None,
 ) -> MPCController:
     """One of Fig. 8's CLF-CBF-QP controllers for an ``AdaptiveCruise-v0`` env (horizon 1).
@@ -233,7 +290,8 @@ def make_controller(
         name: ``"cbf"`` (fixed rate 0.5), ``"odcbf"`` (optimal decay, p_omega = 1e8,
             omega0 = 1), ``"gocbf25"`` / ``"gocbf40"`` (GOCBF, W_S = 1e4, s0 = 25 / 40).
         clf_rate, clf_weight: the CLF's rate c and slack weight p (ref. [5]: 1 and 1).
-        solver_options: IPOPT options over :data:`SOLVER_OPTIONS`.
+        backend: MPC backend (None: IPOPT, the reference, with :data:`SOLVER_OPTIONS`).
+        solver_options: solver options (for IPOPT merged over :data:`SOLVER_OPTIONS`).
 
     Returns:
         An :class:`~ocbf_gym.controllers.MPCController` with ``fallback="backup"`` (full
@@ -243,15 +301,17 @@ def make_controller(
 
     spec = spec_of(env)
     system = spec.system
-    return MPCController(
-        spec,
-        horizon=1,
+    ipopt = backend in (None, "ipopt")
+    kwargs = dict(
         form=make_form(name, system.dt),
-        fallback="backup",
-        solver_options={**SOLVER_OPTIONS, **(solver_options or {})},
+        backend=backend,
+        solver_options={**(SOLVER_OPTIONS if ipopt else {}), **(solver_options or {})},
         objective=ACCObjective(system),
         stage_terms=(CLFConstraint(system, rate=clf_rate, weight=clf_weight),),
     )
+    ctrl = MPCController(spec, horizon=1, fallback="backup", **kwargs)
+    ctrl.mpc = _MPC(spec, horizon=1, **kwargs)  # with the cold-start retry
+    return ctrl
 
 
 def qp_feasible(system: AdaptiveCruise, x, form: CBFForm, tol: float = 0.0) -> tuple[bool, float]:

@@ -147,9 +147,13 @@ class AdaptiveCruiseEnv(gym.Env):
                 f"v0_noise={v0_noise!r}, v0={v0!r}"
             )
         if isinstance(max_episode_steps, bool) or int(max_episode_steps) != max_episode_steps:
-            raise ValueError(f"max_episode_steps must be an integer >= 1, got {max_episode_steps!r}")
+            raise ValueError(
+                f"max_episode_steps must be an integer >= 1, got {max_episode_steps!r}"
+            )
         if max_episode_steps < 1:
-            raise ValueError(f"max_episode_steps must be an integer >= 1, got {max_episode_steps!r}")
+            raise ValueError(
+                f"max_episode_steps must be an integer >= 1, got {max_episode_steps!r}"
+            )
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode {render_mode!r} not in {self.metadata['render_modes']}")
         self.system = AdaptiveCruise(
@@ -253,9 +257,7 @@ class AdaptiveCruiseEnv(gym.Env):
         self._history.append(
             np.array([self._steps * self.system.dt, self._state[1], h, self._state[2]])
         )
-        reward = -(((self._state[1] - self.v_d) / self.v_d) ** 2) - self.gap_penalty * max(
-            0.0, -h
-        )
+        reward = -(((self._state[1] - self.v_d) / self.v_d) ** 2) - self.gap_penalty * max(0.0, -h)
         terminated = info["crash"]
         if terminated:
             reward -= self.crash_penalty
@@ -297,6 +299,7 @@ class AdaptiveCruiseEnv(gym.Env):
         self._fig.canvas.draw()
         if self.render_mode == "human":
             plt.pause(1e-3)
+            return None
         return np.asarray(self._fig.canvas.buffer_rgba())[..., :3].copy()
 
     def close(self) -> None:
