@@ -18,10 +18,21 @@ stage.  State bounds (on x_1..x_N) and input bounds are variable bounds (Eq. 7c)
 ``MPC.solve`` never raises on a solver failure: it returns an :class:`MPCSolution` with
 ``success=False``, the solver's status, and the last iterate.  Success is the solver's own flag
 *and* an independent check that the returned point satisfies every constraint to ``check_tol``.
+
+Backends (:mod:`ocbf_gym.backends`): ``"ipopt"`` is the reference; the fast ones (SQP with
+qrqp / HPIPM / qpOASES, its generated C code, FATROP) are called through preallocated
+``Function.buffer()`` arrays and warm-started in both the primal (shifted plan) and the dual
+(shifted multipliers).  A fast answer is accepted only if the solver reports success and the
+point passes the independent checks -- constraint violation <= ``check_tol`` and a relative
+first-order optimality (KKT) error <= :data:`KKT_TOL`, evaluated by one compiled function;
+otherwise the step is retried once from zero multipliers and then solved by IPOPT from the
+same guess, which ``MPCSolution.fallback_backend`` and :attr:`MPC.n_backend_fallbacks` record.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -30,6 +41,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from . import backends as _backends
 from . import forms as _forms
 from .forms import CBFForm
 from .objectives import Objective, StageTerm, TrackingObjective
@@ -37,20 +49,22 @@ from .spec import ControlSpec
 
 __all__ = ["BACKENDS", "DEFAULT_BACKEND", "MPC", "MPCSolution"]
 
-#: Solver backends :class:`MPC` accepts.
-BACKENDS = ("ipopt",)
+#: Solver backends :class:`MPC` accepts (see :mod:`ocbf_gym.backends`).
+BACKENDS = tuple(_backends.BACKEND_INFO)
 #: Backend used when none is given.
-DEFAULT_BACKEND = "ipopt"
+DEFAULT_BACKEND = "sqp-qrqp-c"
+#: The reference backend every fast backend falls back to.
+REFERENCE_BACKEND = "ipopt"
 
-_IPOPT_DEFAULTS: dict[str, Any] = {
-    "ipopt.print_level": 0,
-    "ipopt.sb": "yes",
-    "print_time": False,
-    "ipopt.tol": 1e-8,
-    "ipopt.max_iter": 500,
-}
+_IPOPT_DEFAULTS = _backends.IPOPT_DEFAULTS  # kept for code that imported it
+_IPOPT_OK = _backends.IPOPT_OK
 
-_IPOPT_OK = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
+#: Relative first-order optimality tolerance of the independent check of fast backends.
+KKT_TOL = 1e-6
+#: Number of first solves on which a generated solver is compared with the interpreted one.
+VERIFY_SOLVES = 3
+#: Solves after which a ``"-c"`` backend queues the compilation of its generated solver.
+COMPILE_AFTER = 20
 
 
 @dataclass(frozen=True)
@@ -66,7 +80,7 @@ class MPCSolution:
         h: barrier values h(x_k) along the prediction, (n_barriers, N+1).
         success: the solver converged *and* the point satisfies every constraint.
         status: the solver's status string (e.g. IPOPT's ``"Solve_Succeeded"``).
-        iterations: solver iterations.
+        iterations: solver iterations (-1 when unknown: generated code keeps no statistics).
         solve_time: wall time of the solver call [s].
         cost: objective value at the returned point.
         max_violation: largest constraint or bound violation at the returned point.
@@ -74,6 +88,14 @@ class MPCSolution:
         fallback: set by a controller when it did not apply ``u0`` (which fallback it used).
         applied: the input a controller actually applied (equal to ``u0`` without a fallback).
         extra: variables of the MPC's extra stage terms by term name, each (N, n_var).
+        fallback_backend: the reference backend ("ipopt") when the requested fast backend's
+            answer was rejected (solver failure or failed check) and this point is the
+            reference's; None otherwise.
+        primary_status: status of the rejected fast solve when ``fallback_backend`` is set.
+        kkt_error: relative first-order optimality error of the fast backend's point
+            (stationarity of the Lagrangian and complementarity), NaN when not computed.
+        lam_x, lam_g: the solver's multipliers of the bounds and constraints (CasADi's sign
+            convention), shifted with ``w`` to warm-start the next solve's duals.
     """
 
     u0: np.ndarray
@@ -93,6 +115,11 @@ class MPCSolution:
     applied: np.ndarray | None = None
     extra: dict[str, np.ndarray] = field(default_factory=dict)
     w: np.ndarray = field(default=None, repr=False)  # raw decision vector, for warm starts
+    fallback_backend: str | None = None
+    primary_status: str | None = None
+    kkt_error: float = float("nan")
+    lam_x: np.ndarray | None = field(default=None, repr=False)  # bound multipliers (n_w,)
+    lam_g: np.ndarray | None = field(default=None, repr=False)  # constraint multipliers
 
     @property
     def gamma(self) -> np.ndarray | None:
@@ -118,8 +145,15 @@ class MPC:
         form: a :class:`~ocbf_gym.forms.CBFForm` or a registry name.
         horizon: N >= 1.
         objective: the cost; default the spec's tracking cost of Eq. (23).
-        backend: solver backend, one of :data:`BACKENDS` (None: :data:`DEFAULT_BACKEND`).
-        solver_options: options passed to ``casadi.nlpsol`` (merged over the defaults).
+        backend: solver backend, one of :data:`BACKENDS` (None: :data:`DEFAULT_BACKEND`); see
+            :mod:`ocbf_gym.backends`.  A fast backend whose answer is rejected falls back to
+            ``"ipopt"`` for that step (``MPCSolution.fallback_backend``,
+            :attr:`n_backend_fallbacks`).
+        solver_options: options of the chosen backend's solver, merged over its defaults
+            (``nlpsol`` options; for the SQP backends e.g. ``{"max_iter": 5}`` or
+            ``{"qpsol_options": {...}}``).  Keys ``"ipopt.*"`` go to IPOPT: with a fast backend
+            they configure its fallback, and with ``backend=None`` they select ``"ipopt"``
+            (code written for the IPOPT-only MPC keeps its meaning).
         check_tol: largest constraint violation a successful solve may have.
         stage_terms: extra per-stage constraints with their own variables (e.g. a CLF with
             slack, :class:`~ocbf_gym.objectives.StageTerm`); their variables follow v_k in the
@@ -127,6 +161,13 @@ class MPC:
 
     Raises:
         ValueError: for a horizon < 1, an unknown backend, or a form that does not fit N.
+
+    Attributes:
+        n_solves: solves so far.
+        n_backend_fallbacks: solves whose fast answer was rejected and IPOPT's used instead.
+        backend_impl: how the backend runs: ``"interpreted"``, ``"generated"`` (compiled C),
+            ``"interpreted (compile pending)"`` (a ``"-c"`` backend before its compile),
+            ``"unsupported"`` (the backend cannot take this problem; IPOPT solves every step).
     """
 
     def __init__(
@@ -143,7 +184,10 @@ class MPC:
     ) -> None:
         if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 1:
             raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
-        backend = DEFAULT_BACKEND if backend is None else backend
+        ipopt_only = any(str(k).startswith("ipopt.") for k in (solver_options or {}))
+        if backend is None:
+            # IPOPT's own options ("ipopt.*") without a backend ask for IPOPT, as before
+            backend = REFERENCE_BACKEND if ipopt_only else DEFAULT_BACKEND
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
         if not (check_tol > 0):
@@ -188,6 +232,7 @@ class MPC:
         ne = sum(t.n_var for t in self.stage_terms)
         self._ne = ne
         self._stage_slices = []
+        ng_stage = []
         offset = 0
         for k in range(N):
             uk = ca.SX.sym(f"u{k}", nu)
@@ -206,9 +251,10 @@ class MPC:
             offset += nu + nv + ne + nx
             xk = xs[-1]
             x_next = sys.step_expr(xk, uk)
-            g.append(xk1 - x_next)
+            g.append(xk1 - x_next)  # the gap, x_{k+1} - f(x_k, u_k), first in the stage
             lbg.append(np.zeros(nx))
             ubg.append(np.zeros(nx))
+            n_rows = 0
             for i in range(nb):
                 v_ik = vk[i] if nv else None
                 row = form.constraint(
@@ -218,6 +264,7 @@ class MPC:
                     g.append(row)
                     lbg.append(np.zeros(1))
                     ubg.append(np.full(1, np.inf))
+                    n_rows += 1
                 if nv:
                     form_cost += form.cost(v_ik)
             start = 0
@@ -228,7 +275,9 @@ class MPC:
                     g.append(expr)
                     lbg.append(np.full(1, lo, dtype=float))
                     ubg.append(np.full(1, hi, dtype=float))
+                    n_rows += 1
                 form_cost += t.cost(k, et)
+            ng_stage.append(n_rows)
             xs.append(xk1)
             us.append(uk)
             vs.append(vk)
@@ -243,8 +292,14 @@ class MPC:
         self._ubg = np.concatenate(ubg) if ubg else np.zeros(0)
         self._n_w = wv.shape[0]
         self._n_p = pv.shape[0]
+        self._n_g = gv.shape[0]
         self._nlp = {"x": wv, "p": pv, "f": J, "g": gv}
-        self._solver = self._make_solver()
+        self._structure = _backends.OCPStructure(
+            N=N,
+            nx=(0,) + (nx,) * N,
+            nu=(nu + nv + ne,) * N + (0,),
+            ng=(*ng_stage, 0),
+        )
         hmat = (
             ca.vertcat(
                 *[
@@ -257,6 +312,7 @@ class MPC:
         )
         self._h_fn = ca.Function("h", [wv, pv], [hmat])
         self._aux = ca.Function("aux", [wv, pv], [J, gv])
+        self._post = self._make_post(wv, pv, J, gv, hmat)
         self._idx_u = np.concatenate([np.arange(s, s + nu) for s in self._stage_slices]).reshape(
             N, nu
         )
@@ -269,12 +325,170 @@ class MPC:
         self._idx_x = np.concatenate(
             [np.arange(s + nu + nv + ne, s + nu + nv + ne + nx) for s in self._stage_slices]
         ).reshape(N, nx)
+        self._shift_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # rows of stage k+1 feed stage k's dual guess; only when every stage has the same rows
+        rows = [nx + n for n in ng_stage]
+        if len(set(rows)) == 1:
+            r = rows[0]
+            self._g_shift = np.concatenate(
+                [np.arange(min(k + 1, N - 1) * r, min(k + 1, N - 1) * r + r) for k in range(N)]
+            ).astype(np.intp)
+        else:
+            self._g_shift = None
+        self.n_solves = 0
+        self.n_backend_fallbacks = 0
+        self._reference = None  # the fallback IPOPT solver, built on first use
+        self._fast = None  # NLPBuffer of the fast backend
+        self._verify = None  # interpreted twin of a generated solver, during verification
+        self._verify_left = 0
+        self._codegen_src = None  # generated source awaiting compilation ("-c" backends)
+        self._compile_job = None
+        self._solves_interpreted = 0
+        self.backend_impl = "interpreted"
+        if self.backend == REFERENCE_BACKEND:
+            self._solver = self._make_reference(self.solver_options)
+            self._reference = self._solver
+        else:
+            self._make_fast()
 
-    def _make_solver(self) -> ca.Function:
-        if self.backend == "ipopt":
-            opts = {**_IPOPT_DEFAULTS, **self.solver_options}
-            return ca.nlpsol("mpc", "ipopt", self._nlp, opts)
-        raise AssertionError(self.backend)  # validated in __init__
+    def _make_post(self, wv, pv, J, gv, hmat) -> _backends.NLPBuffer | None:
+        """One compiled function for every check of a point: cost, violation, KKT, h."""
+        lam_x = ca.SX.sym("lam_x", self._n_w)
+        lam_g = ca.SX.sym("lam_g", self._n_g)
+        viol = [ca.SX(0.0)]
+        comp = [ca.SX(0.0)]
+        for val, lam, lb, ub in (
+            (wv, lam_x, self._lbw, self._ubw),
+            (gv, lam_g, self._lbg, self._ubg),
+        ):
+            for i in range(val.shape[0]):
+                lo, hi = float(lb[i]), float(ub[i])
+                if np.isfinite(lo):
+                    viol.append(lo - val[i])
+                    if lo != hi:
+                        comp.append(ca.fmax(-lam[i], 0) * ca.fabs(val[i] - lo))
+                else:
+                    comp.append(ca.fmax(-lam[i], 0))  # no lower bound: no negative multiplier
+                if np.isfinite(hi):
+                    viol.append(val[i] - hi)
+                    if lo != hi:
+                        comp.append(ca.fmax(lam[i], 0) * ca.fabs(hi - val[i]))
+                else:
+                    comp.append(ca.fmax(lam[i], 0))
+        grad_f = ca.gradient(J, wv)
+        grad_l = grad_f + ca.mtimes(ca.jacobian(gv, wv).T, lam_g) + lam_x
+        lam_all = ca.vertcat(lam_x, lam_g)
+        scale_d = 1 + ca.mmax(ca.fabs(grad_f))
+        scale_c = 1 + (ca.mmax(ca.fabs(lam_all)) if lam_all.shape[0] else 0)
+        kkt = ca.fmax(ca.mmax(ca.fabs(grad_l)) / scale_d, ca.mmax(ca.vertcat(*comp)) / scale_c)
+        max_viol = ca.mmax(ca.vertcat(*viol))
+        fn = ca.Function(
+            "post",
+            [wv, pv, lam_x, lam_g],
+            [J, ca.fmax(max_viol, 0), kkt, ca.vec(hmat.T)],
+        )
+        self._post_fn = fn
+        return _PostBuffer(fn, self._n_w, self._n_p, self._n_g, self._nb * (self.horizon + 1))
+
+    def _make_reference(self, options: dict[str, Any] | None) -> ca.Function:
+        return _backends.make_solver(REFERENCE_BACKEND, self._nlp, self._structure, options)
+
+    def _concave_cost(self) -> bool:
+        """Whether a per-stage variable enters the cost with negative curvature (e.g. Eq. 15b)."""
+        if self._nv:
+            v = ca.SX.sym("v")
+            curv = ca.Function("c", [v], [ca.hessian(self.form.cost(v) + 0 * v, v)[0]])
+            if float(curv(0.5)) < 0:
+                return True
+        for t in self.stage_terms:
+            if t.n_var:
+                e = ca.SX.sym("e", t.n_var)
+                hess = ca.Function("c", [e], [ca.hessian(t.cost(0, e) + 0 * e[0], e)[0]])
+                vals = np.linalg.eigvalsh(np.asarray(hess(np.zeros(t.n_var)), dtype=float))
+                if vals.min(initial=0.0) < 0:
+                    return True
+        return False
+
+    def _make_fast(self) -> None:
+        bounds = (self._lbw, self._ubw, self._lbg, self._ubg)
+        # "ipopt.*" options configure the fallback reference, the rest the fast solver
+        options = {k: v for k, v in self.solver_options.items() if not str(k).startswith("ipopt.")}
+        if self.backend.startswith("sqp") and self._concave_cost():
+            # A concave cost term (aggressive OCBF, -W gamma^2) makes the exact Hessian
+            # indefinite: the QP solvers then stall or the SQP settles on another local
+            # minimum than IPOPT's.  Clipping its eigenvalues keeps every QP convex.
+            options.setdefault("convexify_strategy", "eigen-clip")
+        try:
+            interp = _backends.make_solver(self.backend, self._nlp, self._structure, options)
+        except RuntimeError as exc:
+            warnings.warn(
+                f"backend {self.backend!r} cannot solve this problem ({str(exc)[-300:]}); "
+                f"every solve uses {REFERENCE_BACKEND!r}",
+                RuntimeWarning,
+                stacklevel=4,
+            )
+            self.backend_impl = "unsupported"
+            self._solver = None
+            return
+        self._solver = interp
+        self._fast = _backends.NLPBuffer(interp, *bounds)
+        if self.backend.endswith("-c"):
+            src = _backends.generate_source(interp)
+            if src is None:
+                self.backend_impl = "interpreted (no C compiler)"
+                return
+            self._codegen_src = src
+            if src.lib.exists():  # compiled before (this machine's cache)
+                self._load_generated()
+            else:
+                self.backend_impl = "interpreted (compile pending)"
+
+    def _load_generated(self) -> None:
+        src, self._codegen_src, self._compile_job = self._codegen_src, None, None
+        ext = _backends.load_external(src, owner=self)
+        if ext is None:
+            self.backend_impl = "interpreted"
+            return
+        bounds = (self._lbw, self._ubw, self._lbg, self._ubg)
+        self._verify = self._fast  # the interpreted twin checks the first solves
+        self._fast = _backends.NLPBuffer(ext, *bounds, has_stats=False)
+        self._verify_left = VERIFY_SOLVES
+        self.backend_impl = "generated"
+
+    def _codegen_tick(self) -> None:
+        """Queue the background compile after :data:`COMPILE_AFTER` solves; load it when done."""
+        job = self._compile_job
+        if job is None:
+            self._solves_interpreted += 1
+            if self._solves_interpreted >= COMPILE_AFTER:
+                self._compile_job = _backends.COMPILER.submit(self._codegen_src)
+        elif job.done.is_set():
+            if job.error is None:
+                self._load_generated()
+            else:
+                warnings.warn(
+                    f"compiling the generated solver failed ({job.error}); running interpreted",
+                    RuntimeWarning,
+                    stacklevel=4,
+                )
+                self._codegen_src, self._compile_job = None, None
+                self.backend_impl = "interpreted (compile failed)"
+
+    def wait_for_codegen(self, timeout: float | None = None) -> bool:
+        """Compile the generated solver now (if pending) and wait for it; True if it is in use.
+
+        ``"sqp-qrqp-c"`` starts interpreted and compiles in the background after
+        :data:`COMPILE_AFTER` solves (or at once from this machine's cache), so short uses never
+        pay for the compiler; call this to get the compiled solver from the first solve on
+        (benchmarks, long runs).
+        """
+        if self._codegen_src is not None:
+            if self._compile_job is None:
+                self._compile_job = _backends.COMPILER.submit(self._codegen_src)
+            if not self._compile_job.done.wait(timeout):
+                return False
+            self._codegen_tick()
+        return self.backend_impl == "generated"
 
     # ------------------------------------------------------------------ solving
     @property
@@ -284,27 +498,33 @@ class MPC:
     def _param_vector(self, x0, reference, barrier_params) -> np.ndarray:
         sys, N = self.spec.system, self.horizon
         x0 = np.asarray(x0, dtype=float).ravel()
-        if x0.shape != (sys.n_x,) or not np.all(np.isfinite(x0)):
-            raise ValueError(f"x0 must be a finite array of shape ({sys.n_x},), got {x0}")
         if reference is None:
             reference = np.zeros(self._n_ref)
         reference = np.asarray(reference, dtype=float).ravel()
+        npar = self.spec.barrier.n_params
+        bp = np.asarray(barrier_params if barrier_params is not None else [], dtype=float)
+        if bp.size == 0 and (self._nb == 0 or npar == 0):
+            bp = np.zeros((self._nb, N + 1, npar))
+        if bp.ndim == 2:  # static: (n_barriers, n_params)
+            bp = np.repeat(bp[:, None, :], N + 1, axis=1)
+        p = np.concatenate([x0, reference, bp.ravel()])
+        if (
+            x0.shape == (sys.n_x,)
+            and reference.shape == (self._n_ref,)
+            and bp.shape == (self._nb, N + 1, npar)
+            and np.isfinite(p).all()
+        ):
+            return p
+        if x0.shape != (sys.n_x,) or not np.all(np.isfinite(x0)):
+            raise ValueError(f"x0 must be a finite array of shape ({sys.n_x},), got {x0}")
         if reference.shape != (self._n_ref,) or not np.all(np.isfinite(reference)):
             raise ValueError(
                 f"reference must be a finite array of shape ({self._n_ref},), got {reference}"
             )
-        npar = self.spec.barrier.n_params
-        bp = np.asarray(barrier_params if barrier_params is not None else [], dtype=float)
-        if bp.size == 0 and (self._nb == 0 or npar == 0):
-            bp = np.zeros((0, N + 1, npar))
-        if bp.ndim == 2:  # static: (n_barriers, n_params)
-            bp = np.repeat(bp[:, None, :], N + 1, axis=1)
-        if bp.shape != (self._nb, N + 1, npar) or not np.all(np.isfinite(bp)):
-            raise ValueError(
-                f"barrier_params must be finite with shape ({self._nb}, {npar}) or "
-                f"({self._nb}, {N + 1}, {npar}), got shape {bp.shape}"
-            )
-        return np.concatenate([x0, reference, bp.ravel()])
+        raise ValueError(
+            f"barrier_params must be finite with shape ({self._nb}, {npar}) or "
+            f"({self._nb}, {N + 1}, {npar}), got shape {bp.shape}"
+        )
 
     def initial_guess(self, x0: np.ndarray) -> np.ndarray:
         """Cold-start guess: hold x_0, zero input (clipped into bounds), the form's default."""
@@ -322,25 +542,43 @@ class MPC:
             start += t.n_var
         return w
 
+    def _shift_index(self, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """Gather index of a shift by ``steps`` stages, and the x blocks to extrapolate."""
+        cached = self._shift_cache.get(steps)
+        if cached is not None:
+            return cached
+        N = self.horizon
+        src = np.empty(self._n_w, dtype=np.intp)
+        take = np.minimum(np.arange(N) + steps, N - 1)
+        for idx in (self._idx_u, self._idx_v, self._idx_e):
+            src[idx] = idx[take]
+        ext = []
+        for k in range(N):
+            j = k + steps
+            if j <= N - 1:
+                src[self._idx_x[k]] = self._idx_x[j]
+            else:
+                src[self._idx_x[k]] = self._idx_x[N - 1]
+                ext.append(k)
+        cached = (src, np.asarray(ext, dtype=np.intp))
+        self._shift_cache[steps] = cached
+        return cached
+
     def shifted_guess(self, solution: MPCSolution, steps: int = 1) -> np.ndarray:
         """Warm start from ``solution`` shifted by ``steps`` stages (the tail repeats)."""
         if solution.w is None or solution.w.shape != (self._n_w,):
             raise ValueError("solution does not come from an MPC of this shape")
         w = solution.w
-        N = self.horizon
-        take = np.minimum(np.arange(N) + steps, N - 1)
-        out = np.empty_like(w)
-        out[self._idx_u] = w[self._idx_u][take]
-        out[self._idx_v] = w[self._idx_v][take]
-        out[self._idx_e] = w[self._idx_e][take]
-        xs = w[self._idx_x]
-        lo, hi = self._lbw[self._idx_x[0]], self._ubw[self._idx_x[0]]
-        ext, tail = [], xs[-1]
-        for _ in range(steps):
-            tail = np.clip(self.spec.system.step(tail, w[self._idx_u][-1]), lo, hi)
-            ext.append(tail)
-        xs_ext = np.vstack([xs, *ext]) if ext else xs
-        out[self._idx_x] = xs_ext[np.arange(N) + steps]
+        src, ext = self._shift_index(int(steps))
+        out = w[src]
+        if len(ext):
+            idx_x = self._idx_x
+            lo, hi = self._lbw[idx_x[0]], self._ubw[idx_x[0]]
+            tail, u_last = w[idx_x[-1]], w[self._idx_u[-1]]
+            step = self.spec.system.step
+            for k in ext:
+                tail = np.clip(step(tail, u_last), lo, hi)
+                out[idx_x[k]] = tail
         return out
 
     def solve(
@@ -363,75 +601,210 @@ class MPC:
 
         Returns:
             An :class:`MPCSolution`; ``success=False`` (never an exception) when the solver
-            fails or the point violates a constraint.
+            fails or the point violates a constraint.  With a fast backend, a point is
+            accepted only if the solver reports success, it violates no constraint or bound
+            by more than ``check_tol``, and its first-order optimality error (Lagrangian
+            stationarity and complementarity, relative) is below :data:`KKT_TOL`; otherwise
+            the step is solved again by ``"ipopt"`` from the same guess.
 
         Raises:
             ValueError: if an input has the wrong shape or is not finite.
         """
         p = self._param_vector(x0, reference, barrier_params)
+        lam = None
         if isinstance(warm_start, MPCSolution):
             w0 = self.shifted_guess(warm_start)
+            lam = self._shifted_duals(warm_start)
         elif warm_start is None:
             w0 = self.initial_guess(p[: self._nx])
         else:
             w0 = np.asarray(warm_start, dtype=float)
             if w0.shape != (self._n_w,):
                 raise ValueError(f"warm_start of shape {w0.shape}, expected ({self._n_w},)")
-        return self._solve_numeric(p, w0)
+        return self._solve_numeric(p, w0, lam)
 
-    def _solve_numeric(self, p: np.ndarray, w0: np.ndarray) -> MPCSolution:
+    def _shifted_duals(self, solution: MPCSolution) -> tuple[np.ndarray, np.ndarray] | None:
+        """The multipliers of ``solution`` shifted by one stage (the tail repeats)."""
+        lx, lg = solution.lam_x, solution.lam_g
+        if lx is None or lg is None or lx.shape != (self._n_w,) or lg.shape != (self._n_g,):
+            return None
+        src_x, _ = self._shift_index(1)
+        if self._g_shift is None:
+            return lx[src_x], np.zeros(self._n_g)
+        return lx[src_x], lg[self._g_shift]
+
+    def _solve_numeric(
+        self, p: np.ndarray, w0: np.ndarray, lam: tuple[np.ndarray, np.ndarray] | None = None
+    ) -> MPCSolution:
+        self.n_solves += 1
+        if self.backend == REFERENCE_BACKEND:
+            return self._solve_reference(p, w0, self._solver)
+        if self._fast is None:  # the backend cannot take this problem
+            sol = self._solve_reference(p, w0, self._get_reference())
+            return dataclasses.replace(sol, fallback_backend=REFERENCE_BACKEND)
+        if self._codegen_src is not None:
+            self._codegen_tick()
+        t0 = time.perf_counter()
+        buf = self._fast
+        buf.x0[:] = w0
+        buf.p[:] = p
+        if lam is None:
+            buf.lam_x0[:] = 0.0
+            buf.lam_g0[:] = 0.0
+        else:
+            buf.lam_x0[:] = lam[0]
+            buf.lam_g0[:] = lam[1]
+        solver_ok, status, iterations = self._run_fast(buf, w0)
+        if self._verify_left:
+            redo = self._check_generated(w0, p)
+            if redo is not None:  # the generated solver was rejected: use the twin's answer
+                buf = self._fast
+                solver_ok, status, iterations = redo
+        post = self._post
+        post.eval(buf.x, p, buf.lam_x, buf.lam_g)
+        viol, kkt = float(post.viol[0]), float(post.kkt[0])
+        ok = solver_ok and viol <= self.check_tol and kkt <= KKT_TOL  # False for NaN
+        if not ok and lam is not None:
+            # The shifted multipliers can make the first QP's Hessian indefinite (the
+            # curvature of h >= 0 enters with a negative sign), which stalls the QP solver:
+            # retry once from zero multipliers (the cost's own, positive, Hessian).
+            buf.x0[:] = w0
+            buf.lam_x0[:] = 0.0
+            buf.lam_g0[:] = 0.0
+            solver_ok, status, iterations = self._run_fast(buf, w0)
+            post.eval(buf.x, p, buf.lam_x, buf.lam_g)
+            viol, kkt = float(post.viol[0]), float(post.kkt[0])
+            ok = solver_ok and viol <= self.check_tol and kkt <= KKT_TOL
+        if not ok:
+            primary = status
+            ref = self._get_reference()
+            sol = self._solve_reference(p, w0, ref)
+            self.n_backend_fallbacks += 1
+            return dataclasses.replace(
+                sol,
+                solve_time=time.perf_counter() - t0,
+                fallback_backend=REFERENCE_BACKEND,
+                primary_status=primary,
+            )
+        w = buf.x.copy()
+        elapsed = time.perf_counter() - t0
+        sol = self._solution(w, p, status, True, iterations, elapsed, post, self.backend, kkt)
+        object.__setattr__(sol, "lam_x", buf.lam_x.copy())
+        object.__setattr__(sol, "lam_g", buf.lam_g.copy())
+        return sol
+
+    @staticmethod
+    def _run_fast(buf: _backends.NLPBuffer, w0: np.ndarray) -> tuple[bool, str, int]:
+        try:
+            return buf.run()
+        except RuntimeError as exc:  # evaluation errors and the like
+            buf.x[:] = w0
+            return False, f"exception: {exc}", -1
+
+    def _check_generated(self, w0: np.ndarray, p: np.ndarray) -> tuple[bool, str, int] | None:
+        """Compare the generated solver with its interpreted twin on the same inputs.
+
+        Returns the twin's (ok, status, iterations) if the generated solver was rejected (the
+        twin is then the fast solver and holds this solve's answer), else None.
+        """
+        self._verify_left -= 1
+        twin = self._verify
+        twin.x0[:] = w0
+        twin.p[:] = p
+        twin.lam_x0[:] = self._fast.lam_x0
+        twin.lam_g0[:] = self._fast.lam_g0
+        twin_result = self._run_fast(twin, w0)
+        got = self._fast.x
+        err = float(np.max(np.abs(got - twin.x), initial=0.0))
+        scale = 1.0 + float(np.max(np.abs(twin.x), initial=0.0))
+        if not (err <= 1e-6 * scale):
+            warnings.warn(
+                f"generated solver of backend {self.backend!r} disagrees with the interpreted "
+                f"one (max difference {err:.3g}); using the interpreted solver",
+                RuntimeWarning,
+                stacklevel=4,
+            )
+            self._fast = twin
+            self._verify = None
+            self._verify_left = 0
+            self.backend_impl = "interpreted (generated rejected)"
+            return twin_result
+        if self._verify_left == 0:
+            self._verify = None
+        return None
+
+    def _get_reference(self) -> ca.Function:
+        if self._reference is None:
+            ref_opts = {k: v for k, v in self.solver_options.items() if str(k).startswith("ipopt.")}
+            self._reference = self._make_reference(ref_opts)
+        return self._reference
+
+    def _solve_reference(self, p: np.ndarray, w0: np.ndarray, solver: ca.Function) -> MPCSolution:
         t0 = time.perf_counter()
         try:
-            res = self._solver(
-                x0=w0, p=p, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg
-            )
+            res = solver(x0=w0, p=p, lbx=self._lbw, ubx=self._ubw, lbg=self._lbg, ubg=self._ubg)
             elapsed = time.perf_counter() - t0
-            stats = self._solver.stats()
+            stats = solver.stats()
             w = np.asarray(res["x"], dtype=float).ravel()
+            lam = (
+                np.asarray(res["lam_x"], dtype=float).ravel(),
+                np.asarray(res["lam_g"], dtype=float).ravel(),
+            )
             status = str(stats.get("return_status", "unknown"))
             solver_ok = bool(stats.get("success", False)) or status in _IPOPT_OK
             iterations = int(stats.get("iter_count", -1))
         except RuntimeError as exc:  # evaluation errors (NaN/inf in the model) and the like
             elapsed = time.perf_counter() - t0
             w, status, solver_ok, iterations = w0.copy(), f"exception: {exc}", False, -1
-        return self._make_solution(w, p, status, solver_ok, iterations, elapsed)
+            lam = (None, None)
+        post = self._post
+        post.eval(w, p, None, None)
+        sol = self._solution(
+            w, p, status, solver_ok, iterations, elapsed, post, REFERENCE_BACKEND, float("nan")
+        )
+        object.__setattr__(sol, "lam_x", lam[0])
+        object.__setattr__(sol, "lam_g", lam[1])
+        return sol
 
-    def _make_solution(self, w, p, status, solver_ok, iterations, elapsed) -> MPCSolution:
-        finite = bool(np.all(np.isfinite(w)))
+    def _solution(self, w, p, status, solver_ok, iterations, elapsed, post, backend, kkt):
+        viol = float(post.viol[0])
+        J = float(post.f[0])
+        finite = math.isfinite(viol) and math.isfinite(J)  # NaN in w makes both NaN
         if finite:
-            J, gval = self._aux(w, p)
-            J = float(J)
-            gval = np.asarray(gval, dtype=float).ravel()
-            viol = max(
-                float(np.max(self._lbw - w, initial=0.0)),
-                float(np.max(w - self._ubw, initial=0.0)),
-                float(np.max(self._lbg - gval, initial=0.0)),
-                float(np.max(gval - self._ubg, initial=0.0)),
-            )
-            h = np.asarray(self._h_fn(w, p), dtype=float).reshape(self._nb, self.horizon + 1)
+            h = post.h.reshape(self._nb, self.horizon + 1).copy()
         else:
             J, viol = float("nan"), float("inf")
             h = np.full((self._nb, self.horizon + 1), np.nan)
         success = solver_ok and finite and viol <= self.check_tol
-        x0 = p[: self._nx]
-        xs = np.vstack([x0, w[self._idx_x]])
+        nx = self._nx
+        xs = np.empty((self.horizon + 1, nx))
+        xs[0] = p[:nx]
+        xs[1:] = w[self._idx_x]
         us = w[self._idx_u]
         return MPCSolution(
             u0=us[0].copy(),
             x=xs,
-            u=us.copy(),
+            u=us,
             variable=self.form.variable,
             v=w[self._idx_v].T.copy(),
             h=h,
-            extra=self._split_extra(w),
+            extra=self._split_extra(w) if self._ne else {},
             success=success,
             status=status,
             iterations=iterations,
             solve_time=elapsed,
             cost=J,
             max_violation=viol,
-            backend=self.backend,
+            backend=backend,
             w=w,
+            kkt_error=kkt,
+        )
+
+    def _make_solution(self, w, p, status, solver_ok, iterations, elapsed) -> MPCSolution:
+        """Solution of a point ``w`` from the reference backend (kept for subclasses)."""
+        self._post.eval(np.asarray(w, dtype=float), p, None, None)
+        return self._solution(
+            w, p, status, solver_ok, iterations, elapsed, self._post, self.backend, float("nan")
         )
 
     def _split_extra(self, w: np.ndarray) -> dict[str, np.ndarray]:
@@ -465,3 +838,34 @@ class MPC:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             self._build()
+
+
+class _PostBuffer:
+    """Buffered call of the check function ``post(w, p, lam_x, lam_g) -> (J, viol, kkt, h)``."""
+
+    def __init__(self, fn: ca.Function, n_w: int, n_p: int, n_g: int, n_h: int) -> None:
+        self.fn = fn
+        self.w = np.zeros(n_w)
+        self.p = np.zeros(n_p)
+        self.lam_x = np.zeros(n_w)
+        self.lam_g = np.zeros(n_g)
+        self.f = np.zeros(1)
+        self.viol = np.zeros(1)
+        self.kkt = np.zeros(1)
+        self.h = np.zeros(n_h)
+        self._buf, self._eval = fn.buffer()
+        for i, arr in enumerate((self.w, self.p, self.lam_x, self.lam_g)):
+            self._buf.set_arg(i, memoryview(arr))
+        for i, arr in enumerate((self.f, self.viol, self.kkt, self.h)):
+            self._buf.set_res(i, memoryview(arr))
+
+    def eval(self, w, p, lam_x, lam_g) -> None:
+        self.w[:] = w
+        self.p[:] = p
+        if lam_x is None:
+            self.lam_x[:] = 0.0
+            self.lam_g[:] = 0.0
+        else:
+            self.lam_x[:] = lam_x
+            self.lam_g[:] = lam_g
+        self._eval()

@@ -1,0 +1,308 @@
+"""Per-step solve time of the MPC backends against the naive Opti + IPOPT baseline (issue 3).
+
+Every method drives its own copy of the same closed loop (``DoubleIntegrator-v0`` of Sec. 5.1,
+no goal termination, the paper's start, 100 steps, warm-started); the methods are
+**interleaved step by step in one process**, so a load change on the (shared) machine hits all
+of them alike.  The time is that of ``predict(obs)`` as a user calls it (Python overhead
+included).  The baseline is :class:`ocbf_gym.baseline.OptiBaseline` (``casadi.Opti`` + IPOPT at
+default options, primal warm start).
+
+Printed (Markdown): per form and method the median / p95 / max time [ms], the ratio of the
+baseline's median to the method's, mean / max solver iterations, failed solves, fallbacks to
+IPOPT, and the largest deviation of the closed-loop states from the baseline's; then a horizon
+sweep N in {2, 4, 8, 16, 32}; then, if ``UnicycleCrowd-v0`` exists, the crowd MPC with 20 and
+50 agents.
+
+Usage::
+
+    python benchmarks/solve_time.py                 # everything (a few minutes)
+    python benchmarks/solve_time.py --quick         # 1 repeat, short sweeps
+    python benchmarks/solve_time.py --backends sqp-qrqp-c,ipopt --repeats 5
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import sys
+import time
+import warnings
+
+import gymnasium as gym
+import numpy as np
+
+import ocbf_gym  # noqa: F401
+from ocbf_gym import MPCController, forms
+from ocbf_gym.baseline import OptiBaseline
+from ocbf_gym.mpc import BACKENDS, DEFAULT_BACKEND
+
+FORMS = {
+    "DCBF gamma=0.1": forms.DCBF(0.1),
+    "OCBF conservative W=1e3": forms.OCBF("conservative", 1e3),
+    "GOCBF s0=1 W=1e2": forms.GOCBF(1.0, 1e2),
+}
+ENV_ID = "ocbf_gym/DoubleIntegrator-v0"
+
+
+_REPORT: list[str] = []  # path of the --out file, if any
+
+
+def emit(text: str) -> None:
+    """Print a block of the report (and append it to the --out file)."""
+    print(text, flush=True)
+    if _REPORT:
+        with open(_REPORT[0], "a") as fh:
+            fh.write(text + "\n")
+
+
+class _Run:
+    """One method's closed loop: its env, controller, and what it measured."""
+
+    def __init__(self, name: str, make_ctrl, env_id: str, env_kwargs: dict, seed: int) -> None:
+        self.name = name
+        self.env = gym.make(env_id, **env_kwargs)
+        self.ctrl = make_ctrl(self.env)
+        mpc = getattr(self.ctrl, "mpc", None)
+        if mpc is not None:
+            # "-c" backends: time the compiled solver (its one-off compile is not a solve)
+            mpc.wait_for_codegen()
+            if mpc.backend_impl != "interpreted":
+                self.name = f"{name} ({mpc.backend_impl})"
+        self.seed = seed
+        self.times: list[float] = []
+        self.iters: list[int] = []
+        self.failures = 0
+        self.fallbacks = 0
+        self.states: list[np.ndarray] = []
+        self.done = False
+
+    def reset(self) -> None:
+        self.obs, _ = self.env.reset(seed=self.seed)
+        self.ctrl.reset()
+        self.done = False
+        self.states = [_state_of(self.env, self.obs)]
+
+    def step(self) -> None:
+        if self.done:
+            return
+        t0 = time.perf_counter()
+        action, _ = self.ctrl.predict(self.obs)
+        self.times.append(time.perf_counter() - t0)
+        if isinstance(self.ctrl, OptiBaseline):
+            self.iters.append(self.ctrl.last_iterations)
+            self.failures += not self.ctrl.last_success
+        else:
+            sol = self.ctrl.last_solution
+            self.iters.append(sol.iterations)
+            self.failures += not sol.success
+            self.fallbacks += sol.fallback_backend is not None
+        self.obs, _, term, trunc, _ = self.env.step(action)
+        self.states.append(_state_of(self.env, self.obs))
+        self.done = bool(term or trunc)
+
+
+class _Probe:
+    """A fixed ~0.1 ms computation timed in the same interleaved loop: the machine's noise.
+
+    Its p95 / median ratio shows how much of a method's tail comes from the (shared) machine
+    rather than from the method.
+    """
+
+    name = "noise probe (fixed work)"
+
+    def __init__(self) -> None:
+        self.a = np.random.default_rng(0).random((60, 60))
+        self.times: list[float] = []
+        self.iters: list[int] = [0]
+        self.failures = self.fallbacks = 0
+        self.states: list[np.ndarray] = []
+
+    def reset(self) -> None:
+        pass
+
+    def step(self) -> None:
+        t0 = time.perf_counter()
+        for _ in range(10):
+            self.a @ self.a
+        self.times.append(time.perf_counter() - t0)
+
+
+def _cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _state_of(env, obs) -> np.ndarray:
+    state = getattr(env.unwrapped, "state", None)
+    return np.array(state if isinstance(state, np.ndarray) else obs, dtype=float)
+
+
+def _controller(backend: str, horizon: int, form):
+    if backend == "baseline":
+        return lambda env: OptiBaseline.from_env(env, horizon=horizon, form=form)
+    return lambda env: MPCController.from_env(env, horizon=horizon, form=form, backend=backend)
+
+
+def run_interleaved(
+    methods: list[str],
+    form,
+    horizon: int,
+    steps: int,
+    repeats: int,
+    env_id: str = ENV_ID,
+    env_kwargs: dict | None = None,
+    seed: int = 0,
+    probe: bool = False,
+) -> list[_Run]:
+    """The closed loops of ``methods``, interleaved step by step, ``repeats`` times."""
+    env_kwargs = {"terminate_on_goal": False} if env_kwargs is None else env_kwargs
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        runs = [_Run(m, _controller(m, horizon, form), env_id, env_kwargs, seed) for m in methods]
+        if probe:
+            runs.append(_Probe())
+        for _ in range(repeats):
+            for r in runs:
+                r.reset()
+            for _ in range(steps):
+                for r in runs:
+                    r.step()
+    return runs
+
+
+def _table(runs: list[_Run], header: str) -> list[str]:
+    base = next((r for r in runs if r.name == "baseline"), None)
+    base_med = float(np.median(base.times)) if base else float("nan")
+    lines = [
+        f"| {header} | method | median [ms] | p95 [ms] | max [ms] | baseline / method | "
+        "iterations mean / max | failed | fallbacks | max dev. from baseline |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in runs:
+        t = np.asarray(r.times) * 1e3
+        med = float(np.median(t))
+        it = np.asarray(r.iters)
+        it_txt = f"{it.mean():.2f} / {it.max()}" if (it >= 0).all() else "n/a (generated)"
+        if base is not None and r.states:
+            n = min(len(base.states), len(r.states))
+            dev = float(np.max(np.abs(np.asarray(r.states[:n]) - np.asarray(base.states[:n]))))
+            dev_txt = f"{dev:.1e}"
+        else:
+            dev_txt = "-"
+        lines.append(
+            f"| | {r.name} | {med:.3f} | {np.percentile(t, 95):.3f} | {t.max():.2f} | "
+            f"{base_med * 1e3 / med:.1f}x | {it_txt} | {r.failures} | {r.fallbacks} | {dev_txt} |"
+        )
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument(
+        "--backends",
+        default=",".join(BACKENDS),
+        help="comma-separated MPC backends to time next to the baseline",
+    )
+    ap.add_argument("--repeats", type=int, default=3, help="closed loops per method and form")
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--quick", action="store_true", help="1 repeat, short sweeps")
+    ap.add_argument("--no-sweep", action="store_true", help="skip the horizon and crowd sweeps")
+    ap.add_argument(
+        "--out", default=None, help="also write the report here (qpOASES prints a banner to stdout)"
+    )
+    args = ap.parse_args(argv)
+    backends = [b.strip() for b in args.backends.split(",") if b.strip()]
+    for b in backends:
+        if b not in BACKENDS:
+            ap.error(f"unknown backend {b!r}; expected one of {BACKENDS}")
+    repeats = 1 if args.quick else args.repeats
+    methods = ["baseline", *backends]
+    if args.out:
+        open(args.out, "w").close()
+        _REPORT[:] = [args.out]
+
+    out = [
+        "# Solve time per `predict` call",
+        "",
+        f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC",
+        f"- machine: {_cpu_name()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+        f"load average {os.getloadavg()[0]:.1f} at start",
+        f"- command: `python benchmarks/solve_time.py {' '.join(argv or sys.argv[1:])}`",
+        f"- default backend: `{DEFAULT_BACKEND}`",
+        f"- closed loops: {ENV_ID}, N = 8, {args.steps} steps, {repeats} repeat(s), "
+        "methods interleaved step by step",
+        "",
+    ]
+    emit("\n".join(out))
+    for label, form in FORMS.items():
+        runs = run_interleaved(methods, form, 8, args.steps, repeats, probe=True)
+        lines = [*_table(runs, label), ""]
+        emit("\n".join(lines))
+
+    if not args.no_sweep:
+        keep = ("ipopt", DEFAULT_BACKEND, "sqp-qrqp-c", "sqp-qrqp")
+        sweep = ["baseline", *[b for b in keep if b in backends]]
+        sweep = list(dict.fromkeys(sweep))
+        emit("## Horizon sweep (DCBF gamma = 0.1, OCBF conservative W = 1e3)\n")
+        for label in ("DCBF gamma=0.1", "OCBF conservative W=1e3"):
+            lines = [
+                f"| {label}: N | method | median [ms] | p95 [ms] | baseline / method | "
+                "failed | fallbacks |",
+                "|---|---|---|---|---|---|---|",
+            ]
+            for N in (2, 4, 8, 16, 32):
+                runs = run_interleaved(sweep, FORMS[label], N, 40 if args.quick else 100, 1)
+                base_med = float(np.median(runs[0].times))
+                for r in runs:
+                    t = np.asarray(r.times) * 1e3
+                    lines.append(
+                        f"| {N} | {r.name} | {np.median(t):.3f} | {np.percentile(t, 95):.3f} | "
+                        f"{base_med * 1e3 / np.median(t):.1f}x | {r.failures} | {r.fallbacks} |"
+                    )
+            emit("\n".join([*lines, ""]))
+        crowd_sweep(sweep, quick=args.quick)
+    emit(f"- load average at the end: {os.getloadavg()[0]:.1f}")
+    return 0
+
+
+def crowd_sweep(methods: list[str], quick: bool = False) -> None:
+    """The crowd MPC (``UnicycleCrowd-v0``) with 20 and 50 agents, if that env exists."""
+    env_id = "ocbf_gym/UnicycleCrowd-v0"
+    try:
+        gym.make(env_id, n_agents=20)
+    except Exception as exc:  # the env is another helper's; absent or broken -> skip
+        emit(f"(crowd sweep skipped: {env_id} not available: {exc})\n")
+        return
+    form = forms.DCBF(0.1)
+    emit(
+        "## Crowd MPC (UnicycleCrowd-v0, DCBF gamma = 0.1, N = 8, seed 0, "
+        f"{30 if quick else 80} steps)\n"
+    )
+    lines = [
+        "| agents | method | median [ms] | p95 [ms] | baseline / method | failed | fallbacks |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for n in (20, 50):
+        runs = run_interleaved(
+            methods, form, 8, 30 if quick else 80, 1, env_id=env_id, env_kwargs={"n_agents": n}
+        )
+        base_med = float(np.median(runs[0].times))
+        for r in runs:
+            t = np.asarray(r.times) * 1e3
+            lines.append(
+                f"| {n} | {r.name} | {np.median(t):.3f} | {np.percentile(t, 95):.3f} | "
+                f"{base_med * 1e3 / np.median(t):.1f}x | {r.failures} | {r.fallbacks} |"
+            )
+    emit("\n".join([*lines, ""]))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

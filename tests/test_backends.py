@@ -1,0 +1,298 @@
+"""Every solver backend against the IPOPT reference (issue 3), and the automatic fallback.
+
+Closed loops are those of Sec. 5.1: ``DoubleIntegrator-v0`` (no goal termination), the paper's
+start, ``MPCController.from_env`` with the backend under test, warm-started.  A fast backend
+must give the reference's trajectory within 1e-4 with every solve successful (its own answer
+or, counted, the reference's after a rejected one).  Nothing here is timed: speed is measured
+by ``benchmarks/solve_time.py``.
+"""
+
+from __future__ import annotations
+
+import pickle
+import tempfile
+import warnings
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import ocbf_gym  # noqa: F401  (registers the envs)
+from ocbf_gym import MPCController, forms
+from ocbf_gym.barriers import CircleObstacle
+from ocbf_gym.mpc import BACKENDS, DEFAULT_BACKEND, MPC, REFERENCE_BACKEND
+from ocbf_gym.objectives import StageTerm
+from ocbf_gym.spec import ControlSpec, QuadraticCost, SliceDecoder
+from ocbf_gym.systems import Unicycle
+
+FAST = tuple(b for b in BACKENDS if b != REFERENCE_BACKEND)
+TOL = 1e-4
+
+W_SWEEP = (1e2, 1e3, 1e4, 1e5)
+# (label, form, horizon, steps): the comparisons of Sec. 5.1 (Figs. 1-6).  The three forms of
+# the issue's speed table run the full 100 steps; the rest 30 steps (the obstacle is passed by
+# step ~22 in every case; the rest is the approach to the goal).
+CASES = [
+    ("dcbf-0.1", forms.DCBF(0.1), 8, 100),
+    ("ocbf-cons-1e3", forms.OCBF("conservative", 1e3), 8, 100),
+    ("gocbf-s1", forms.GOCBF(1.0, 1e2), 8, 100),
+    ("dcbf-0.01", forms.DCBF(0.01), 8, 30),
+    ("dcbf-0.9", forms.DCBF(0.9), 8, 30),
+    ("dcbf-1.0", forms.DCBF(1.0), 8, 30),
+    *[(f"ocbf-cons-{w:.0e}", forms.OCBF("conservative", w), 8, 30) for w in (1e2, 1e4, 1e5)],
+    *[(f"ocbf-aggr-{w:.0e}", forms.OCBF("aggressive", w), 8, 30) for w in W_SWEEP],
+    ("ocbf-target-0.5", forms.OCBF("target", 1e2, gamma0=0.5), 8, 30),
+    ("odcbf-0.3", forms.ODCBF(0.3, 1e2), 8, 30),
+    ("odcbf-0.8", forms.ODCBF(0.8, 1e2), 8, 30),
+    ("ocbf-target-0.3", forms.OCBF("target", 1e2, gamma0=0.3), 8, 30),
+    ("ocbf-target-0.8", forms.OCBF("target", 1e2, gamma0=0.8), 8, 30),
+    *[(f"gocbf-s{s:g}", forms.GOCBF(s, 1e2), 8, 30) for s in (0.0, 2.0)],
+    ("dc", forms.DC(), 8, 30),
+    ("dcbf-0.1-N2", forms.DCBF(0.1), 2, 30),
+    ("dcbf-0.01-N2", forms.DCBF(0.01), 2, 30),
+    *[
+        (f"ocbf-cons-{w:.0e}-N2", forms.OCBF("conservative", w), 2, 30)
+        for w in (1e2, 1e3, 1e4, 1e5)
+    ],
+]
+
+
+def _env():
+    return gym.make("ocbf_gym/DoubleIntegrator-v0", terminate_on_goal=False)
+
+
+def closed_loop(backend: str, form, horizon: int, steps: int, **kw):
+    """States (steps+1, 4), per-step success flags and fallbacks of one closed loop."""
+    env = _env()
+    ctrl = MPCController.from_env(env, horizon=horizon, form=form, backend=backend, **kw)
+    ctrl.mpc.wait_for_codegen()  # a "-c" backend: the compiled solver from the first step
+    obs, _ = env.reset(seed=0)
+    xs, ok, fb = [obs[:4].copy()], [], []
+    for _ in range(steps):
+        action, _ = ctrl.predict(obs)
+        sol = ctrl.last_solution
+        ok.append(sol.success)
+        fb.append(sol.fallback_backend is not None)
+        obs, *_ = env.step(action)
+        xs.append(obs[:4].copy())
+    return np.array(xs), np.array(ok), np.array(fb), ctrl
+
+
+_REF: dict[tuple, tuple] = {}
+
+
+def reference(label, form, horizon, steps):
+    """The IPOPT closed loop of a case (computed once per test session)."""
+    key = (label, steps)
+    if key not in _REF:
+        _REF[key] = closed_loop(REFERENCE_BACKEND, form, horizon, steps)
+    return _REF[key]
+
+
+# The generated backend compiles one C solver per case (1-5 s each with gcc -O2), so it runs a
+# representative subset: every form family, the concave aggressive cost, N = 2.  It is the
+# same algorithm as "sqp-qrqp", which runs every case, and each generated solver is also
+# compared with its interpreted twin on its first solves at run time.
+GENERATED_SUBSET = (
+    "dcbf-0.1",
+    "ocbf-cons-1e3",
+    "gocbf-s1",
+    "ocbf-aggr-1e+03",
+    "odcbf-0.3",
+    "ocbf-cons-1e+03-N2",
+)
+
+
+@pytest.mark.parametrize("backend", FAST)
+def test_backend_matches_reference_on_section_5_1(backend):
+    bad = []
+    cases = CASES
+    if backend.endswith("-c"):
+        cases = [c for c in CASES if c[0] in GENERATED_SUBSET]
+        assert len(cases) == len(GENERATED_SUBSET)
+    for label, form, horizon, steps in cases:
+        xs_ref, ok_ref, _, _ = reference(label, form, horizon, steps)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            xs, ok, fb, _ = closed_loop(backend, form, horizon, steps)
+        dev = float(np.max(np.abs(xs - xs_ref)))
+        # At N = 2 (Fig. 2) the problem sits at the edge of infeasibility, where IPOPT's own
+        # success flips with 1e-8 changes of its warm start (a fallback starts IPOPT from the
+        # fast backend's previous point, not from IPOPT's): there only the trajectory must
+        # match.  At N = 8 the success flags must match too.
+        flags_differ = horizon > 2 and not np.array_equal(ok, ok_ref)
+        if dev > TOL or flags_differ:
+            bad.append((label, dev, int((~ok).sum()), int((~ok_ref).sum()), int(fb.sum())))
+    what = "(case, max deviation, failures, reference failures, fallbacks)"
+    assert not bad, f"{backend}: {what} {bad}"
+
+
+def test_default_backend_is_fast_and_answers_itself():
+    """The default is a fast backend whose own answers are accepted on the issue's forms."""
+    assert DEFAULT_BACKEND in FAST
+    for label, form, horizon, steps in CASES[:3]:
+        xs_ref, _, _, _ = reference(label, form, horizon, steps)
+        xs, ok, fb, ctrl = closed_loop(DEFAULT_BACKEND, form, horizon, steps)
+        assert ok.all(), label
+        assert np.max(np.abs(xs - xs_ref)) <= TOL, label
+        assert fb.sum() <= 0.05 * steps, f"{label}: {fb.sum()} fallbacks in {steps} steps"
+        assert ctrl.mpc.n_backend_fallbacks == fb.sum()
+
+
+@pytest.mark.parametrize("backend", ["sqp-qrqp", "sqp-qrqp-c"])
+def test_forced_failure_falls_back_to_reference(backend):
+    """max_iter = 1 cannot converge from a cold start: every such step must fall back."""
+    env = _env()
+    spec = env.unwrapped.control_spec()
+    form = forms.OCBF("conservative", 1e3)
+    fast = MPC(spec, form, 8, backend=backend, solver_options={"max_iter": 1})
+    fast.wait_for_codegen()
+    ref = MPC(spec, form, 8, backend=REFERENCE_BACKEND)
+    obs, _ = env.reset(seed=0)
+    inputs = spec.decoder.decode(obs, 8)
+    a = fast.solve(inputs.x0, inputs.x_ref, inputs.barrier_params)
+    b = ref.solve(inputs.x0, inputs.x_ref, inputs.barrier_params)
+    assert a.success and b.success
+    assert a.fallback_backend == REFERENCE_BACKEND and a.backend == REFERENCE_BACKEND
+    assert a.primary_status is not None
+    assert fast.n_backend_fallbacks == 1
+    np.testing.assert_allclose(a.w, b.w, atol=1e-10)
+    # and the closed loop stays the reference's
+    xs_ref, _, _, _ = reference(*CASES[1][:3], 20)
+    xs, ok, fb, _ = closed_loop(backend, form, 8, 20, solver_options={"max_iter": 1})
+    assert ok.all() and fb.any()
+    assert np.max(np.abs(xs - xs_ref[:21])) <= TOL
+
+
+def test_generated_solver_is_checked_against_interpreted():
+    """A generated solver that disagrees with its interpreted twin is replaced by it."""
+    from ocbf_gym import backends
+
+    env = _env()
+    spec = env.unwrapped.control_spec()
+    mpc = MPC(spec, forms.DCBF(0.1), 8, backend="sqp-qrqp-c")
+    if not mpc.wait_for_codegen():
+        pytest.skip(f"no generated solver: {mpc.backend_impl}")
+    # make the 'generated' solver a wrong one (one SQP iteration): the check must catch it
+    wrong = backends.make_solver("sqp-qrqp", mpc._nlp, mpc._structure, {"max_iter": 1})
+    mpc._fast = backends.NLPBuffer(wrong, mpc._lbw, mpc._ubw, mpc._lbg, mpc._ubg, has_stats=False)
+    obs, _ = env.reset(seed=0)
+    inputs = spec.decoder.decode(obs, 8)
+    with pytest.warns(RuntimeWarning, match="disagrees"):
+        sol = mpc.solve(inputs.x0, inputs.x_ref, inputs.barrier_params)
+    assert mpc.backend_impl.startswith("interpreted")
+    assert sol.fallback_backend is None  # the interpreted twin's own answer, not IPOPT's
+    assert sol.backend == "sqp-qrqp-c"
+    ref = MPC(spec, forms.DCBF(0.1), 8).solve(inputs.x0, inputs.x_ref, inputs.barrier_params)
+    assert sol.success and np.max(np.abs(sol.x - ref.x)) <= 1e-6
+
+
+class _SoftSpeedCap(StageTerm):
+    """A stage term with a slack: |v_x(k+1)| <= 0.5 + e_k, e_k >= 0, cost 10 e_k^2."""
+
+    n_var = 1
+    var_bounds = (0.0, np.inf)
+    name = "cap"
+
+    def rows(self, k, x, u, x_next, v, ref):
+        return [(0.5 + v[0] - x_next[2], 0.0, np.inf), (0.5 + v[0] + x_next[2], 0.0, np.inf)]
+
+    def cost(self, k, v):
+        return 10.0 * v[0] ** 2
+
+
+def _unicycle_spec() -> ControlSpec:
+    sysm = Unicycle(dt=0.1, v_bounds=(0.0, 0.5), omega_bounds=(-1.0, 1.0))
+    return ControlSpec(
+        system=sysm,
+        barrier=CircleObstacle((0, 1)),
+        n_barriers=1,
+        cost=QuadraticCost(Q=np.diag([1.0, 1.0, 0.0]), R=0.1 * np.eye(2), P=np.diag([10, 10, 0])),
+        decoder=SliceDecoder(n_x=3, reference_indices=(0, 1), n_barriers=1, n_params=3),
+    )
+
+
+@pytest.mark.parametrize("backend", FAST)
+def test_stage_terms_gcbf_and_nonlinear_dynamics(backend):
+    """Stage terms with slacks, a form with rows at one stage only (GCBF), unicycle dynamics."""
+    env = _env()
+    spec = env.unwrapped.control_spec()
+    obs, _ = env.reset(seed=0)
+    di = spec.decoder.decode(obs, 8)
+    uspec = _unicycle_spec()
+    x_u = np.array([-2.0, -0.1, 0.0])
+    bp_u = np.array([[0.0, 0.0, 0.5]])
+    problems = [
+        (spec, forms.DCBF(0.1), (_SoftSpeedCap(),), di.x0, di.x_ref, di.barrier_params),
+        (spec, forms.GCBF(0.1, m=3), (), di.x0, di.x_ref, di.barrier_params),
+        (uspec, forms.OCBF("conservative", 1e2), (), x_u, np.array([2.0, 0, 0]), bp_u),
+        (uspec, forms.DCBF(0.2), (), x_u, np.array([2.0, 0, 0]), bp_u),
+    ]
+    for sp, form, terms, x0, ref, bp in problems:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            fast = MPC(sp, form, 8, backend=backend, stage_terms=terms)
+            a = fast.solve(x0, ref, bp)
+            a2 = fast.solve(x0, ref, bp, warm_start=a)
+        b = MPC(sp, form, 8, backend=REFERENCE_BACKEND, stage_terms=terms).solve(x0, ref, bp)
+        assert a.success and a2.success and b.success, (form, a.status, a2.status)
+        assert np.max(np.abs(a.x - b.x)) <= TOL, (form, backend)
+        assert np.max(np.abs(a2.x - b.x)) <= TOL, (form, backend)
+        for name in b.extra:
+            assert np.max(np.abs(a.extra[name] - b.extra[name])) <= TOL
+
+
+@pytest.mark.parametrize("backend", ["sqp-qrqp", "sqp-qrqp-c"])
+def test_fast_mpc_pickles(backend):
+    env = _env()
+    spec = env.unwrapped.control_spec()
+    mpc = MPC(spec, forms.GOCBF(1.0, 1e2), 8, backend=backend)
+    mpc.wait_for_codegen()
+    clone = pickle.loads(pickle.dumps(mpc))
+    clone.wait_for_codegen()
+    assert clone.backend_impl == mpc.backend_impl
+    obs, _ = env.reset(seed=0)
+    inputs = spec.decoder.decode(obs, 8)
+    a = mpc.solve(inputs.x0, inputs.x_ref, inputs.barrier_params)
+    b = clone.solve(inputs.x0, inputs.x_ref, inputs.barrier_params)
+    assert clone.backend == backend and a.success and b.success
+    np.testing.assert_allclose(a.w, b.w, atol=1e-9)
+
+
+def test_generated_backend_compiles_in_the_background():
+    """ "sqp-qrqp-c" solves interpreted at first and queues its compile after COMPILE_AFTER."""
+    from ocbf_gym import backends
+    from ocbf_gym import mpc as mpc_mod
+
+    env = _env()
+    spec = env.unwrapped.control_spec()
+    form = forms.GOCBF(0.5, 1e2)
+    with tempfile.TemporaryDirectory() as tmp, pytest.MonkeyPatch.context() as mp:
+        mp.setenv("OCBF_GYM_CACHE", tmp)  # an empty cache: nothing compiled yet
+        mpc = MPC(spec, form, 8, backend="sqp-qrqp-c")
+        if mpc.backend_impl.startswith("interpreted (no"):
+            pytest.skip("no C compiler")
+        assert mpc.backend_impl == "interpreted (compile pending)"
+        obs, _ = env.reset(seed=0)
+        inputs = spec.decoder.decode(obs, 8)
+        sol = None
+        for _ in range(mpc_mod.COMPILE_AFTER):
+            sol = mpc.solve(inputs.x0, inputs.x_ref, inputs.barrier_params, warm_start=sol)
+            assert sol.success and sol.backend == "sqp-qrqp-c"
+        assert mpc._compile_job is not None  # queued, not waited for
+        assert mpc.wait_for_codegen(timeout=600)
+        assert mpc.backend_impl == "generated"
+        again = mpc.solve(inputs.x0, inputs.x_ref, inputs.barrier_params, warm_start=sol)
+        assert again.success
+        np.testing.assert_allclose(again.w, sol.w, atol=1e-8)
+        # a second MPC of the same problem now loads the cached library at once
+        other = MPC(spec, form, 8, backend="sqp-qrqp-c")
+        assert other.backend_impl == "generated"
+        assert backends.cache_dir().parent == Path(tmp)
+
+
+def test_unknown_backend_rejected():
+    spec = _env().unwrapped.control_spec()
+    with pytest.raises(ValueError, match="unknown backend"):
+        MPC(spec, "dcbf", 8, backend="nope")
