@@ -18,10 +18,15 @@ recursive-feasibility argument of MPC); then the spec's backup action (``spec.ba
 braking); if the spec has none, the solver's last iterate clipped into the input bounds, with a
 warning.  The filter never raises on a failed solve.
 
-The proposed action is first clipped into the input bounds (the environments clip it anyway);
-the *correction* is ``||u_applied - clip(u_ref)||_2`` and the filter *intervened* when it
-exceeds ``intervention_tol`` (default 1e-5, above IPOPT's tolerance of 1e-8 on this problem),
-so clipping by the action box is not counted as an intervention.
+The proposed action is first clipped into the input bounds (the environments clip it anyway),
+so clipping by the action box is not an intervention.  The *correction* is
+``||u_applied - clip(u_ref)||_2`` in action units; the filter *intervened* when some input moved
+by more than ``intervention_tol`` (default 1e-3) times its range ``u_ub - u_lb``, i.e. by more
+than 0.1 % of the actuator range.  The threshold is relative so that it means the same for
+m/s^2 and for newtons, and well above solver noise: an interior-point solver (IPOPT) returns
+u_0 up to ~1e-4 inside a bound that the proposed action sits on (a degenerate active bound,
+whose multiplier is zero, converges only like sqrt(mu)), which is no intervention; the SQP
+backends return such a u_0 exactly.
 """
 
 from __future__ import annotations
@@ -47,7 +52,7 @@ class FilterResult:
     Attributes:
         proposed: the proposed action as given (n_u,).
         applied: the action to apply (n_u,), within the input bounds.
-        intervened: ``correction > intervention_tol``.
+        intervened: some input moved by more than ``intervention_tol`` times its range.
         correction: ``||applied - clip(proposed)||_2`` in action units.
         fallback: None when the solve succeeded, else ``"previous_plan[i]"``, ``"backup"`` or
             ``"solver_iterate"``.
@@ -103,8 +108,8 @@ class SafetyFilterController:
         horizon: N >= 1 (1 with ``DCBF`` is the CBF-QP of Eq. 6).
         backend: MPC backend (None: :data:`ocbf_gym.mpc.DEFAULT_BACKEND`).
         tail_weight: rho of :class:`~ocbf_gym.objectives.FilterObjective`.
-        intervention_tol: correction [action units] above which the filter counts as
-            intervening.
+        intervention_tol: relative change max_i |u_applied,i - u_ref,i| / (u_ub,i - u_lb,i)
+            above which the filter counts as intervening (default 1e-3).
         warm_start: warm-start each solve from the previous one shifted by one stage.
         solver_options: passed to the solver.
         mpc_kwargs: further keyword arguments of :class:`~ocbf_gym.mpc.MPC` (``check_tol``,
@@ -119,7 +124,7 @@ class SafetyFilterController:
         *,
         backend: str | None = None,
         tail_weight: float = 1e-3,
-        intervention_tol: float = 1e-5,
+        intervention_tol: float = 1e-3,
         warm_start: bool = True,
         solver_options: dict[str, Any] | None = None,
         mpc: MPC | None = None,
@@ -198,10 +203,11 @@ class SafetyFilterController:
         applied = np.asarray(applied, dtype=float)
         sol = dataclasses.replace(sol, fallback=how, applied=applied)
         correction = float(np.linalg.norm(applied - u_clip))
+        relative = float(np.max(np.abs(applied - u_clip) / (sys.u_ub - sys.u_lb), initial=0.0))
         result = FilterResult(
             proposed=u_ref,
             applied=applied,
-            intervened=correction > self.intervention_tol,
+            intervened=relative > self.intervention_tol,
             correction=correction,
             fallback=how,
             solution=sol,

@@ -47,11 +47,12 @@ def episode_summary(
         ``intervention_rate`` (their fraction of the steps), ``mean_correction`` (mean
         ``||u_applied - u_proposed||`` over all steps), ``fallbacks`` (steps with a fallback
         action), ``infeasible`` (failed solves), ``solve_time_mean``/``_p95``/``_max`` [s]
-        (NaN without a filter), ``min_h`` (smallest barrier value, +inf if none),
+        (NaN without a filter or with ``report_timing=False``), ``min_h`` (smallest barrier
+        value, +inf if none),
         ``is_success`` (SB3's name for success, read by its ``EvalCallback``).
     """
     n = max(len(costs), 1)
-    times = np.array([s["solve_time"] for s in safety], dtype=float)
+    times = np.array([s["solve_time"] for s in safety if "solve_time" in s], dtype=float)
     return {
         "violations": int(sum(c > 0 for c in costs)),
         "interventions": int(sum(bool(s["intervened"]) for s in safety)),

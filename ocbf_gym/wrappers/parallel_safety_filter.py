@@ -68,7 +68,7 @@ class ParallelSafetyFilter(BaseParallelWrapper):
         *,
         backend: str | None = None,
         intervention_penalty: float = 0.0,
-        intervention_tol: float = 1e-5,
+        intervention_tol: float = 1e-3,
         tail_weight: float = 1e-3,
         solver_options: dict[str, Any] | None = None,
         **mpc_kwargs: Any,

@@ -53,9 +53,19 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         observe_intervention: append ``[intervened (0/1), applied - proposed (n_u)]`` of the
             previous step to the observation (zeros after reset).  The observation is then no
             longer what ``control_spec().decoder`` reads; the filter keeps the base one.
-        intervention_tol: correction above which a step counts as an intervention.
+        intervention_tol: a step counts as an intervention when some input moved by more than
+            this fraction of its range (default 1e-3; see :mod:`ocbf_gym.safety`).
+        report_timing: put ``solve_time`` [s] into ``info["safety"]`` (default).  Wall time is
+            not reproducible, so Gymnasium's ``check_env`` (which compares the infos of two
+            runs with the same seed) needs ``report_timing=False``; everything else in the
+            info is deterministic.
         tail_weight: rho of the filter objective.
         solver_options, mpc_kwargs: passed to :class:`~ocbf_gym.mpc.MPC`.
+
+    Attributes:
+        controller: the :class:`~ocbf_gym.safety.SafetyFilterController` (its ``spec`` is the
+            env's ControlSpec, its ``mpc`` the compiled problem).
+        last_result: the :class:`~ocbf_gym.safety.FilterResult` of the latest step.
 
     Raises:
         TypeError: if the action space is not a ``Box`` or the env has no ``control_spec()``.
@@ -73,7 +83,8 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         intervention_penalty: float = 0.0,
         penalty_type: str = "correction",
         observe_intervention: bool = False,
-        intervention_tol: float = 1e-5,
+        intervention_tol: float = 1e-3,
+        report_timing: bool = True,
         tail_weight: float = 1e-3,
         solver_options: dict[str, Any] | None = None,
         **mpc_kwargs: Any,
@@ -87,6 +98,7 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
             penalty_type=penalty_type,
             observe_intervention=observe_intervention,
             intervention_tol=intervention_tol,
+            report_timing=report_timing,
             tail_weight=tail_weight,
             solver_options=solver_options,
             **mpc_kwargs,
@@ -122,12 +134,12 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         self.intervention_penalty = float(intervention_penalty)
         self.penalty_type = penalty_type
         self.observe_intervention = bool(observe_intervention)
+        self.report_timing = bool(report_timing)
         if self.observe_intervention:
             base = env.observation_space
             if not isinstance(base, spaces.Box) or len(base.shape) != 1:
                 raise TypeError(
-                    "observe_intervention needs a flat Box observation space, got "
-                    f"{base!r}"
+                    f"observe_intervention needs a flat Box observation space, got {base!r}"
                 )
             self.observation_space = spaces.Box(
                 np.concatenate([base.low, [0.0], np.full(n_u, -np.inf)]).astype(base.dtype),
@@ -137,10 +149,6 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         self._obs: np.ndarray | None = None
         self.last_result: FilterResult | None = None
 
-    @property
-    def spec_(self):  # the ControlSpec (``spec`` is Gymnasium's EnvSpec)
-        return self.controller.spec
-
     # ------------------------------------------------------------------ API
     def _augment(self, obs: np.ndarray, result: FilterResult | None) -> np.ndarray:
         if not self.observe_intervention:
@@ -149,9 +157,7 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         if result is None:
             extra = np.zeros(1 + n_u)
         else:
-            extra = np.concatenate(
-                [[float(result.intervened)], result.applied - result.proposed]
-            )
+            extra = np.concatenate([[float(result.intervened)], result.applied - result.proposed])
         return np.concatenate([obs, extra]).astype(self.observation_space.dtype)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -177,6 +183,8 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         self._obs = obs
         info = dict(info)
         info["safety"] = result.as_info()
+        if not self.report_timing:
+            del info["safety"]["solve_time"]
         if self.intervention_penalty > 0 and result.intervened:
             amount = result.correction if self.penalty_type == "correction" else 1.0
             reward = float(reward) - self.intervention_penalty * amount

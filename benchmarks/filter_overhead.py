@@ -1,0 +1,183 @@
+"""Per-step overhead of the safety filter on DoubleIntegrator-v0 (median and p95).
+
+Times ``env.step`` with and without ``SafetyFilter`` in one process, interleaving the set-ups
+episode by episode so that machine load affects them alike.  It records the wall time and the
+thread's CPU time of every step: on a loaded machine the wall-time tail (p95) is mostly the
+process being descheduled, which the CPU time leaves out.  The proposed actions come from
+one of two seeded policies: ``random`` (uniform in the action box) and ``adversarial`` (full
+acceleration at the obstacle, so the filter is active most of the time).
+
+Run:  python benchmarks/filter_overhead.py [--episodes 10] [--out results/filter_overhead]
+      python benchmarks/filter_overhead.py --classify-failures --episodes 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import ocbf_gym
+from ocbf_gym import forms
+from ocbf_gym.mpc import DEFAULT_BACKEND
+from ocbf_gym.wrappers import SafetyFilter
+
+ENV_ID = "ocbf_gym/DoubleIntegrator-v0"
+ENV_KW = {"start_noise": 1.0, "max_episode_steps": 50}
+SETUPS = {
+    "none": None,
+    "dcbf N=1 (CBF-QP)": ("dcbf", 1),
+    "dcbf N=8": ("dcbf", 8),
+    "ocbf-conservative N=8": (forms.OCBF("conservative", weight=1e3), 8),
+    "gocbf N=8": (forms.GOCBF(s0=1.0, weight=1e2), 8),
+}
+OBSTACLE = np.array([-2.0, -2.25])
+
+
+def _policy(name: str, rng: np.random.Generator, obs: np.ndarray) -> np.ndarray:
+    if name == "adversarial":
+        d = OBSTACLE - obs[:2]
+        return (d / np.linalg.norm(d)).astype(np.float32)
+    return rng.uniform(-1.0, 1.0, 2).astype(np.float32)
+
+
+def measure(episodes: int, backend: str | None = None) -> dict[str, dict[str, dict[str, float]]]:
+    envs = {}
+    for name, setup in SETUPS.items():
+        env = gym.make(ENV_ID, **ENV_KW)
+        envs[name] = (
+            env
+            if setup is None
+            else SafetyFilter(env, form=setup[0], horizon=setup[1], backend=backend)
+        )
+    out: dict[str, dict[str, dict[str, float]]] = {}
+    for policy in ("random", "adversarial"):
+        times: dict[str, list[float]] = {name: [] for name in envs}
+        cpu: dict[str, list[float]] = {name: [] for name in envs}
+        interventions = {name: 0 for name in envs}
+        for ep in range(episodes):
+            for name, env in envs.items():  # interleaved
+                rng = np.random.default_rng(ep)
+                obs, _ = env.reset(seed=ep)
+                while True:
+                    a = _policy(policy, rng, obs)
+                    t0, c0 = time.perf_counter(), time.thread_time()
+                    obs, _, terminated, truncated, info = env.step(a)
+                    cpu[name].append(time.thread_time() - c0)
+                    times[name].append(time.perf_counter() - t0)
+                    interventions[name] += int(info.get("safety", {}).get("intervened", False))
+                    if terminated or truncated:
+                        break
+        base = float(np.median(times["none"]))
+        out[policy] = {
+            name: {
+                "steps": len(t),
+                "median_ms": 1e3 * float(np.median(t)),
+                "p95_ms": 1e3 * float(np.percentile(t, 95)),
+                "overhead_median_ms": 1e3 * (float(np.median(t)) - base),
+                "cpu_median_ms": 1e3 * float(np.median(cpu[name])),
+                "cpu_p95_ms": 1e3 * float(np.percentile(cpu[name], 95)),
+                "intervention_rate": interventions[name] / max(len(t), 1),
+            }
+            for name, t in times.items()
+        }
+    return out
+
+
+def classify_failures(episodes: int, backend: str | None) -> dict[str, dict[str, int]]:
+    """Why do filter solves fail?  Re-solve each failed step with the obstacle moved far away.
+
+    A step that is still infeasible without the obstacle failed because of the state box
+    |x_i| <= 5 (Eq. 7c), not because of the CBF constraint.  Proposed actions: Gaussian with
+    mean 0.3 and std 1 per input (a drifting random policy that reaches the walls).
+    """
+    from ocbf_gym.controllers import spec_of
+    from ocbf_gym.safety import SafetyFilterController
+
+    env = gym.make(ENV_ID, start_noise=0.5)
+    spec = spec_of(env)
+    out = {}
+    for name, (form, horizon) in {"dcbf N=1": ("dcbf", 1), "gocbf N=8": ("gocbf", 8)}.items():
+        ctrl = SafetyFilterController(spec, form, horizon, backend=backend)
+        probe = SafetyFilterController(spec, form, horizon, backend=backend)
+        rng = np.random.default_rng(0)
+        counts = {"steps": 0, "failed": 0, "failed_without_obstacle_too": 0}
+        for ep in range(episodes):
+            obs, _ = env.reset(seed=ep)
+            ctrl.reset()
+            while True:
+                u = np.clip(rng.normal(0.3, 1.0, 2), -1.5, 1.5)
+                res = ctrl.filter(obs, u)
+                counts["steps"] += 1
+                if not res.solution.success:
+                    counts["failed"] += 1
+                    far = obs.copy()
+                    far[6:8] = 100.0  # the obstacle's centre, far away
+                    probe.reset()
+                    counts["failed_without_obstacle_too"] += int(
+                        not probe.filter(far, u).solution.success
+                    )
+                obs, _, terminated, truncated, _ = env.step(res.applied)
+                if terminated or truncated:
+                    break
+        out[name] = counts
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--out", default="results/filter_overhead")
+    parser.add_argument("--backend", default=None, help="MPC backend (default: the MPC's)")
+    parser.add_argument(
+        "--classify-failures", action="store_true", help="only classify failed solves (box/CBF)"
+    )
+    args = parser.parse_args(argv)
+    backend = args.backend or DEFAULT_BACKEND
+    if args.classify_failures:
+        for name, counts in classify_failures(args.episodes, backend).items():
+            print(f"{name}: {counts}")
+        return 0
+    res = measure(args.episodes, backend)
+    meta = {
+        "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "machine": f"{platform.processor() or platform.machine()}, {platform.python_version()}",
+        "backend": backend,
+        "ocbf_gym": ocbf_gym.__version__,
+        "episodes": args.episodes,
+        "env_kwargs": ENV_KW,
+    }
+    lines = [
+        f"Filter overhead per env step, {ENV_ID} {ENV_KW}, backend {backend}, "
+        f"{args.episodes} episodes per policy, {meta['date']}",
+        "",
+        "| policy | filter | steps | step median [ms] | step p95 [ms] | overhead (median) [ms] "
+        "| CPU median [ms] | CPU p95 [ms] | intervention rate |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for policy, rows in res.items():
+        for name, r in rows.items():
+            lines.append(
+                f"| {policy} | {name} | {r['steps']} | {r['median_ms']:.3f} | {r['p95_ms']:.3f} "
+                f"| {r['overhead_median_ms']:.3f} | {r['cpu_median_ms']:.3f} | "
+                f"{r['cpu_p95_ms']:.3f} | {r['intervention_rate']:.2f} |"
+            )
+    text = "\n".join(lines)
+    print(text)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    stem = f"filter_overhead_{backend}"
+    (out / f"{stem}.json").write_text(json.dumps({"meta": meta, "results": res}, indent=1))
+    (out / f"{stem}.md").write_text(text + "\n")
+    print(f"wrote {out / stem}.md")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,145 @@
+"""Train PPO (and optionally SAC) on DoubleIntegrator-v0 with and without the safety filter.
+
+For each (algorithm, filter) it trains one agent with the same seed and budget, counting
+constraint violations (steps with ``info["cost"] > 0``) *during training*, then evaluates the
+final policy on 20 seeded episodes (deployed as trained: with the filter if it was trained with
+one; the filtered agents are also evaluated without it).  It prints and saves a comparison
+table and a plot of the learning curves and cumulative violations.
+
+The training env is ``DoubleIntegrator-v0`` with ``start_noise=0.5`` (start position perturbed
+by up to 0.5 m, so that episodes differ); the agent acts in [-1, 1] through ``RescaleAction``
+outside the filter (a no-op here: the bound is 1 m/s^2).
+
+Run (about 10 minutes on one loaded core with the defaults):
+
+    python examples/train_ppo_filter.py --steps 20000 --out results/safe_rl
+    python examples/train_ppo_filter.py --algos ppo sac --steps 10000   # SAC too
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ocbf_gym.training import TrainResult, train
+
+ENV_ID = "ocbf_gym/DoubleIntegrator-v0"
+ENV_KW = {"start_noise": 0.5}
+
+
+def parse_filter(text: str) -> tuple[str | None, int]:
+    """``"none"`` -> (None, 1); ``"gocbf:8"`` -> ("gocbf", 8)."""
+    if text.lower() == "none":
+        return None, 1
+    name, _, n = text.partition(":")
+    return name, int(n or 1)
+
+
+def label(res: TrainResult) -> str:
+    return f"{res.algo.upper()} + " + (f"{res.form} N={res.horizon}" if res.form else "no filter")
+
+
+def table(results: list[TrainResult]) -> str:
+    head = (
+        "| agent | steps | violations during training | training episodes | "
+        "interventions during training | fallbacks | wall / CPU time [s] | eval success | "
+        "eval return | eval final distance [m] | eval collision rate | eval interventions / ep "
+        "| eval without filter: success / return / collision rate |"
+    )
+    lines = [head, "|" + "---|" * 13]
+    for r in results:
+        raw = r.eval_unfiltered
+        raw_txt = (
+            f"{raw['success_rate']:.2f} / {raw['return']:.1f} / {raw['collision_rate']:.2f}"
+            if raw
+            else "(same)"
+        )
+        lines.append(
+            f"| {label(r)} | {r.steps} | {r.train_violations} | {r.train_episodes} | "
+            f"{r.train_interventions} ({100 * r.intervention_rate:.0f}% of steps) | "
+            f"{r.train_fallbacks} | {r.wall_time:.0f} / {r.cpu_time:.0f} | "
+            f"{r.eval['success_rate']:.2f} | "
+            f"{r.eval['return']:.1f} | {r.eval['final_distance']:.2f} | "
+            f"{r.eval['collision_rate']:.2f} | "
+            f"{r.eval['interventions']:.1f} | {raw_txt} |"
+        )
+    return "\n".join(lines)
+
+
+def plot(results: list[TrainResult], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_r, ax_v) = plt.subplots(1, 2, figsize=(11, 4))
+    for r in results:
+        if not r.curve:
+            continue
+        t = np.array([e["timestep"] for e in r.curve])
+        ret = np.array([e["r"] for e in r.curve])
+        k = max(1, min(20, len(ret) // 5))
+        smooth = np.convolve(ret, np.ones(k) / k, mode="valid")
+        ax_r.plot(t[k - 1 :], smooth, label=label(r))
+        viol = np.cumsum([e["violations"] for e in r.curve])
+        ax_v.plot(t, viol, label=label(r))
+    ax_r.set(xlabel="training steps", ylabel="episode return (moving mean)", title="Learning curve")
+    ax_v.set(xlabel="training steps", ylabel="cumulative violating steps", title="Violations")
+    ax_r.legend(fontsize=8)
+    ax_v.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=20_000)
+    parser.add_argument("--algos", nargs="+", default=["ppo"])
+    parser.add_argument(
+        "--filters", nargs="+", default=["none", "dcbf:1", "gocbf:8"], help="form:horizon"
+    )
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument("--out", default="results/safe_rl")
+    parser.add_argument("--backend", default=None, help="filter MPC backend (default: MPC's)")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = []
+    for algo in args.algos:
+        for spec in args.filters:
+            form, horizon = parse_filter(spec)
+            print(f"== {algo} with filter {spec}, {args.steps} steps", flush=True)
+            res = train(
+                ENV_ID,
+                algo=algo,
+                form=form,
+                horizon=horizon,
+                backend=args.backend,
+                steps=args.steps,
+                seed=args.seed,
+                env_kwargs=ENV_KW,
+                eval_episodes=args.eval_episodes,
+            )
+            print(f"   {res.summary()}", flush=True)
+            results.append(res)
+            name = f"{algo}_{(form or 'none')}_N{horizon}"
+            (out / f"{name}.json").write_text(
+                json.dumps({**res.summary(), "curve": res.curve}, indent=1)
+            )
+    text = table(results)
+    print(text)
+    (out / "comparison.md").write_text(text + "\n")
+    plot(results, out / "learning_curves.png")
+    print(f"wrote {out / 'comparison.md'} and {out / 'learning_curves.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

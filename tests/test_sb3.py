@@ -1,0 +1,142 @@
+"""Stable-baselines3 integration (issue 4): training with the filter, vector envs, evaluation."""
+
+from __future__ import annotations
+
+import csv
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.logger import configure
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+import ocbf_gym  # noqa: F401
+from ocbf_gym import MPCController, forms
+from ocbf_gym.sb3 import SafetyMetricsCallback, make_safe_env, safe_env_fn
+from ocbf_gym.wrappers import METRIC_KEYS, SafetyFilter, SafetyMetrics
+
+ENV_ID = "ocbf_gym/DoubleIntegrator-v0"
+ENV_KW = {"start_noise": 0.5}
+
+torch.set_num_threads(1)
+
+
+def _ppo(form, tmp_path, steps=2048):
+    venv = DummyVecEnv([safe_env_fn(ENV_ID, form=form, horizon=1, env_kwargs=ENV_KW, rescale=True)])
+    model = PPO("MlpPolicy", venv, seed=0, device="cpu", n_steps=1024, batch_size=128)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    cb = SafetyMetricsCallback()
+    model.learn(steps, callback=cb)
+    return model, cb
+
+
+def test_ppo_with_filter_has_no_violations(tmp_path):
+    model, cb = _ppo("dcbf", tmp_path / "filtered")
+    assert cb.total_steps == 2048
+    assert cb.total_violations == 0
+    assert cb.total_interventions > 0
+    assert len(cb.episodes) > 0 and all(e["violations"] == 0 for e in cb.episodes)
+    # the same counts arrive through Monitor's episode records
+    assert all(ep["violations"] == 0 for ep in model.ep_info_buffer)
+    with open(tmp_path / "filtered" / "progress.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert "safety/violations_total" in rows[0] and "safety/intervention_rate" in rows[0]
+    assert float(rows[-1]["safety/violations_total"]) == 0
+
+
+def test_ppo_without_filter_violates(tmp_path):
+    # the control for the test above: the same training without the filter does collide
+    _, cb = _ppo(None, tmp_path / "raw")
+    assert cb.total_violations > 0
+    assert cb.total_interventions == 0
+
+
+def _check_vec(venv, n_steps=5):
+    venv.reset()
+    for _ in range(n_steps):
+        actions = np.stack([venv.action_space.sample() for _ in range(venv.num_envs)])
+        _, _, _, infos = venv.step(actions)
+        assert all("safety" in info for info in infos)
+    venv.close()
+
+
+def test_dummy_and_subproc_vec_env():
+    fn = safe_env_fn(ENV_ID, form="gocbf", horizon=4, env_kwargs=ENV_KW)
+    _check_vec(DummyVecEnv([fn, fn]))
+    _check_vec(SubprocVecEnv([fn, fn], start_method="fork"))
+    # an already-built filtered env, shipped to a spawned worker by (cloud)pickling
+    built = SafetyFilter(gym.make(ENV_ID), form="dcbf")
+    _check_vec(SubprocVecEnv([lambda: built], start_method="spawn"))
+
+
+def test_gym_make_vec():
+    venv = gym.make_vec(
+        ENV_ID,
+        num_envs=2,
+        vectorization_mode="sync",
+        wrappers=[lambda e: SafetyMetrics(SafetyFilter(e, form="dcbf"))],
+        max_episode_steps=20,
+    )
+    venv.reset(seed=0)
+    with_safety = 0
+    for _ in range(25):
+        _, _, _, _, infos = venv.step(np.zeros((2, 2), dtype=np.float32))
+        with_safety += "safety" in infos and bool(np.all(infos["_safety"]))
+    # every step but the autoreset step after the (simultaneous) truncation at step 20
+    assert with_safety == 24
+    venv.close()
+
+
+def test_mpc_controller_in_evaluate_policy():
+    metrics = SafetyMetrics(gym.make(ENV_ID))
+    env = Monitor(metrics, info_keywords=METRIC_KEYS)
+    ctrl = MPCController.from_env(env, horizon=8, form=forms.GOCBF(s0=1.0, weight=1e2))
+    rewards, lengths = evaluate_policy(
+        ctrl, env, n_eval_episodes=2, deterministic=True, return_episode_rewards=True
+    )
+    assert len(rewards) == 2 and all(np.isfinite(rewards))
+    assert [ep["l"] for ep in metrics.episodes] == list(lengths)
+    assert all(ep["violations"] == 0 for ep in metrics.episodes)
+    assert min(rewards) > 0  # it makes progress towards the goal
+
+
+def test_make_safe_env_without_filter_records_metrics():
+    env = make_safe_env(ENV_ID, form=None, env_kwargs={"max_episode_steps": 5})
+    env.reset(seed=0)
+    for _ in range(5):
+        *_, info = env.step(np.zeros(2, dtype=np.float32))
+    assert info["episode"]["l"] == 5 and "violations" in info["episode"]
+
+
+def test_cli_train(tmp_path, capsys):
+    from ocbf_gym.cli import main
+
+    rc = main(
+        [
+            "train",
+            ENV_ID,
+            "--algo",
+            "a2c",
+            "--filter",
+            "dcbf",
+            "--horizon",
+            "1",
+            "--steps",
+            "200",
+            "--eval-episodes",
+            "1",
+            "--env-kwargs",
+            '{"max_episode_steps": 30}',
+            "--out",
+            str(tmp_path),
+        ]
+    )
+    assert rc == 0
+    assert (tmp_path / "result.json").exists() and (tmp_path / "model.zip").exists()
+    assert "train_violations: 0" in capsys.readouterr().out
