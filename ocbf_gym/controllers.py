@@ -31,7 +31,7 @@ from .forms import CBFForm
 from .mpc import MPC, MPCSolution
 from .spec import ControlSpec
 
-__all__ = ["FALLBACKS", "MPCController", "MPCFailure", "spec_of"]
+__all__ = ["FALLBACKS", "MPCController", "MPCFailure", "PlanMemory", "spec_of"]
 
 #: Accepted values of ``MPCController(fallback=...)``.
 FALLBACKS = ("previous_plan", "backup", "raise")
@@ -66,10 +66,55 @@ def spec_of(env: Any) -> ControlSpec:
 
 
 @dataclasses.dataclass
-class _Memory:
-    plan: MPCSolution | None = None  # last successful solution
-    age: int = 0  # steps since ``plan`` was computed
-    last: MPCSolution | None = None  # last solution of any kind (for warm starts)
+class PlanMemory:
+    """Warm start and fallback state of one receding-horizon loop (one env of a batch).
+
+    Shared by :class:`MPCController` and the safety filter, so both warm-start and fall back
+    the same way.
+
+    Attributes:
+        plan: the last successful solution.
+        age: steps since ``plan`` was computed.
+        last: the last solution of any kind.
+    """
+
+    plan: MPCSolution | None = None
+    age: int = 0
+    last: MPCSolution | None = None
+
+    def warm_start(self, mpc: MPC) -> MPCSolution | np.ndarray | None:
+        """Guess for the next solve: the last solution shifted one stage, or, after a failure,
+        the last good plan shifted by its age (a failed iterate is a poor warm start)."""
+        if self.last is None or self.last.success or self.plan is None:
+            return self.last
+        return mpc.shifted_guess(self.plan, steps=self.age + 1)
+
+    def record(self, sol: MPCSolution) -> None:
+        """Remember ``sol``; a success becomes the plan, a failure ages the plan."""
+        self.last = sol
+        if sol.success:
+            self.plan, self.age = sol, 0
+        else:
+            self.age += 1
+
+    def fallback(
+        self, sol: MPCSolution, spec: ControlSpec, x0: np.ndarray, *, use_plan: bool = True
+    ) -> tuple[np.ndarray, str]:
+        """(input, label) to apply after the failed ``sol``: the plan's next input while the
+        plan lasts (if ``use_plan``), else ``spec.backup``, else the clipped solver iterate."""
+        horizon = len(sol.u)
+        if use_plan and self.plan is not None and self.age < horizon:
+            return self.plan.u[self.age].copy(), f"previous_plan[{self.age}]"
+        if spec.backup is not None:
+            return spec.system.clip_input(spec.backup(x0)), "backup"
+        warnings.warn(
+            f"MPC solve failed ({sol.status}) and the spec has no backup action; applying the "
+            "solver's last iterate clipped to the input bounds",
+            RuntimeWarning,
+            stacklevel=4,
+        )
+        u = sol.u0 if np.all(np.isfinite(sol.u0)) else np.zeros(spec.system.n_u)
+        return spec.system.clip_input(u), "solver_iterate"
 
 
 class MPCController:
@@ -106,7 +151,7 @@ class MPCController:
         )
         self.fallback = fallback
         self.warm_start = bool(warm_start)
-        self._memory: dict[int, _Memory] = {}
+        self._memory: dict[int, PlanMemory] = {}
         self.last_solution: MPCSolution | None = None
         self.n_solves = 0
         self.n_failures = 0
@@ -168,44 +213,25 @@ class MPCController:
     def act(self, obs: np.ndarray, index: int = 0) -> np.ndarray:
         """Solve for one observation and return the applied input (n_u,), float64."""
         inputs = self.spec.decoder.decode(obs, self.horizon)
-        mem = self._memory.setdefault(index, _Memory())
-        guess = mem.last if (self.warm_start and mem.last is not None) else None
-        if guess is not None and not guess.success and mem.plan is not None:
-            guess = None  # a failed iterate is a poor warm start; shift the last good plan
-            w0 = self.mpc.shifted_guess(mem.plan, steps=mem.age + 1)
-        else:
-            w0 = guess
+        mem = self._memory.setdefault(index, PlanMemory())
+        w0 = mem.warm_start(self.mpc) if self.warm_start else None
         sol = self.mpc.solve(inputs.x0, inputs.x_ref, inputs.barrier_params, warm_start=w0)
         self.n_solves += 1
+        mem.record(sol)
         if sol.success:
-            mem.plan, mem.age, mem.last = sol, 0, sol
             applied, how = sol.u0, None
         else:
             self.n_failures += 1
-            mem.last = sol
-            mem.age += 1
             if self.fallback == "raise":
                 self.last_solution = sol
                 raise MPCFailure(sol)
-            applied, how = self._fallback_action(sol, mem, inputs.x0)
+            applied, how = mem.fallback(
+                sol, self.spec, inputs.x0, use_plan=self.fallback == "previous_plan"
+            )
             self.n_fallbacks += 1
         sol = dataclasses.replace(sol, fallback=how, applied=np.asarray(applied, dtype=float))
         self.last_solution = sol
         return sol.applied
-
-    def _fallback_action(self, sol: MPCSolution, mem: _Memory, x0: np.ndarray):
-        if self.fallback == "previous_plan" and mem.plan is not None and mem.age < self.horizon:
-            return mem.plan.u[mem.age].copy(), f"previous_plan[{mem.age}]"
-        if self.spec.backup is not None:
-            return self.spec.backup(x0), "backup"
-        warnings.warn(
-            f"MPC failed ({sol.status}) and the spec has no backup action; applying the "
-            "solver's last iterate clipped to the input bounds",
-            RuntimeWarning,
-            stacklevel=3,
-        )
-        u = sol.u0 if np.all(np.isfinite(sol.u0)) else np.zeros(self.spec.system.n_u)
-        return self.spec.system.clip_input(u), "solver_iterate"
 
     def __repr__(self) -> str:
         return f"MPCController({self.mpc!r}, fallback={self.fallback!r})"

@@ -32,11 +32,11 @@ backends return such a u_0 exactly.
 from __future__ import annotations
 
 import dataclasses
-import warnings
 from typing import Any
 
 import numpy as np
 
+from .controllers import PlanMemory
 from .forms import CBFForm
 from .mpc import MPC, MPCSolution
 from .objectives import FilterObjective
@@ -148,9 +148,7 @@ class SafetyFilterController:
         self.mpc = mpc
         self.intervention_tol = float(intervention_tol)
         self.warm_start = bool(warm_start)
-        self._plan: MPCSolution | None = None  # last successful solution
-        self._age = 0  # steps since _plan was computed
-        self._last: MPCSolution | None = None
+        self._memory = PlanMemory()
         self.last_result: FilterResult | None = None
 
     @property
@@ -163,7 +161,7 @@ class SafetyFilterController:
 
     def reset(self) -> None:
         """Forget plans and warm starts (call at every episode start)."""
-        self._plan, self._age, self._last = None, 0, None
+        self._memory = PlanMemory()
         self.last_result = None
 
     def filter(self, obs: np.ndarray, proposed: np.ndarray) -> FilterResult:
@@ -186,20 +184,14 @@ class SafetyFilterController:
             raise ValueError(f"proposed action must be {sys.n_u} finite numbers, got {proposed!r}")
         u_clip = sys.clip_input(u_ref)
         inputs = self.spec.decoder.decode(obs, self.horizon)
-        if not self.warm_start or self._last is None:
-            w0 = None
-        elif self._last.success:
-            w0 = self._last
-        else:  # a failed iterate is a poor warm start; shift the last good plan instead
-            w0 = self.mpc.shifted_guess(self._plan, self._age + 1) if self._plan else None
+        mem = self._memory
+        w0 = mem.warm_start(self.mpc) if self.warm_start else None
         sol = self.mpc.solve(inputs.x0, u_clip, inputs.barrier_params, warm_start=w0)
-        self._last = sol
+        mem.record(sol)
         if sol.success:
-            self._plan, self._age = sol, 0
             applied, how = sys.clip_input(sol.u0), None
         else:
-            self._age += 1
-            applied, how = self._fallback(sol, inputs.x0)
+            applied, how = mem.fallback(sol, self.spec, inputs.x0)
         applied = np.asarray(applied, dtype=float)
         sol = dataclasses.replace(sol, fallback=how, applied=applied)
         correction = float(np.linalg.norm(applied - u_clip))
@@ -215,24 +207,10 @@ class SafetyFilterController:
         self.last_result = result
         return result
 
-    def _fallback(self, sol: MPCSolution, x0: np.ndarray) -> tuple[np.ndarray, str]:
-        if self._plan is not None and self._age < self.horizon:
-            return self._plan.u[self._age].copy(), f"previous_plan[{self._age}]"
-        if self.spec.backup is not None:
-            return self.spec.system.clip_input(self.spec.backup(x0)), "backup"
-        warnings.warn(
-            f"safety filter solve failed ({sol.status}) and the spec has no backup action; "
-            "applying the solver's last iterate clipped to the input bounds",
-            RuntimeWarning,
-            stacklevel=3,
-        )
-        u = sol.u0 if np.all(np.isfinite(sol.u0)) else np.zeros(self.spec.system.n_u)
-        return self.spec.system.clip_input(u), "solver_iterate"
-
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        state["_plan"] = state["_last"] = state["last_result"] = None
-        state["_age"] = 0
+        state["_memory"] = PlanMemory()
+        state["last_result"] = None
         return state
 
     def __repr__(self) -> str:
