@@ -32,3 +32,78 @@ def check_action(action, space: spaces.Box) -> np.ndarray:
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"action must be finite, got {arr}")
     return arr
+
+
+def check_positive_int(name: str, value) -> int:
+    """``value`` as an int >= 1, or ``ValueError`` naming it."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer, float)):
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    if int(value) != value or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    return int(value)
+
+
+def check_nonnegative(name: str, value) -> float:
+    """``value`` as a finite float >= 0, or ``ValueError`` naming it."""
+    if not (np.isfinite(value) and value >= 0):
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+    return float(value)
+
+
+def check_render_mode(mode: str | None, metadata: dict) -> str | None:
+    """``mode`` if it is None or one of ``metadata["render_modes"]``, else ``ValueError``."""
+    if mode is not None and mode not in metadata["render_modes"]:
+        raise ValueError(f"render_mode {mode!r} not in {metadata['render_modes']}")
+    return mode
+
+
+def input_space(system) -> spaces.Box:
+    """The action space of a system: its input bounds, float32, physical units."""
+    return spaces.Box(
+        system.u_lb.astype(np.float32), system.u_ub.astype(np.float32), dtype=np.float32
+    )
+
+
+class FigureMixin:
+    """Matplotlib figure handling of an env's ``render``: one figure, made on first use.
+
+    ``self._figure(...)`` returns (fig, axes), creating them once; ``self._frame()`` draws and
+    returns the RGB array (``"rgb_array"``) or None (``"human"``); ``close`` and pickling drop
+    the figure.
+    """
+
+    _fig = None
+    _axes = None
+    render_mode: str | None = None
+
+    def _figure(self, *subplots_args, **subplots_kwargs):
+        if self._fig is None:
+            from .rendering import require_matplotlib
+
+            plt = require_matplotlib()
+            self._fig, self._axes = plt.subplots(*subplots_args, **subplots_kwargs)
+            if self.render_mode == "human":
+                plt.ion()
+                self._fig.show()
+        return self._fig, self._axes
+
+    def _frame(self) -> np.ndarray | None:
+        self._fig.canvas.draw()
+        if self.render_mode == "human":
+            import matplotlib.pyplot as plt
+
+            plt.pause(1e-3)
+            return None
+        return np.asarray(self._fig.canvas.buffer_rgba())[..., :3].copy()
+
+    def close(self) -> None:
+        if self._fig is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(self._fig)
+            self._fig = self._axes = None
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_fig"] = state["_axes"] = None
+        return state

@@ -12,7 +12,7 @@ from gymnasium import spaces
 from ..barriers import LinearBarrier
 from ..spec import BackupPolicy, ControlSpec, QuadraticCost, SliceDecoder
 from ..systems import AdaptiveCruise
-from .rendering import require_matplotlib
+from ._common import FigureMixin, check_positive_int, check_render_mode, input_space
 
 __all__ = ["AdaptiveCruiseEnv", "FullBrake"]
 
@@ -37,7 +37,7 @@ def _finite(name: str, value: Any) -> float:
     return val
 
 
-class AdaptiveCruiseEnv(gym.Env):
+class AdaptiveCruiseEnv(FigureMixin, gym.Env):
     """An ego car follows a slower lead car: hold the desired speed, keep a 1.8 s gap.
 
     The set-up of Sec. 5.2 (2) of the paper and ref. [5] by default.
@@ -146,16 +146,8 @@ class AdaptiveCruiseEnv(gym.Env):
                 f"v0_noise must be below v0 so that the start speed stays > 0, got "
                 f"v0_noise={v0_noise!r}, v0={v0!r}"
             )
-        if isinstance(max_episode_steps, bool) or int(max_episode_steps) != max_episode_steps:
-            raise ValueError(
-                f"max_episode_steps must be an integer >= 1, got {max_episode_steps!r}"
-            )
-        if max_episode_steps < 1:
-            raise ValueError(
-                f"max_episode_steps must be an integer >= 1, got {max_episode_steps!r}"
-            )
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode {render_mode!r} not in {self.metadata['render_modes']}")
+        self.max_episode_steps = check_positive_int("max_episode_steps", max_episode_steps)
+        self.render_mode = check_render_mode(render_mode, self.metadata)
         self.system = AdaptiveCruise(
             dt=vals["dt"], m=vals["m"], v_lead=vals["v_lead"], c_a=vals["c_a"], c_d=vals["c_d"]
         )
@@ -164,18 +156,11 @@ class AdaptiveCruiseEnv(gym.Env):
         self.v0_noise = vals["v0_noise"]
         self.gap_penalty, self.crash_penalty = vals["gap_penalty"], vals["crash_penalty"]
         self.violation_tolerance = vals["violation_tolerance"]
-        self.max_episode_steps = int(max_episode_steps)
-        self.render_mode = render_mode
-        self.action_space = spaces.Box(
-            self.system.u_lb.astype(np.float32),
-            self.system.u_ub.astype(np.float32),
-            dtype=np.float32,
-        )
+        self.action_space = input_space(self.system)
         self.observation_space = spaces.Box(-np.inf, np.inf, (4,), dtype=np.float64)
         self._state = np.array([0.0, self.v0, self.z0])
         self._steps = 0
         self._history: list[np.ndarray] = []
-        self._fig = None
 
     @staticmethod
     def _check_start(v0: float, z0: float) -> None:
@@ -270,17 +255,11 @@ class AdaptiveCruiseEnv(gym.Env):
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass render_mode=...")
             return None
-        plt = require_matplotlib()
-        if self._fig is None:
-            self._fig, self._axes = plt.subplots(2, 1, figsize=(5, 4), dpi=80, sharex=True)
-            if self.render_mode == "human":
-                plt.ion()
-                self._fig.show()
+        fig, (ax_v, ax_g) = self._figure(2, 1, figsize=(5, 4), dpi=80, sharex=True)
         hist = np.array(self._history)
         if hist.ndim != 2 or len(hist) == 0:
             hist = np.zeros((1, 4))
         t = hist[:, 0]
-        ax_v, ax_g = self._axes
         ax_v.clear()
         ax_g.clear()
         ax_v.plot(t, hist[:, 1], color="tab:blue", label="v")
@@ -295,22 +274,5 @@ class AdaptiveCruiseEnv(gym.Env):
         ax_g.set_xlabel("t [s]")
         ax_g.legend(loc="upper right", fontsize=7)
         ax_v.set_title(f"t = {self._steps * self.system.dt:.2f} s")
-        self._fig.tight_layout()
-        self._fig.canvas.draw()
-        if self.render_mode == "human":
-            plt.pause(1e-3)
-            return None
-        return np.asarray(self._fig.canvas.buffer_rgba())[..., :3].copy()
-
-    def close(self) -> None:
-        if self._fig is not None:
-            import matplotlib.pyplot as plt
-
-            plt.close(self._fig)
-            self._fig = None
-
-    def __getstate__(self) -> dict:
-        state = self.__dict__.copy()
-        state["_fig"] = None
-        state.pop("_axes", None)
-        return state
+        fig.tight_layout()
+        return self._frame()

@@ -12,7 +12,14 @@ from gymnasium import spaces
 from ..barriers import CircleObstacle
 from ..spec import Brake, ControlSpec, QuadraticCost, SliceDecoder
 from ..systems import DoubleIntegrator2D
-from ._common import as_finite_vector, check_action
+from ._common import (
+    as_finite_vector,
+    check_action,
+    check_nonnegative,
+    check_positive_int,
+    check_render_mode,
+    input_space,
+)
 from .rendering import PlanarRenderer
 
 __all__ = ["DoubleIntegratorEnv"]
@@ -111,29 +118,17 @@ class DoubleIntegratorEnv(gym.Env):
             )
         if np.any(self.barrier.values(self.start, obs_arr) < 0):
             raise ValueError(f"start {self.start[:2]} lies inside an obstacle")
-        if isinstance(max_episode_steps, bool) or int(max_episode_steps) < 1:
-            raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps!r}")
-        self.max_episode_steps = int(max_episode_steps)
+        self.max_episode_steps = check_positive_int("max_episode_steps", max_episode_steps)
         if not (np.isfinite(goal_tolerance) and goal_tolerance > 0):
             raise ValueError(f"goal_tolerance must be > 0, got {goal_tolerance!r}")
         self.goal_tolerance = float(goal_tolerance)
-        if not (np.isfinite(collision_tolerance) and collision_tolerance >= 0):
-            raise ValueError(f"collision_tolerance must be >= 0, got {collision_tolerance!r}")
-        self.collision_tolerance = float(collision_tolerance)
+        self.collision_tolerance = check_nonnegative("collision_tolerance", collision_tolerance)
         self.bounds_tolerance = 1e-6  # [m, m/s]: an MPC at an active state bound returns 5+1e-9
         self.terminate_on_goal = bool(terminate_on_goal)
-        if not (np.isfinite(start_noise) and start_noise >= 0):
-            raise ValueError(f"start_noise must be >= 0, got {start_noise!r}")
-        self.start_noise = float(start_noise)
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode {render_mode!r} not in {self.metadata['render_modes']}")
-        self.render_mode = render_mode
+        self.start_noise = check_nonnegative("start_noise", start_noise)
+        self.render_mode = check_render_mode(render_mode, self.metadata)
 
-        self.action_space = spaces.Box(
-            self.system.u_lb.astype(np.float32),
-            self.system.u_ub.astype(np.float32),
-            dtype=np.float32,
-        )
+        self.action_space = input_space(self.system)
         # The state can leave |x_i| <= x_bound by at most one step before the episode ends
         # (|dp| <= (x_bound + u_bound dt) dt < x_bound): 2 x_bound bounds it.
         # The goal lies in the state box; obstacle parameters are bounded by theirs or 2 x_bound.

@@ -12,7 +12,15 @@ from gymnasium import spaces
 from ..barriers import Barrier, LinearBarrier, NormBall
 from ..spec import Brake, ControlSpec, QuadraticCost, SliceDecoder
 from ..systems import TripleIntegrator
-from ._common import as_finite_vector, check_action
+from ._common import (
+    FigureMixin,
+    as_finite_vector,
+    check_action,
+    check_nonnegative,
+    check_positive_int,
+    check_render_mode,
+    input_space,
+)
 
 __all__ = ["BARRIERS", "START_BOX", "TripleIntegratorEnv"]
 
@@ -36,7 +44,7 @@ def make_barrier(name: str) -> Barrier:
     raise ValueError(f"barrier must be one of {BARRIERS}, got {name!r}")
 
 
-class TripleIntegratorEnv(gym.Env):
+class TripleIntegratorEnv(FigureMixin, gym.Env):
     """A 1-D triple integrator driven by jerk, regulated towards a goal state next to a barrier.
 
     The set-up of the feasibility test of Sec. 5.2 (1) of the paper (the system of its ref. [4]).
@@ -128,38 +136,17 @@ class TripleIntegratorEnv(gym.Env):
                 f"barrier: h = {self.barrier(self.start, ())}, expected h > 0"
             )
         self.random_start = bool(random_start)
-        if not (np.isfinite(start_margin) and start_margin >= 0):
-            raise ValueError(f"start_margin must be a finite number >= 0, got {start_margin!r}")
-        self.start_margin = float(start_margin)
-        if (
-            isinstance(max_episode_steps, bool)
-            or int(max_episode_steps) != max_episode_steps
-            or max_episode_steps < 1
-        ):
-            raise ValueError(
-                f"max_episode_steps must be an integer >= 1, got {max_episode_steps!r}"
-            )
-        self.max_episode_steps = int(max_episode_steps)
-        if not (np.isfinite(violation_tolerance) and violation_tolerance >= 0):
-            raise ValueError(
-                f"violation_tolerance must be a finite number >= 0, got {violation_tolerance!r}"
-            )
-        self.violation_tolerance = float(violation_tolerance)
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode {render_mode!r} not in {self.metadata['render_modes']}")
-        self.render_mode = render_mode
-        self.action_space = spaces.Box(
-            self.system.u_lb.astype(np.float32),
-            self.system.u_ub.astype(np.float32),
-            dtype=np.float32,
-        )
+        self.start_margin = check_nonnegative("start_margin", start_margin)
+        self.max_episode_steps = check_positive_int("max_episode_steps", max_episode_steps)
+        self.violation_tolerance = check_nonnegative("violation_tolerance", violation_tolerance)
+        self.render_mode = check_render_mode(render_mode, self.metadata)
+        self.action_space = input_space(self.system)
         self.observation_space = spaces.Box(-np.inf, np.inf, (6,), dtype=np.float64)
         self._Q = Q_WEIGHT * np.eye(3)
         self._R = R_WEIGHT * np.eye(1)
         self._state = self.start.copy()
         self._steps = 0
         self._trail: list[np.ndarray] = []
-        self._fig = None
 
     # ----------------------------------------------------------------- model
     def control_spec(self) -> ControlSpec:
@@ -259,15 +246,7 @@ class TripleIntegratorEnv(gym.Env):
             return None
         from matplotlib.patches import Circle, Rectangle
 
-        from .rendering import require_matplotlib
-
-        plt = require_matplotlib()
-        if self._fig is None:
-            self._fig, self._ax = plt.subplots(figsize=(4, 4), dpi=80)
-            if self.render_mode == "human":
-                plt.ion()
-                self._fig.show()
-        ax = self._ax
+        _, ax = self._figure(figsize=(4, 4), dpi=80)
         ax.clear()
         lim = 3.0
         ax.set_xlim(-lim, lim)
@@ -286,21 +265,4 @@ class TripleIntegratorEnv(gym.Env):
         ax.set_xlabel("x [m]")
         ax.set_ylabel("v [m/s]")
         ax.set_title(f"t = {self._steps * self.system.dt:.1f} s, a = {a:.2f} m/s^2")
-        self._fig.canvas.draw()
-        if self.render_mode == "human":
-            plt.pause(1e-3)
-            return None
-        return np.asarray(self._fig.canvas.buffer_rgba())[..., :3].copy()
-
-    def close(self) -> None:
-        if self._fig is not None:
-            import matplotlib.pyplot as plt
-
-            plt.close(self._fig)
-            self._fig = None
-
-    def __getstate__(self) -> dict:
-        state = self.__dict__.copy()
-        state["_fig"] = None
-        state.pop("_ax", None)
-        return state
+        return self._frame()
