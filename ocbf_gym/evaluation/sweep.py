@@ -1,0 +1,373 @@
+"""Sweeps of methods x environment parameters x seeds, resumable through a JSON-lines file.
+
+::
+
+    from ocbf_gym.evaluation import Method, sweep
+    methods = [Method("MPC-GOCBF s0=0.01", "gocbf", {"s0": 0.01, "weight": 1e4})]
+    res = sweep("ocbf_gym/UnicycleCrowd-v0", methods, grid={"n_agents": [20, 30]},
+                seeds=range(100), out="results.jsonl", executor="process", jobs=2)
+
+Each finished episode is appended to ``out`` (one JSON object per line, flushed at once) as it
+completes, whatever the executor.  Running the same sweep again with the same ``out`` reads
+the file first and runs only the episodes not recorded yet, so an interrupted sweep loses at
+most the episodes that were in flight.  An episode is identified by its *key*: method label,
+environment id and keyword arguments, seed.
+
+Workers build each (environment, controller) pair once and keep it in a module-level cache
+(:data:`_CACHE`), so the CasADi problem is compiled once per worker and method, not once per
+episode.  An episode whose controller raises comes back as a record with ``error`` set (its
+message) and the sweep goes on.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import time
+import warnings
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from .. import forms as _forms
+from ..executors import TaskError, run_tasks
+from .episodes import EpisodeRecord, RandomPolicy, run_episode, summarize
+
+__all__ = [
+    "POLICIES",
+    "Method",
+    "SweepResult",
+    "Task",
+    "load_results",
+    "resolve_method",
+    "run_task",
+    "summarize_by",
+    "sweep",
+]
+
+#: Policy kinds a :class:`Method` may use.
+POLICIES = ("mpc", "random")
+
+
+def _freeze(mapping: Mapping[str, Any] | None) -> tuple[tuple[str, Any], ...]:
+    return tuple(sorted((str(k), v) for k, v in dict(mapping or {}).items()))
+
+
+@dataclass(frozen=True)
+class Method:
+    """One method of a sweep: a policy, optionally behind a safety filter.
+
+    Args:
+        label: name in the results and tables (unique within a sweep).
+        form: CBF form registry name of the MPC controller (``policy="mpc"``), e.g.
+            ``"odcbf"``, ``"gocbf"``; ignored for ``policy="random"``.
+        form_kwargs: keyword arguments of :func:`ocbf_gym.forms.make`.
+        horizon: MPC horizon N.
+        policy: one of :data:`POLICIES`.
+        filter_form: if set, wrap the env in :class:`~ocbf_gym.wrappers.SafetyFilter` with
+            this form (and ``filter_kwargs``, ``filter_horizon``).
+        solver_options: passed to the MPC solver.
+        fallback: the MPC controller's fallback on a failed solve.
+        backend: MPC backend of the controller and the filter (None: the package default,
+            :data:`ocbf_gym.mpc.DEFAULT_BACKEND`, at the time the worker builds it); each
+            record stores the backend actually used.
+
+    Raises:
+        ValueError: for an unknown policy kind or CBF form name, or bad form parameters.
+    """
+
+    label: str
+    form: str | None = None
+    form_kwargs: Mapping[str, Any] | tuple = ()
+    horizon: int = 8
+    policy: str = "mpc"
+    filter_form: str | None = None
+    filter_kwargs: Mapping[str, Any] | tuple = ()
+    filter_horizon: int = 1
+    solver_options: Mapping[str, Any] | tuple = ()
+    fallback: str = "previous_plan"
+    backend: str | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("form_kwargs", "filter_kwargs", "solver_options"):
+            object.__setattr__(self, name, _freeze(dict(getattr(self, name))))
+        if self.policy not in POLICIES:
+            raise ValueError(
+                f"method {self.label!r}: unknown policy {self.policy!r}; expected one of {POLICIES}"
+            )
+        if self.policy == "mpc":
+            if self.form is None:
+                raise ValueError(f"method {self.label!r}: an 'mpc' method needs a CBF form name")
+            try:
+                _forms.make(self.form, **dict(self.form_kwargs))
+            except ValueError as exc:
+                raise ValueError(f"method {self.label!r}: {exc}") from exc
+        if self.filter_form is not None:
+            try:
+                _forms.make(self.filter_form, **dict(self.filter_kwargs))
+            except ValueError as exc:
+                raise ValueError(f"method {self.label!r} (filter): {exc}") from exc
+
+    def build(self, env: gym.Env) -> tuple[gym.Env, Any]:
+        """(possibly filtered env, policy) for ``env``."""
+        if self.filter_form is not None:
+            from ..wrappers import SafetyFilter
+
+            env = SafetyFilter(
+                env,
+                form=_forms.make(self.filter_form, **dict(self.filter_kwargs)),
+                horizon=self.filter_horizon,
+                backend=self.backend,
+            )
+        if self.policy == "random":
+            return env, RandomPolicy(env.action_space)
+        from ..controllers import MPCController
+
+        ctrl = MPCController.from_env(
+            env,
+            horizon=self.horizon,
+            form=_forms.make(self.form, **dict(self.form_kwargs)),
+            fallback=self.fallback,
+            solver_options=dict(self.solver_options) or None,
+            backend=self.backend,
+        )
+        return env, ctrl
+
+
+def resolve_method(method: Method | Mapping[str, Any], known: Mapping[str, Method] | None = None):
+    """A :class:`Method` from a Method, a mapping of its fields, or a name in ``known``.
+
+    Raises:
+        ValueError: for a name that is not in ``known`` (the message lists the known ones).
+    """
+    if isinstance(method, Method):
+        return method
+    if isinstance(method, str):
+        if known and method in known:
+            return known[method]
+        names = ", ".join(known) if known else "(none: pass Method objects)"
+        raise ValueError(f"unknown method name {method!r}; known methods: {names}")
+    if isinstance(method, Mapping):
+        return Method(**method)
+    raise TypeError(f"a method must be a Method, a mapping or a name, got {type(method).__name__}")
+
+
+@dataclass(frozen=True)
+class Task:
+    """One episode of a sweep (picklable: sent to the workers)."""
+
+    env_id: str
+    env_kwargs: tuple[tuple[str, Any], ...]
+    method: Method
+    seed: int
+    max_steps: int | None = None
+
+    @property
+    def key(self) -> str:
+        return json.dumps(
+            [self.method.label, self.env_id, dict(self.env_kwargs), int(self.seed)],
+            sort_keys=True,
+            default=str,
+        )
+
+
+#: Worker-side cache: (env id, env kwargs, method) -> (env, policy).
+_CACHE: dict[tuple, tuple[gym.Env, Any]] = {}
+
+
+def _env_and_policy(task: Task) -> tuple[gym.Env, Any]:
+    ck = (task.env_id, task.env_kwargs, task.method)
+    if ck not in _CACHE:
+        env = gym.make(task.env_id, **dict(task.env_kwargs))
+        _CACHE[ck] = task.method.build(env)
+    return _CACHE[ck]
+
+
+def run_task(task: Task) -> dict[str, Any]:
+    """Run one episode of a sweep and return its JSON-ready record (module-level for pools)."""
+    env, policy = _env_and_policy(task)
+    t0 = time.perf_counter()
+    rec = run_episode(env, policy, task.seed, max_steps=task.max_steps)
+    fields = rec.to_dict()
+    mpc = getattr(policy, "mpc", None) or getattr(getattr(env, "controller", None), "mpc", None)
+    fields["backend"] = getattr(mpc, "backend", None) if mpc is not None else task.method.backend
+    return _record(task, fields, time.perf_counter() - t0)
+
+
+def _record(task: Task, fields: dict[str, Any], wall: float) -> dict[str, Any]:
+    out = {
+        "key": task.key,
+        "method": task.method.label,
+        "env_id": task.env_id,
+        **{k: v for k, v in task.env_kwargs},
+        **fields,
+        "wall_time": wall,
+    }
+    return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in out.items()}
+
+
+def load_results(path: str | os.PathLike) -> list[dict[str, Any]]:
+    """Records of a results file; a torn last line (an interrupted write) is skipped."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    out = []
+    with path.open() as fh:
+        for n, line in enumerate(fh, 1):
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                warnings.warn(
+                    f"{path}:{n}: skipping a malformed line", RuntimeWarning, stacklevel=2
+                )
+    return out
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    """What :func:`sweep` returns.
+
+    Attributes:
+        records: one record per task, in task order (seed, grid point, method).
+        path: the results file (or None).
+        n_run: episodes run by this call.
+        n_skipped: episodes found in the results file and not run again.
+        wall_time: wall time of this call [s].
+    """
+
+    records: list[dict[str, Any]]
+    path: Path | None
+    n_run: int
+    n_skipped: int
+    wall_time: float
+    tasks: list[Task] = field(default_factory=list, repr=False)
+
+
+def sweep(
+    env_id: str,
+    methods: Sequence[Method | Mapping[str, Any] | str],
+    *,
+    grid: Mapping[str, Sequence[Any]] | None = None,
+    seeds: Iterable[int] = range(10),
+    env_kwargs: Mapping[str, Any] | None = None,
+    out: str | os.PathLike | None = None,
+    executor: str = "process",
+    jobs: int | None = None,
+    chunksize: int = 1,
+    progress: bool = True,
+    ray_address: str | None = None,
+    max_steps: int | None = None,
+    known_methods: Mapping[str, Method] | None = None,
+    retry_errors: bool = False,
+    on_record: Callable[[dict[str, Any]], None] | None = None,
+) -> SweepResult:
+    """Run every method on every grid point for every seed (paired: same seeds for all).
+
+    Args:
+        env_id: a registered Gymnasium id.
+        methods: :class:`Method` objects, mappings of their fields, or names in
+            ``known_methods``.
+        grid: env keyword -> values; the sweep runs their Cartesian product (merged over
+            ``env_kwargs``).
+        seeds: reset seeds, the same for every method and grid point.
+        out: JSON-lines results file; existing records of the same tasks are not run again.
+        executor, jobs, chunksize, progress, ray_address: see
+            :func:`ocbf_gym.executors.run_tasks` (``"process"`` by default).
+        max_steps: per-episode step cap (default: the env's own).
+        retry_errors: run again the episodes recorded with an error.
+        on_record: called with each new record right after it is written.
+
+    Raises:
+        ValueError: for an unknown method name, duplicate labels, or an unknown env id.
+    """
+    t0 = time.perf_counter()
+    if env_id not in gym.registry:
+        raise ValueError(f"unknown environment id {env_id!r}")
+    resolved = [resolve_method(m, known_methods) for m in methods]
+    labels = [m.label for m in resolved]
+    if len(set(labels)) != len(labels):
+        raise ValueError(f"method labels must be unique, got {labels}")
+    if not resolved:
+        raise ValueError("a sweep needs at least one method")
+    grid = dict(grid or {})
+    names = sorted(grid)
+    combos = itertools.product(*(grid[n] for n in names))
+    points = [dict(zip(names, combo, strict=True)) for combo in combos]
+    seeds = [int(s) for s in seeds]
+    # seed-major order: a partial (interrupted) sweep covers every method and grid point
+    tasks = [
+        Task(env_id, _freeze({**dict(env_kwargs or {}), **pt}), m, s, max_steps)
+        for s in seeds
+        for pt in points
+        for m in resolved
+    ]
+    path = Path(out) if out is not None else None
+    done: dict[str, dict[str, Any]] = {}
+    if path is not None:
+        for rec in load_results(path):
+            if retry_errors and rec.get("error"):
+                continue
+            done[rec["key"]] = rec
+    todo = [t for t in tasks if t.key not in done]
+    n_skipped = len(tasks) - len(todo)
+    fh = None
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        torn = path.exists() and path.stat().st_size > 0 and not _ends_with_newline(path)
+        fh = path.open("a")
+        if torn:
+            fh.write("\n")
+    new: dict[str, dict[str, Any]] = {}
+    try:
+        for i, outcome in run_tasks(
+            run_task,
+            todo,
+            executor=executor,
+            jobs=jobs,
+            chunksize=chunksize,
+            progress=progress,
+            desc="episodes",
+            ray_address=ray_address,
+        ):
+            task = todo[i]
+            if isinstance(outcome, TaskError):
+                rec = _record(task, EpisodeRecord.failed(task.seed, outcome.error).to_dict(), 0.0)
+            else:
+                rec = outcome
+            new[task.key] = rec
+            if fh is not None:
+                fh.write(json.dumps(rec) + "\n")
+                fh.flush()
+            if on_record is not None:
+                on_record(rec)
+    finally:
+        if fh is not None:
+            fh.close()
+    merged = {**done, **new}
+    records = [merged[t.key] for t in tasks if t.key in merged]
+    return SweepResult(records, path, len(new), n_skipped, time.perf_counter() - t0, tasks)
+
+
+def _ends_with_newline(path: Path) -> bool:
+    with path.open("rb") as fh:
+        fh.seek(-1, os.SEEK_END)
+        return fh.read(1) == b"\n"
+
+
+def summarize_by(
+    records: Iterable[Mapping[str, Any]], keys: Sequence[str] = ("method",)
+) -> dict[tuple, dict[str, Any]]:
+    """:func:`~ocbf_gym.evaluation.episodes.summarize` of each group of records sharing
+    ``keys`` (e.g. ("method", "n_agents")), groups in first-seen order."""
+    groups: dict[tuple, list[Mapping[str, Any]]] = {}
+    for r in records:
+        groups.setdefault(tuple(r.get(k) for k in keys), []).append(r)
+    return {g: summarize(rs) for g, rs in groups.items()}

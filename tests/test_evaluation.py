@@ -1,0 +1,288 @@
+"""ocbf_gym.evaluation: episodes, summaries, resumable sweeps, executors, ANOVA."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import ocbf_gym  # noqa: F401
+from ocbf_gym import MPCController, forms
+from ocbf_gym.evaluation import (
+    EpisodeRecord,
+    Method,
+    evaluate,
+    load_results,
+    one_way_anova,
+    summarize,
+    summarize_by,
+    sweep,
+)
+
+CROWD = "ocbf_gym/UnicycleCrowd-v0"
+RANDOM = [Method("random-a", policy="random"), Method("random-b", policy="random")]
+
+
+# ------------------------------------------------------------------ evaluate
+def test_evaluate_random_policy_records_and_summary():
+    res = evaluate(CROWD, "random", seeds=[3, 4, 5], env_kwargs={"n_agents": 10})
+    assert [r.seed for r in res.records] == [3, 4, 5]
+    for r in res.records:
+        assert isinstance(r, EpisodeRecord) and r.error is None
+        assert r.time >= 1 and np.isfinite(r.path_length) and r.path_length >= 0
+        assert r.n_solves == 0 and np.isnan(r.solve_time_median)
+        assert r.path_length <= 0.04 * r.time + 1e-9  # v_max dt per step
+    s = res.summary
+    assert s["n"] == 3 and 0 <= s["success_rate"] <= 1
+    # same seeds, same episodes (the random policy is seeded with the episode seed)
+    again = evaluate(CROWD, "random", seeds=[3, 4, 5], env_kwargs={"n_agents": 10})
+    np.testing.assert_equal(
+        [r.to_dict() for r in again.records], [r.to_dict() for r in res.records]
+    )
+
+
+def test_evaluate_mpc_controller_solve_stats():
+    res = evaluate(
+        CROWD,
+        lambda env: MPCController.from_env(env, horizon=8, form=forms.GOCBF(s0=0.05, weight=1e4)),
+        seeds=[0],
+        env_kwargs={"n_agents": 5},
+    )
+    r = res.records[0]
+    assert r.success and not r.collision and r.min_h > -1e-6
+    assert r.n_solves == r.time
+    assert 0 < r.solve_time_median <= r.solve_time_p95 <= r.solve_time_max
+    assert 3.0 <= r.path_length <= 5.0
+    assert res.summary["time_mean"] == r.time and res.summary["time_std"] == 0.0
+
+
+def test_evaluate_other_registered_env():
+    res = evaluate("ocbf_gym/DoubleIntegrator-v0", "random", n_episodes=2)
+    assert len(res.records) == 2 and res.summary["n"] == 2
+
+
+def test_evaluate_records_errors_and_goes_on():
+    class Exploding:
+        def predict(self, obs, state=None, episode_start=None, deterministic=True):
+            raise RuntimeError("boom")
+
+    res = evaluate(CROWD, Exploding(), seeds=[0, 1], env_kwargs={"n_agents": 2})
+    assert [r.error for r in res.records] == ["RuntimeError: boom"] * 2
+    assert res.summary["errors"] == 2 and res.summary["success_rate"] == 0
+    with pytest.raises(RuntimeError, match="boom"):
+        evaluate(CROWD, Exploding(), seeds=[0], env_kwargs={"n_agents": 2}, catch_errors=False)
+
+
+def test_summarize_uses_successful_episodes_only():
+    recs = [
+        {
+            "success": True,
+            "collision": False,
+            "time": 100,
+            "path_length": 3.0,
+            "infeasible_steps": 0,
+            "interventions": 0,
+            "solve_time_median": 0.01,
+        },
+        {
+            "success": True,
+            "collision": False,
+            "time": 120,
+            "path_length": 4.0,
+            "infeasible_steps": 2,
+            "interventions": 0,
+            "solve_time_median": 0.02,
+        },
+        {
+            "success": False,
+            "collision": True,
+            "time": 30,
+            "path_length": 1.0,
+            "infeasible_steps": 5,
+            "interventions": 0,
+            "solve_time_median": None,
+        },
+    ]
+    s = summarize(recs)
+    assert s["success_rate"] == pytest.approx(2 / 3)
+    assert s["collision_rate"] == pytest.approx(1 / 3)
+    assert s["time_mean"] == 110 and s["time_std"] == pytest.approx(np.std([100, 120], ddof=1))
+    assert s["distance_mean"] == 3.5
+    assert s["infeasible_steps_mean"] == pytest.approx(7 / 3)
+
+
+# ------------------------------------------------------------------ sweeps
+def _table(records):
+    return {
+        k: {f: v for f, v in s.items() if f != "solve_time_median"}
+        for k, s in summarize_by(records, ("method", "n_agents")).items()
+    }
+
+
+def _strip(rec):
+    # wall and solve times are measurements, not outcomes
+    return {k: v for k, v in rec.items() if k != "wall_time" and not k.startswith("solve_time")}
+
+
+def test_interrupted_sweep_resumes_to_the_same_table(tmp_path):
+    methods = [RANDOM[0], Method("gocbf", "gocbf", {"s0": 0.05, "weight": 1e4})]
+    kwargs = dict(grid={"n_agents": [3, 6]}, seeds=range(3), executor="serial", progress=False)
+    full = sweep(CROWD, methods, out=tmp_path / "full.jsonl", **kwargs)
+    assert full.n_run == 12 and full.n_skipped == 0
+    assert summarize_by(full.records)[("gocbf",)]["success_rate"] > 0
+
+    out = tmp_path / "part.jsonl"
+    seen = []
+
+    def stop_after_five(rec):
+        seen.append(rec["key"])
+        if len(seen) == 5:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        sweep(CROWD, methods, out=out, on_record=stop_after_five, **kwargs)
+    assert len(load_results(out)) == 5
+    ran = []
+    resumed = sweep(CROWD, methods, out=out, on_record=lambda r: ran.append(r["key"]), **kwargs)
+    assert resumed.n_skipped == 5 and resumed.n_run == 7
+    assert not set(ran) & set(seen)  # no episode ran twice
+    keys = [r["key"] for r in load_results(out)]
+    assert len(keys) == len(set(keys)) == 12
+    np.testing.assert_equal(_table(resumed.records), _table(full.records))
+    np.testing.assert_equal([_strip(r) for r in resumed.records], [_strip(r) for r in full.records])
+    # a third run does nothing
+    assert sweep(CROWD, methods, out=out, **kwargs).n_run == 0
+
+
+def test_torn_last_line_is_skipped_and_rerun(tmp_path):
+    out = tmp_path / "r.jsonl"
+    kwargs = dict(grid={"n_agents": [2]}, seeds=range(3), executor="serial", progress=False)
+    first = sweep(CROWD, RANDOM[:1], out=out, **kwargs)
+    lines = out.read_text().splitlines()
+    out.write_text("\n".join(lines[:2]) + "\n" + lines[2][:20])  # crash mid-write
+    with pytest.warns(RuntimeWarning, match="malformed"):
+        again = sweep(CROWD, RANDOM[:1], out=out, **kwargs)
+    assert again.n_run == 1
+    np.testing.assert_equal([_strip(r) for r in again.records], [_strip(r) for r in first.records])
+
+
+def test_process_executor_matches_serial(tmp_path):
+    kwargs = dict(grid={"n_agents": [4]}, seeds=range(3), progress=False)
+    a = sweep(CROWD, RANDOM, executor="serial", **kwargs)
+    b = sweep(CROWD, RANDOM, executor="process", jobs=2, out=tmp_path / "p.jsonl", **kwargs)
+    np.testing.assert_equal([_strip(r) for r in a.records], [_strip(r) for r in b.records])
+    assert len(load_results(tmp_path / "p.jsonl")) == 6
+
+
+def test_ray_executor_local(tmp_path):
+    ray = pytest.importorskip("ray", reason="ray is not installed (extra 'ray')")
+    started = not ray.is_initialized()
+    if started:
+        ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        kwargs = dict(grid={"n_agents": [3]}, seeds=range(2), progress=False)
+        a = sweep(CROWD, RANDOM[:1], executor="serial", **kwargs)
+        b = sweep(CROWD, RANDOM[:1], executor="ray", out=tmp_path / "ray.jsonl", **kwargs)
+        np.testing.assert_equal([_strip(r) for r in a.records], [_strip(r) for r in b.records])
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def test_sweep_records_controller_errors_and_goes_on(tmp_path):
+    # an MPC method on an env without control_spec(): the controller raises in every episode
+    methods = [Method("mpc-on-cartpole", "dcbf"), Method("random", policy="random")]
+    res = sweep(
+        "CartPole-v1",
+        methods,
+        seeds=range(2),
+        executor="serial",
+        progress=False,
+        out=tmp_path / "e.jsonl",
+    )
+    errs = [r for r in res.records if r["method"] == "mpc-on-cartpole"]
+    assert len(errs) == 2 and all("control_spec" in r["error"] for r in errs)
+    ok = [r for r in res.records if r["method"] == "random"]
+    assert len(ok) == 2 and all(r["error"] is None for r in ok)
+    assert summarize(errs)["errors"] == 2
+
+
+def test_sweep_validation():
+    with pytest.raises(ValueError, match="unknown method name 'odcbf-fast'"):
+        sweep(CROWD, ["odcbf-fast"], seeds=[0], executor="serial")
+    with pytest.raises(ValueError, match="unknown CBF form"):
+        Method("mine", "not-a-form")
+    with pytest.raises(ValueError, match="unknown policy"):
+        Method("mine", policy="telepathy")
+    with pytest.raises(ValueError, match="unique"):
+        sweep(CROWD, [RANDOM[0], RANDOM[0]], seeds=[0], executor="serial")
+    with pytest.raises(ValueError, match="unknown environment"):
+        sweep("nope/Nothing-v0", RANDOM, seeds=[0], executor="serial")
+    with pytest.raises(ValueError, match="unknown executor"):
+        sweep(CROWD, RANDOM, seeds=[0], executor="mpi", progress=False)
+
+
+def test_results_file_is_json_lines(tmp_path):
+    out = tmp_path / "r.jsonl"
+    sweep(
+        CROWD,
+        RANDOM[:1],
+        grid={"n_agents": [2]},
+        seeds=[0],
+        executor="serial",
+        progress=False,
+        out=out,
+    )
+    rec = json.loads(out.read_text().splitlines()[0])
+    for field in (
+        "key",
+        "method",
+        "n_agents",
+        "seed",
+        "success",
+        "collision",
+        "time",
+        "path_length",
+        "min_h",
+        "infeasible_steps",
+        "interventions",
+        "solve_time_median",
+        "wall_time",
+    ):
+        assert field in rec
+
+
+# ------------------------------------------------------------------ ANOVA
+def test_anova_matches_scipy_and_decomposes():
+    stats = pytest.importorskip("scipy.stats")
+    rng = np.random.default_rng(1)
+    groups = {f"g{i}": rng.normal(i * 0.3, 1.0, size=20 + 5 * i) for i in range(4)}
+    tab = one_way_anova(groups)
+    ref = stats.f_oneway(*groups.values())
+    assert tab.F == pytest.approx(ref.statistic, rel=1e-12)
+    assert tab.p_value == pytest.approx(ref.pvalue, rel=1e-9)
+    assert tab.ss_total == pytest.approx(
+        np.sum(
+            (np.concatenate(list(groups.values())) - np.concatenate(list(groups.values())).mean())
+            ** 2
+        )
+    )
+    assert tab.ss_between + tab.ss_within == pytest.approx(tab.ss_total)
+    assert (tab.df_between, tab.df_within, tab.df_total) == (3, 4 * 20 + 30 - 4, 109)
+    assert tab.F_crit == pytest.approx(stats.f.ppf(0.95, 3, 106))
+    assert "Between Group" in tab.to_markdown()
+
+
+def test_anova_reproduces_paper_table2_f_crit():
+    # Table 2, N = 20: DF (3, 346) -> F crit 2.631; N = 50: DF (3, 299) -> 2.635
+    g = {str(i): np.arange(i, i + 87.5, 1.0)[: 88 if i < 2 else 87] for i in range(4)}
+    tab = one_way_anova(g)
+    assert tab.df_within == 346 and tab.F_crit == pytest.approx(2.631, abs=1e-3)
+
+
+def test_anova_validation():
+    with pytest.raises(ValueError, match="two non-empty groups"):
+        one_way_anova({"a": [1.0, 2.0], "b": []})
+    with pytest.raises(ValueError, match="more observations"):
+        one_way_anova({"a": [1.0], "b": [2.0]})

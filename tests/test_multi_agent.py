@@ -1,0 +1,157 @@
+"""Sec. 5.3 experiment (Table 1-3, Fig. 9) and the safety filters on the unicycle envs."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+
+from ocbf_gym import forms
+from ocbf_gym.evaluation import Method, load_results, sweep
+from ocbf_gym.experiments import get_section, multi_agent
+
+
+def test_methods_are_the_papers():
+    m = multi_agent.METHODS
+    assert list(m) == [
+        "MPC-ODCBF gamma=0.1",
+        "MPC-ODCBF gamma=0.9",
+        "MPC-GOCBF s0=0.01",
+        "MPC-GOCBF s0=0.05",
+    ]
+    made = [forms.make(x.form, **dict(x.form_kwargs)) for x in m.values()]
+    assert [type(f).__name__ for f in made] == ["ODCBF", "ODCBF", "GOCBF", "GOCBF"]
+    assert [made[0].gamma, made[1].gamma, made[2].s0, made[3].s0] == [0.1, 0.9, 0.01, 0.05]
+    assert get_section("multi-agent") is multi_agent.run
+
+
+def test_run_writes_tables_and_resumes(tmp_path):
+    pytest.importorskip("matplotlib")
+    pytest.importorskip("scipy")
+    out = tmp_path / "ma"
+    summary = multi_agent.run(out, episodes=2, n_agents=(4,), executor="serial", progress=False)
+    assert summary == out / "summary.md" and summary.exists()
+    for name in (
+        "table1.md",
+        "table1.csv",
+        "anova_time.md",
+        "anova_time.csv",
+        "anova_distance.md",
+        "anova_distance.csv",
+        "fig9.png",
+        "results.jsonl",
+    ):
+        assert (out / name).exists(), name
+    recs = load_results(out / "results.jsonl")
+    assert len(recs) == 8
+    # paired: the same seeds for every method
+    seeds = {m: sorted(r["seed"] for r in recs if r["method"] == m) for m in multi_agent.METHODS}
+    assert all(s == [0, 1] for s in seeds.values())
+    with (out / "table1.csv").open() as fh:
+        rows = list(csv.reader(fh))
+    assert rows[0] == ["Metric", "Method", "4"] and len(rows) == 1 + 12
+    text = summary.read_text()
+    assert "Table 1 (paper)" in text and "MPC-GOCBF s0=0.05" in text
+    multi_agent.run(out, episodes=2, n_agents=(4,), executor="serial", progress=False)
+    assert len(load_results(out / "results.jsonl")) == 8  # nothing ran twice
+
+
+def test_table1_rows_and_anova_from_records():
+    pytest.importorskip("scipy")
+    rng = np.random.default_rng(0)
+    recs = []
+    for i, m in enumerate(multi_agent.METHODS):
+        for s in range(10):
+            ok = s < 8 - i
+            recs.append(
+                {
+                    "method": m,
+                    "n_agents": 20,
+                    "seed": s,
+                    "success": ok,
+                    "collision": not ok,
+                    "time": float(100 + 10 * i + rng.normal()),
+                    "path_length": float(3.5 + rng.normal(0, 0.1)),
+                    "infeasible_steps": 0,
+                    "interventions": 0,
+                    "solve_time_median": 0.01,
+                }
+            )
+    rows, _ = multi_agent.table1_rows(recs, list(multi_agent.METHODS), [20])
+    assert rows[0] == ["Success Rate", "MPC-ODCBF gamma=0.1", "80%"]
+    assert rows[3] == ["Success Rate", "MPC-GOCBF s0=0.05", "50%"]
+    assert rows[4][0] == "Average Time" and abs(float(rows[4][2].split("/")[0]) - 100) < 2
+    tabs = multi_agent.anova_tables(recs, list(multi_agent.METHODS), [20], "time")
+    t = tabs[20]
+    assert t.df_between == 3 and t.df_within == (8 + 7 + 6 + 5) - 4
+    assert t.p_value < 1e-6  # means 10 steps apart with unit noise
+
+
+# ------------------------------------------------------------------ safety filters
+def test_safety_filter_cuts_collisions_of_random_policy_on_crowd():
+    pytest.importorskip("ocbf_gym.wrappers")
+    methods = [
+        Method("random", policy="random"),
+        Method(
+            "random+GOCBF filter",
+            policy="random",
+            filter_form="gocbf",
+            filter_kwargs={"s0": 0.01, "weight": 1e4},
+            filter_horizon=8,
+        ),
+    ]
+    # 100-step episodes (10 s) keep the test short; random walks collide early
+    res = sweep(
+        "ocbf_gym/UnicycleCrowd-v0",
+        methods,
+        grid={"n_agents": [40]},
+        seeds=range(6),
+        env_kwargs={"max_episode_steps": 100},
+        executor="serial",
+        progress=False,
+    )
+    coll = {
+        m.label: sum(r["collision"] for r in res.records if r["method"] == m.label) for m in methods
+    }
+    filt = [r for r in res.records if r["method"] == "random+GOCBF filter"]
+    assert sum(r["interventions"] for r in filt) > 0
+    assert coll["random"] >= 2, coll  # the test means something
+    # over 100 full episodes the filter cuts collisions by ~40 % (docs/readme/multi_agent.md),
+    # not to zero: a forward-only unicycle pushed around by random proposals gets cornered
+    assert coll["random+GOCBF filter"] < coll["random"], coll
+
+
+def _greedy(obs: np.ndarray) -> np.ndarray:
+    """Nominal swarm policy that ignores the others: full speed, turn towards the goal."""
+    x, y, th = obs[:3]
+    g = obs[3:7]
+    e = (np.arctan2((g[1] + g[3]) / 2 - y, (g[0] + g[2]) / 2 - x) - th + np.pi) % (2 * np.pi)
+    e -= np.pi
+    return np.array([0.4 * max(np.cos(e), 0.0), np.clip(4 * e, -2, 2)], dtype=np.float32)
+
+
+def _swarm_collisions(penv, seed: int) -> int:
+    obs, _ = penv.reset(seed=seed)
+    hit = set()
+    while penv.agents:
+        obs, _, _, _, infos = penv.step({a: _greedy(obs[a]) for a in penv.agents})
+        hit |= {a for a, inf in infos.items() if inf["collision"]}
+    return len(hit)
+
+
+def test_parallel_safety_filter_cuts_collisions_on_swarm():
+    """Goal-greedy proposals (random walks in the swarm rarely meet within a short test)."""
+    wrappers = pytest.importorskip("ocbf_gym.wrappers")
+    if not hasattr(wrappers, "ParallelSafetyFilter"):
+        pytest.skip("ParallelSafetyFilter is not available in this install")
+    from ocbf_gym.envs import unicycle_swarm_v0
+
+    kw = dict(n_agents=8, arena_half_width=1.2, min_goal_distance=1.2, max_episode_steps=60)
+    raw = sum(_swarm_collisions(unicycle_swarm_v0.parallel_env(**kw), s) for s in range(3))
+    assert raw >= 4  # the test means something
+    penv = wrappers.ParallelSafetyFilter(
+        unicycle_swarm_v0.parallel_env(**kw), form=forms.GOCBF(s0=0.01, weight=1e4), horizon=5
+    )
+    filt = sum(_swarm_collisions(penv, s) for s in range(3))
+    assert filt < raw / 2, (filt, raw)
