@@ -33,7 +33,7 @@ def _sweep(args: argparse.Namespace) -> None:
         episodes=args.episodes,
         n_agents=args.n_agents,
         executor=args.executor,
-        backend=args.backend,
+        **({"backend": args.backend} if args.backend else {}),
     )
     wall = time.perf_counter() - t0
     print(f"wall time {wall:.1f} s ({wall / 60:.1f} min) -> {summary}")

@@ -35,7 +35,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     for name in names:
         t0 = time.perf_counter()
         print(f"== {name}: {SECTIONS[name][1]}", flush=True)
-        summary = get_section(name)(out / name, quick=args.quick, jobs=args.jobs)
+        extra = {"episodes": args.episodes} if args.episodes and name == "multi-agent" else {}
+        summary = get_section(name)(out / name, quick=args.quick, jobs=args.jobs, **extra)
         dt = time.perf_counter() - t0
         print(f"   done in {dt:.1f} s -> {summary}", flush=True)
         index.append(
@@ -71,6 +72,12 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--out", default="results", help="output directory (default: results)")
     rep.add_argument("--quick", action="store_true", help="a small, fast version of each run")
     rep.add_argument("--jobs", type=int, default=None, help="worker processes (default: cores)")
+    rep.add_argument(
+        "--episodes",
+        type=int,
+        default=None,
+        help="episodes per method and crowd size (multi-agent; default 100)",
+    )
     rep.set_defaults(func=_cmd_reproduce)
     lst = sub.add_parser("list", help="list environments, forms and sections")
     lst.set_defaults(func=_cmd_list)

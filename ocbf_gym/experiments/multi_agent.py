@@ -243,7 +243,7 @@ def run(
     n_agents: Sequence[int] | None = None,
     executor: str = "process",
     progress: bool = True,
-    backend: str | None = None,
+    backend: str | None = "ipopt",
 ) -> Path:
     """Run the Table 1 sweep and write the tables, figure and ``summary.md``.
 
@@ -255,7 +255,10 @@ def run(
         n_agents: crowd sizes (overrides the default).
         executor: ``"process"`` (default), ``"serial"`` or ``"ray"``.
         progress: show a progress bar.
-        backend: MPC backend of the four controllers (None: the package default).  Episodes
+        backend: MPC backend of the four controllers (None: the package default).  IPOPT by
+            default: on this nonlinear, 6-barrier problem it measured 2x faster per episode
+            than the generated SQP (whose warm-started SQP needs many iterations and falls
+            back often here), and it is what the README's Table 1 was run with.  Episodes
             already in ``results.jsonl`` are not re-run whatever their backend; each record
             says which one it used.
 
