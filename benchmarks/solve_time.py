@@ -161,8 +161,19 @@ def run_interleaved(
     env_kwargs: dict | None = None,
     seed: int = 0,
     probe: bool = False,
+    interleave: str = "loop",
 ) -> list[_Run]:
-    """The closed loops of ``methods``, interleaved step by step, ``repeats`` times."""
+    """The closed loops of ``methods``, ``repeats`` times, interleaved.
+
+    ``interleave="loop"`` (default) runs each method's whole closed loop in turn, method after
+    method, every repeat: each ``predict`` call then follows the user's own env step, as in a
+    real loop.  ``"step"`` alternates the methods step by step, which spreads a load change
+    even more evenly but makes every fast solve follow another method's solve (an IPOPT call
+    that evicts the CPU caches): measured on the quiet machine, it inflates the fast path's
+    median from ~0.09 ms to ~0.2 ms.
+    """
+    if interleave not in ("loop", "step"):
+        raise ValueError(f"interleave must be 'loop' or 'step', got {interleave!r}")
     env_kwargs = {"terminate_on_goal": False} if env_kwargs is None else env_kwargs
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -172,9 +183,14 @@ def run_interleaved(
         for _ in range(repeats):
             for r in runs:
                 r.reset()
-            for _ in range(steps):
+            if interleave == "step":
+                for _ in range(steps):
+                    for r in runs:
+                        r.step()
+            else:
                 for r in runs:
-                    r.step()
+                    for _ in range(steps):
+                        r.step()
     return runs
 
 
@@ -216,6 +232,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="1 repeat, short sweeps")
     ap.add_argument("--no-sweep", action="store_true", help="skip the horizon and crowd sweeps")
     ap.add_argument(
+        "--interleave",
+        choices=("loop", "step"),
+        default="loop",
+        help="alternate the methods loop by loop (default) or step by step",
+    )
+    ap.add_argument(
         "--out", default=None, help="also write the report here (qpOASES prints a banner to stdout)"
     )
     args = ap.parse_args(argv)
@@ -238,12 +260,14 @@ def main(argv: list[str] | None = None) -> int:
         f"- command: `python benchmarks/solve_time.py {' '.join(argv or sys.argv[1:])}`",
         f"- default backend: `{DEFAULT_BACKEND}`",
         f"- closed loops: {ENV_ID}, N = 8, {args.steps} steps, {repeats} repeat(s), "
-        "methods interleaved step by step",
+        f"methods interleaved {args.interleave} by {args.interleave}",
         "",
     ]
     emit("\n".join(out))
     for label, form in FORMS.items():
-        runs = run_interleaved(methods, form, 8, args.steps, repeats, probe=True)
+        runs = run_interleaved(
+            methods, form, 8, args.steps, repeats, probe=True, interleave=args.interleave
+        )
         lines = [*_table(runs, label), ""]
         emit("\n".join(lines))
 
@@ -259,7 +283,14 @@ def main(argv: list[str] | None = None) -> int:
                 "|---|---|---|---|---|---|---|",
             ]
             for N in (2, 4, 8, 16, 32):
-                runs = run_interleaved(sweep, FORMS[label], N, 40 if args.quick else 100, 1)
+                runs = run_interleaved(
+                    sweep,
+                    FORMS[label],
+                    N,
+                    40 if args.quick else 100,
+                    1,
+                    interleave=args.interleave,
+                )
                 base_med = float(np.median(runs[0].times))
                 for r in runs:
                     t = np.asarray(r.times) * 1e3
