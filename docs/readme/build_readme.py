@@ -2,9 +2,18 @@
 
 from pathlib import Path
 
-ORDER = ["head", "foundation", "feasibility", "acc", "multi_agent", "safe_rl", "speed",
-         "architecture", "development"]
+ORDER = [
+    "head",
+    "foundation",
+    "feasibility",
+    "acc",
+    "multi_agent",
+    "safe_rl",
+    "speed",
+    "architecture",
+    "development",
+]
 
 here = Path(__file__).parent
-parts = [(here / f"{name}.md").read_text().strip() for name in ORDER if (here / f"{name}.md").exists()]
+parts = [(here / f"{n}.md").read_text().strip() for n in ORDER if (here / f"{n}.md").exists()]
 (here.parent.parent / "README.md").write_text("\n\n".join(parts) + "\n")
