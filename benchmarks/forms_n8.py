@@ -62,14 +62,17 @@ def main() -> None:
             w, s, f = closed_loop(c)
             data[k] = (data[k][0] + w, data[k][1] + s, data[k][2] + f)
     backend = args.backend or DEFAULT_BACKEND
-    print(f"# backend {backend}; {platform.processor() or platform.machine()}, "
-          f"{time.strftime('%Y-%m-%d')}; {args.repeats} x 100-step closed loops, N = 8")
+    print(
+        f"# backend {backend}; {platform.processor() or platform.machine()}, "
+        f"{time.strftime('%Y-%m-%d')}; {args.repeats} x 100-step closed loops, N = 8"
+    )
     print("| form | predict median [ms] | predict p95 [ms] | solver median [ms] | failed |")
     print("|---|---|---|---|---|")
     for k, (w, s, f) in data.items():
         w, s = 1e3 * np.array(w), 1e3 * np.array(s)
-        print(f"| {k} | {np.median(w):.3f} | {np.percentile(w, 95):.3f} | "
-              f"{np.median(s):.3f} | {f} |")
+        print(
+            f"| {k} | {np.median(w):.3f} | {np.percentile(w, 95):.3f} | {np.median(s):.3f} | {f} |"
+        )
 
 
 if __name__ == "__main__":
