@@ -14,6 +14,9 @@ Run (about 10 minutes on one loaded core with the defaults):
 
     python examples/train_ppo_filter.py --steps 20000 --out results/safe_rl
     python examples/train_ppo_filter.py --algos ppo sac --steps 10000   # SAC too
+    python examples/train_ppo_filter.py --env ocbf_gym/UnicycleCrowd-v0 \
+        --env-kwargs '{"n_agents": 20}' --filters none gocbf:8 --backend ipopt \
+        --steps 8192 --eval-episodes 10 --out results/safe_rl_crowd   # the crowd
 """
 
 from __future__ import annotations
@@ -107,7 +110,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--out", default="results/safe_rl")
     parser.add_argument("--backend", default=None, help="filter MPC backend (default: MPC's)")
+    parser.add_argument("--env", default=ENV_ID, help=f"Gymnasium id (default {ENV_ID})")
+    parser.add_argument(
+        "--env-kwargs",
+        default=None,
+        help="gym.make keyword arguments as JSON (default for the double integrator: "
+        '{"start_noise": 0.5}), e.g. \'{"n_agents": 20}\' for UnicycleCrowd-v0',
+    )
     args = parser.parse_args(argv)
+    env_kwargs = (
+        json.loads(args.env_kwargs) if args.env_kwargs else (ENV_KW if args.env == ENV_ID else {})
+    )
     torch.set_num_threads(1)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -117,14 +130,14 @@ def main(argv: list[str] | None = None) -> int:
             form, horizon = parse_filter(spec)
             print(f"== {algo} with filter {spec}, {args.steps} steps", flush=True)
             res = train(
-                ENV_ID,
+                args.env,
                 algo=algo,
                 form=form,
                 horizon=horizon,
                 backend=args.backend,
                 steps=args.steps,
                 seed=args.seed,
-                env_kwargs=ENV_KW,
+                env_kwargs=env_kwargs,
                 eval_episodes=args.eval_episodes,
             )
             print(f"   {res.summary()}", flush=True)
