@@ -20,7 +20,7 @@ from ._common import (
     check_render_mode,
     input_space,
 )
-from .rendering import PlanarRenderer
+from .rendering import PlanarRenderer, PlanarRenderMixin
 
 __all__ = ["DoubleIntegratorEnv"]
 
@@ -29,7 +29,7 @@ DEFAULT_GOAL = (0.0, 0.0)
 DEFAULT_OBSTACLES = ((-2.0, -2.25, 1.5),)
 
 
-class DoubleIntegratorEnv(gym.Env):
+class DoubleIntegratorEnv(PlanarRenderMixin, gym.Env):
     """A point robot with double-integrator dynamics goes to a goal around circular obstacles.
 
     This is the set-up of Sec. 5.1 of the paper (and of the code of its ref. [30]) by default.
@@ -259,13 +259,3 @@ class DoubleIntegratorEnv(gym.Env):
             title=f"t = {self._steps * self.system.dt:.1f} s",
         )
         return frame if self.render_mode == "rgb_array" else None
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-
-    def __getstate__(self) -> dict:
-        state = self.__dict__.copy()
-        state["_renderer"] = None
-        return state

@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["PlanarRenderer", "require_matplotlib"]
+__all__ = ["PlanarRenderMixin", "PlanarRenderer", "require_matplotlib"]
 
 
 def require_matplotlib():
@@ -89,3 +89,23 @@ class PlanarRenderer:
 
     def close(self) -> None:
         self._plt.close(self.fig)
+
+
+class PlanarRenderMixin:
+    """``close`` and pickling for an env that draws with a :class:`PlanarRenderer`.
+
+    The env keeps its renderer in ``self._renderer`` (None until the first ``render``); closing
+    releases the figure, and a pickled env carries no figure.
+    """
+
+    _renderer: PlanarRenderer | None = None
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_renderer"] = None
+        return state

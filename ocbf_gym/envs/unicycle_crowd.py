@@ -11,7 +11,7 @@ from gymnasium import spaces
 
 from ..spec import ControlSpec, QuadraticCost
 from ._common import check_action
-from .rendering import PlanarRenderer
+from .rendering import PlanarRenderer, PlanarRenderMixin
 from .unicycle_world import (
     BOUNDS_TOLERANCE,
     OTHER_INPUT,
@@ -27,7 +27,7 @@ DEFAULT_START = (-1.2, -1.2, 0.0)
 DEFAULT_GOAL = (0.9, 0.9, 1.5, 1.5)
 
 
-class UnicycleCrowdEnv(gym.Env):
+class UnicycleCrowdEnv(PlanarRenderMixin, gym.Env):
     """An ego unicycle reaches a goal rectangle among ``n_agents`` agents moving on circles.
 
     The set-up of Sec. 5.3 / Fig. 9 of the paper: the ego agent (yellow in Fig. 9) starts at
@@ -278,13 +278,3 @@ class UnicycleCrowdEnv(gym.Env):
             start=self.start[:2],
             title=f"step {self._steps}",
         )
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-
-    def __getstate__(self) -> dict:
-        state = self.__dict__.copy()
-        state["_renderer"] = None
-        return state

@@ -22,13 +22,13 @@ from pettingzoo import ParallelEnv
 
 from ..spec import ControlSpec, QuadraticCost
 from ._common import check_action
-from .rendering import PlanarRenderer
+from .rendering import PlanarRenderer, PlanarRenderMixin
 from .unicycle_world import BOUNDS_TOLERANCE, UnicycleWorld, in_rect, neighbour_block, step_poses
 
 __all__ = ["UnicycleSwarmEnv", "env", "parallel_env"]
 
 
-class UnicycleSwarmEnv(ParallelEnv):
+class UnicycleSwarmEnv(PlanarRenderMixin, ParallelEnv):
     """``n_agents`` unicycles (Eq. 25) each drive to their own goal rectangle without collisions.
 
     **Agents**: ``possible_agents = ["agent_0", ..., "agent_{n-1}"]`` (set in ``__init__``);
@@ -311,16 +311,6 @@ class UnicycleSwarmEnv(ParallelEnv):
             goal_box=tuple(self._goals[first]),
             title=f"step {self._steps}",
         )
-
-    def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-
-    def __getstate__(self) -> dict:
-        state = self.__dict__.copy()
-        state["_renderer"] = None
-        return state
 
 
 def parallel_env(**kwargs: Any) -> UnicycleSwarmEnv:
