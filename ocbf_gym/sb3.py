@@ -62,7 +62,7 @@ def make_safe_env(
         env = SafetyFilter(env, form=form, horizon=horizon, **(filter_kwargs or {}))
     env = SafetyMetrics(env)
     if rescale:
-        env = gym.wrappers.RescaleAction(env, -1.0, 1.0)
+        env = gym.wrappers.RescaleAction(env, np.float32(-1.0), np.float32(1.0))
     if monitor:
         env = Monitor(env, filename=monitor_file, info_keywords=METRIC_KEYS)
     return env
