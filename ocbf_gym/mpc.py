@@ -800,13 +800,6 @@ class MPC:
             kkt_error=kkt,
         )
 
-    def _make_solution(self, w, p, status, solver_ok, iterations, elapsed) -> MPCSolution:
-        """Solution of a point ``w`` from the reference backend (kept for subclasses)."""
-        self._post.eval(np.asarray(w, dtype=float), p, None, None)
-        return self._solution(
-            w, p, status, solver_ok, iterations, elapsed, self._post, self.backend, float("nan")
-        )
-
     def _split_extra(self, w: np.ndarray) -> dict[str, np.ndarray]:
         out, start = {}, 0
         e = w[self._idx_e]
