@@ -232,8 +232,11 @@ class GeneratedSource:
     cc: str
 
 
-def generate_source(fn: ca.Function) -> GeneratedSource | None:
+def generate_source(fn: ca.Function, *extra: ca.Function) -> GeneratedSource | None:
     """Generate ``fn``'s C code (in memory, ~10-30 ms) and name its library in the cache.
+
+    ``extra`` functions go into the same library (load them with
+    ``casadi.external(f.name(), str(src.lib))``); their names must differ from ``fn``'s.
 
     Returns None (with a warning) when no C compiler is available.
     """
@@ -251,7 +254,8 @@ def generate_source(fn: ca.Function) -> GeneratedSource | None:
         try:
             os.chdir(tmp)
             gen = ca.CodeGenerator(f"{name}.c", {"with_header": False})
-            gen.add(fn)
+            for f in (fn, *extra):
+                gen.add(f)
             gen.generate()
         finally:
             os.chdir(cwd)

@@ -196,6 +196,8 @@ class MPCController:
             (action, state): action (n_u,) or (n_envs, n_u), float32 like the action space.
         """
         obs = np.asarray(observation, dtype=float)
+        if obs.ndim == 1 and episode_start is None:  # the common call, kept short
+            return self.act(obs).astype(np.float32), state
         single = obs.ndim == 1
         batch = obs[None] if single else obs
         starts = (
@@ -229,7 +231,7 @@ class MPCController:
                 sol, self.spec, inputs.x0, use_plan=self.fallback == "previous_plan"
             )
             self.n_fallbacks += 1
-        sol = dataclasses.replace(sol, fallback=how, applied=np.asarray(applied, dtype=float))
+        sol = sol.annotated(how, np.asarray(applied, dtype=float))
         self.last_solution = sol
         return sol.applied
 

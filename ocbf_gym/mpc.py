@@ -121,6 +121,17 @@ class MPCSolution:
     lam_x: np.ndarray | None = field(default=None, repr=False)  # bound multipliers (n_w,)
     lam_g: np.ndarray | None = field(default=None, repr=False)  # constraint multipliers
 
+    def annotated(self, fallback: str | None, applied: np.ndarray) -> MPCSolution:
+        """This solution with ``fallback`` and ``applied`` set by the controller that used it.
+
+        Controllers call it on the solution :meth:`MPC.solve` just returned (a fresh object
+        nobody else holds), so it fills the two fields in place instead of copying the other
+        twenty (``dataclasses.replace`` costs ~5 us, a tenth of a fast solve).
+        """
+        object.__setattr__(self, "fallback", fallback)
+        object.__setattr__(self, "applied", applied)
+        return self
+
     @property
     def gamma(self) -> np.ndarray | None:
         """gamma_k of OCBF, (n_barriers, N), else None."""
@@ -326,6 +337,7 @@ class MPC:
             [np.arange(s + nu + nv + ne, s + nu + nv + ne + nx) for s in self._stage_slices]
         ).reshape(N, nx)
         self._shift_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._x_bounds = (self._lbw[self._idx_x[0]], self._ubw[self._idx_x[0]])
         # rows of stage k+1 feed stage k's dual guess; only when every stage has the same rows
         rows = [nx + n for n in ng_stage]
         if len(set(rows)) == 1:
@@ -340,6 +352,7 @@ class MPC:
         self._reference = None  # the fallback IPOPT solver, built on first use
         self._fast = None  # NLPBuffer of the fast backend
         self._verify = None  # interpreted twin of a generated solver, during verification
+        self._verify_post = None  # interpreted twin of the generated check function
         self._verify_left = 0
         self._codegen_src = None  # generated source awaiting compilation ("-c" backends)
         self._compile_job = None
@@ -383,11 +396,14 @@ class MPC:
         kkt = ca.fmax(ca.mmax(ca.fabs(grad_l)) / scale_d, ca.mmax(ca.vertcat(*comp)) / scale_c)
         max_viol = ca.mmax(ca.vertcat(*viol))
         fn = ca.Function(
-            "post",
+            "mpc_post",
             [wv, pv, lam_x, lam_g],
             [J, ca.fmax(max_viol, 0), kkt, ca.vec(hmat.T)],
         )
         self._post_fn = fn
+        return self._post_buffer(fn)
+
+    def _post_buffer(self, fn: ca.Function) -> _PostBuffer:
         return _PostBuffer(fn, self._n_w, self._n_p, self._n_g, self._nb * (self.horizon + 1))
 
     def _make_reference(self, options: dict[str, Any] | None) -> ca.Function:
@@ -433,7 +449,9 @@ class MPC:
         self._solver = interp
         self._fast = _backends.NLPBuffer(interp, *bounds)
         if self.backend.endswith("-c"):
-            src = _backends.generate_source(interp)
+            # the check function goes into the same library: compiled, it takes ~1 us
+            # instead of ~8 us in CasADi's virtual machine
+            src = _backends.generate_source(interp, self._post_fn)
             if src is None:
                 self.backend_impl = "interpreted (no C compiler)"
                 return
@@ -450,8 +468,10 @@ class MPC:
             self.backend_impl = "interpreted"
             return
         bounds = (self._lbw, self._ubw, self._lbg, self._ubg)
-        self._verify = self._fast  # the interpreted twin checks the first solves
+        self._verify = self._fast  # the interpreted twins check the first solves
         self._fast = _backends.NLPBuffer(ext, *bounds, has_stats=False)
+        self._verify_post = self._post
+        self._post = self._post_buffer(ca.external(self._post_fn.name(), str(src.lib)))
         self._verify_left = VERIFY_SOLVES
         self.backend_impl = "generated"
 
@@ -573,11 +593,11 @@ class MPC:
         out = w[src]
         if len(ext):
             idx_x = self._idx_x
-            lo, hi = self._lbw[idx_x[0]], self._ubw[idx_x[0]]
+            lo, hi = self._x_bounds
             tail, u_last = w[idx_x[-1]], w[self._idx_u[-1]]
             step = self.spec.system.step
             for k in ext:
-                tail = np.clip(step(tail, u_last), lo, hi)
+                tail = np.minimum(np.maximum(step(tail, u_last), lo), hi)
                 out[idx_x[k]] = tail
         return out
 
@@ -717,21 +737,34 @@ class MPC:
         got = self._fast.x
         err = float(np.max(np.abs(got - twin.x), initial=0.0))
         scale = 1.0 + float(np.max(np.abs(twin.x), initial=0.0))
-        if not (err <= 1e-6 * scale):
+        post_err = self._post_disagreement(twin.x, p, twin.lam_x, twin.lam_g)
+        if not (err <= 1e-6 * scale and post_err <= 1e-9):
+            what = "solver" if not (err <= 1e-6 * scale) else "check function"
             warnings.warn(
-                f"generated solver of backend {self.backend!r} disagrees with the interpreted "
-                f"one (max difference {err:.3g}); using the interpreted solver",
+                f"generated {what} of backend {self.backend!r} disagrees with the interpreted "
+                f"one (max difference {max(err, post_err):.3g}); using the interpreted code",
                 RuntimeWarning,
                 stacklevel=4,
             )
-            self._fast = twin
-            self._verify = None
+            self._fast, self._post = twin, self._verify_post
+            self._verify = self._verify_post = None
             self._verify_left = 0
             self.backend_impl = "interpreted (generated rejected)"
             return twin_result
         if self._verify_left == 0:
-            self._verify = None
+            self._verify = self._verify_post = None
         return None
+
+    def _post_disagreement(self, w, p, lam_x, lam_g) -> float:
+        """Largest relative difference of the generated and interpreted check functions."""
+        gen, twin = self._post, self._verify_post
+        for post in (gen, twin):
+            post.eval(w, p, lam_x, lam_g)
+        diff = 0.0
+        for a, b in ((gen.f, twin.f), (gen.viol, twin.viol), (gen.kkt, twin.kkt), (gen.h, twin.h)):
+            scale = 1.0 + float(np.max(np.abs(b), initial=0.0))
+            diff = max(diff, float(np.max(np.abs(a - b), initial=0.0)) / scale)
+        return diff if np.isfinite(diff) else float("inf")
 
     def _get_reference(self) -> ca.Function:
         if self._reference is None:

@@ -193,7 +193,7 @@ class SafetyFilterController:
         else:
             applied, how = mem.fallback(sol, self.spec, inputs.x0)
         applied = np.asarray(applied, dtype=float)
-        sol = dataclasses.replace(sol, fallback=how, applied=applied)
+        sol = sol.annotated(how, applied)
         correction = float(np.linalg.norm(applied - u_clip))
         relative = float(np.max(np.abs(applied - u_clip) / (sys.u_ub - sys.u_lb), initial=0.0))
         result = FilterResult(

@@ -8,6 +8,7 @@ it, never from constants copied out of an environment.
 
 from __future__ import annotations
 
+import functools
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -100,6 +101,10 @@ class SliceDecoder(ObservationDecoder):
     n_barriers: int
     n_params: int
 
+    @functools.cached_property
+    def _ref_index(self) -> np.ndarray:
+        return np.asarray(self.reference_indices, dtype=np.intp)
+
     def decode(self, obs: np.ndarray, horizon: int) -> MPCInputs:
         obs = np.asarray(obs, dtype=float).ravel()
         n_ref = len(self.reference_indices)
@@ -108,7 +113,7 @@ class SliceDecoder(ObservationDecoder):
             raise ValueError(f"observation of shape {obs.shape}, expected ({expected},)")
         x0 = obs[: self.n_x].copy()
         x_ref = np.zeros(self.n_x)
-        x_ref[list(self.reference_indices)] = obs[self.n_x : self.n_x + n_ref]
+        x_ref[self._ref_index] = obs[self.n_x : self.n_x + n_ref]
         params = obs[self.n_x + n_ref :].reshape(self.n_barriers, 1, self.n_params)
         return MPCInputs(x0, x_ref, np.repeat(params, horizon + 1, axis=1))
 

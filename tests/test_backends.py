@@ -188,6 +188,32 @@ def test_generated_solver_is_checked_against_interpreted():
     assert sol.success and np.max(np.abs(sol.x - ref.x)) <= 1e-6
 
 
+def test_generated_check_function_is_checked_against_interpreted():
+    """The compiled check (cost, violation, KKT, h) is verified too; a wrong one is dropped."""
+    import casadi as ca
+
+    env = _env()
+    spec = env.unwrapped.control_spec()
+    mpc = MPC(spec, forms.DCBF(0.1), 8, backend="sqp-qrqp-c")
+    if not mpc.wait_for_codegen():
+        pytest.skip(f"no generated solver: {mpc.backend_impl}")
+    assert mpc._post.fn.class_name() == "External"  # the check runs compiled
+    # a 'compiled' check whose barrier values are off by 1e-3 must be caught
+    w, p = ca.SX.sym("w", mpc._n_w), ca.SX.sym("p", mpc._n_p)
+    lx, lg = ca.SX.sym("lx", mpc._n_w), ca.SX.sym("lg", mpc._n_g)
+    J, viol, kkt, h = mpc._post_fn(w, p, lx, lg)
+    lying = ca.Function("lying", [w, p, lx, lg], [J, viol, kkt, h + 1e-3])
+    mpc._post = mpc._post_buffer(lying)
+    obs, _ = env.reset(seed=0)
+    inputs = spec.decoder.decode(obs, 8)
+    with pytest.warns(RuntimeWarning, match="check function .* disagrees"):
+        sol = mpc.solve(inputs.x0, inputs.x_ref, inputs.barrier_params)
+    assert mpc._post.fn.name() == "mpc_post" and mpc._post.fn.class_name() != "External"
+    assert mpc.backend_impl.startswith("interpreted")
+    assert sol.success and np.isfinite(sol.kkt_error) and sol.kkt_error <= 1e-6
+    np.testing.assert_allclose(sol.h, mpc._h_fn(sol.w, mpc._post.p).full(), atol=1e-12)
+
+
 class _SoftSpeedCap(StageTerm):
     """A stage term with a slack: |v_x(k+1)| <= 0.5 + e_k, e_k >= 0, cost 10 e_k^2."""
 
