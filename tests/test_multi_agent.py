@@ -40,6 +40,7 @@ def test_run_writes_tables_and_resumes(tmp_path):
         "anova_distance.md",
         "anova_distance.csv",
         "fig9.png",
+        "fig10.csv",
         "results.jsonl",
     ):
         assert (out / name).exists(), name
@@ -86,6 +87,34 @@ def test_table1_rows_and_anova_from_records():
     t = tabs[20]
     assert t.df_between == 3 and t.df_within == (8 + 7 + 6 + 5) - 4
     assert t.p_value < 1e-6  # means 10 steps apart with unit noise
+
+
+def test_change_rates_of_fig10(tmp_path):
+    """(SR_n - SR_20) / SR_20 per method, from records and from the paper's Table 1."""
+    from ocbf_gym.evaluation import summarize_by
+
+    methods = list(multi_agent.METHODS)
+    extra = {"time": 100.0, "path_length": 3.5, "infeasible_steps": 0, "interventions": 0}
+    recs = [
+        {"method": m, "n_agents": n, "seed": s, "success": s < k, "collision": s >= k, **extra}
+        for m in methods[:2]
+        for n, k in ((20, 8), (30, 6), (50, 0))
+        for s in range(10)
+    ]
+    summ = summarize_by(recs, ("method", "n_agents"))
+    rates = multi_agent.change_rates(summ, methods, (20, 30, 50))
+    assert rates[methods[0]] == pytest.approx([0.0, -0.25, -1.0])
+    assert rates[methods[2]] == [None, None, None]  # no records: no rate, never a made-up 0
+    paper = multi_agent.paper_change_rates(methods, (20, 30, 40, 50))
+    # GOCBF s0 = 0.01: 98 % -> 97 / 94 / 97 %; ODCBF gamma = 0.1 at 50 agents is illegible
+    assert paper["MPC-GOCBF s0=0.01"] == pytest.approx([0.0, -1 / 98, -4 / 98, -1 / 98])
+    assert paper["MPC-ODCBF gamma=0.1"][3] is None
+    pytest.importorskip("matplotlib")
+    with pytest.raises(ValueError, match="one change rate per crowd size"):
+        multi_agent.figure10(tmp_path / "fig10.png", rates, paper, (20, 30, 50))
+    paper = multi_agent.paper_change_rates(methods, (20, 30, 50))
+    multi_agent.figure10(tmp_path / "fig10.png", rates, paper, (20, 30, 50))
+    assert (tmp_path / "fig10.png").stat().st_size > 0
 
 
 # ------------------------------------------------------------------ safety filters

@@ -23,7 +23,10 @@ SECTIONS: dict[str, tuple[str, str]] = {
     ),
     "feasibility": ("ocbf_gym.experiments.feasibility", "Sec. 5.2 (1): triple integrator, Fig. 7"),
     "acc": ("ocbf_gym.experiments.acc", "Sec. 5.2 (2): adaptive cruise control, Fig. 8"),
-    "multi-agent": ("ocbf_gym.experiments.multi_agent", "Sec. 5.3: unicycle crowd, Tables 1-3"),
+    "multi-agent": (
+        "ocbf_gym.experiments.multi_agent",
+        "Sec. 5.3: unicycle crowd, Tables 1-3, Figs. 9-10",
+    ),
 }
 
 

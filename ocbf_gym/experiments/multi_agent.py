@@ -1,4 +1,4 @@
-"""Sec. 5.3: collision avoidance among multiple agents, Table 1, Tables 2-3 and Fig. 9.
+"""Sec. 5.3: collision avoidance among multiple agents, Table 1, Tables 2-3 and Figs. 9-10.
 
 MPC-ODCBF (gamma = 0.1, 0.9) and MPC-GOCBF (S_0 = 0.01, 0.05) drive the ego agent of
 ``ocbf_gym/UnicycleCrowd-v0`` through crowds of 20, 30, 40 and 50 agents, 100 episodes each
@@ -10,6 +10,9 @@ with the *same* seeds for every method (a paired comparison).  Writes under ``ou
 - ``anova_time.*`` / ``anova_distance.*``: one-way ANOVA across the four methods per crowd
   size, as Tables 2-3;
 - ``fig9.png``: a snapshot of an episode and the ego's trajectory, as Fig. 9;
+- ``fig10.png`` / ``fig10.csv``: the change rate of each method's success rate from the
+  smallest crowd to the larger ones, (SR_n - SR_20) / SR_20, as Fig. 10, with the paper's
+  (computed from its Table 1) beside ours;
 - ``summary.md``: all of the above with the paper's numbers beside ours and the wall time.
 
 Controller choices (the paper gives none for this section): horizon N = 8 (0.8 s), the env's
@@ -33,7 +36,17 @@ import numpy as np
 
 from ..evaluation import Method, one_way_anova, summarize_by, sweep
 
-__all__ = ["ENV_ID", "HORIZON", "METHODS", "N_AGENTS", "PAPER_TABLE1", "run"]
+__all__ = [
+    "ENV_ID",
+    "HORIZON",
+    "METHODS",
+    "N_AGENTS",
+    "PAPER_TABLE1",
+    "change_rates",
+    "figure10",
+    "paper_change_rates",
+    "run",
+]
 
 ENV_ID = "ocbf_gym/UnicycleCrowd-v0"
 HORIZON = 8
@@ -83,6 +96,10 @@ def _ms(mean: float, std: float, digits: int = 2) -> str:
     if mean is None or not np.isfinite(mean):
         return "-"
     return f"{mean:.{digits}f}/{std:.{digits}f}"
+
+
+def _signed_pct(v: float | None) -> str:
+    return "-" if v is None or not np.isfinite(v) else f"{100 * v:+.1f}%"
 
 
 def _pct(v: float | None) -> str:
@@ -234,6 +251,76 @@ def figure9(
     return {"steps": len(traj) - 1, "goal_reached": bool(info["goal_reached"])}
 
 
+def change_rates(
+    summ: dict, methods: Sequence[str], n_agents: Sequence[int]
+) -> dict[str, list[float | None]]:
+    """Fig. 10: per method, (SR_n - SR_base) / SR_base for every n of ``n_agents``.
+
+    ``summ`` is :func:`~ocbf_gym.evaluation.summarize_by` over ("method", "n_agents"); the
+    base is the first crowd size (20 in the paper).  None where a rate is missing or the base
+    rate is 0.
+    """
+    out: dict[str, list[float | None]] = {}
+    for m in methods:
+        rates = [summ.get((m, n), {}).get("success_rate") for n in n_agents]
+        base = rates[0] if rates else None
+        out[m] = [
+            None if (r is None or base is None or base == 0) else (r - base) / base for r in rates
+        ]
+    return out
+
+
+def paper_change_rates(
+    methods: Sequence[str], n_agents: Sequence[int]
+) -> dict[str, list[float | None]]:
+    """The change rates of Fig. 10 computed from the paper's Table 1 (None where illegible)."""
+    summ = {}
+    for m in methods:
+        paper = PAPER_TABLE1.get(m, {}).get("success")
+        for n in n_agents:
+            if paper is not None and n in N_AGENTS and paper[N_AGENTS.index(n)] is not None:
+                summ[(m, n)] = {"success_rate": paper[N_AGENTS.index(n)]}
+    return change_rates(summ, methods, n_agents)
+
+
+def figure10(
+    path: Path,
+    ours: dict[str, list[float | None]],
+    paper: dict[str, list[float | None]],
+    n_agents: Sequence[int],
+) -> None:
+    """Fig. 10: grouped bars of the change rates [%], ours (solid) and the paper's (hatched)."""
+    from ..envs.rendering import require_matplotlib
+
+    for name, rates in (("ours", ours), ("paper", paper)):
+        bad = {m: len(v) for m, v in rates.items() if len(v) != len(n_agents)}
+        if bad:
+            raise ValueError(
+                f"{name}: one change rate per crowd size {tuple(n_agents)} expected, got "
+                f"lengths {bad}"
+            )
+    plt = require_matplotlib()
+    base, *sizes = list(n_agents)
+    methods = list(ours)
+    width = 0.8 / max(1, len(methods))
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+    for ax, rates, title in ((axes[0], ours, "ours"), (axes[1], paper, "paper (its Table 1)")):
+        for i, m in enumerate(methods):
+            row = rates.get(m, [None] * len(n_agents))[1:]
+            vals = [np.nan if v is None else 100 * v for v in row]
+            x = np.arange(len(sizes)) + (i - (len(methods) - 1) / 2) * width
+            ax.bar(x, vals, width, label=m, hatch=None if title == "ours" else "//")
+        ax.axhline(0, color="k", lw=0.8)
+        ax.set_xticks(np.arange(len(sizes)), [f"N = {n}" for n in sizes])
+        ax.set_title(f"{title}: change of success rate vs N = {base}")
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].set_ylabel("change rate [%]")
+    axes[1].legend(fontsize=8, loc="lower left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def run(
     out_dir: Path,
     *,
@@ -316,6 +403,29 @@ def run(
         fig_info = figure9(out_dir / "fig9.png", n_agents=sizes[0])
     except ImportError as exc:  # matplotlib missing
         fig_info = {"error": str(exc)}
+    ours_cr = change_rates(summ, methods, sizes)
+    paper_cr = paper_change_rates(methods, sizes)
+    cr_header = ["method", *[f"N = {n}" for n in sizes[1:]]]
+    cr_rows = []
+    for m, o in ours_cr.items():
+        pairs = zip(o, paper_cr[m], strict=True)
+        cells = [f"{_signed_pct(a)} ({_signed_pct(b)})" for a, b in pairs]
+        cr_rows.append([m, *cells[1:]])
+    _write_csv(
+        out_dir / "fig10.csv",
+        ["method", "n_agents", "change_rate", "paper_change_rate"],
+        [
+            [m, n, ours_cr[m][i], paper_cr[m][i]]
+            for m in methods
+            for i, n in enumerate(sizes)
+            if i > 0
+        ],
+    )
+    if len(sizes) > 1:
+        try:
+            figure10(out_dir / "fig10.png", ours_cr, paper_cr, sizes)
+        except ImportError:  # matplotlib missing: the table and csv still say it
+            pass
     errors = sum(1 for r in records if r.get("error"))
     backends: dict[str, int] = {}
     for r in records:
@@ -324,7 +434,7 @@ def run(
     st = [r["solve_time_median"] for r in records if r.get("solve_time_median") is not None]
     p95 = [r["solve_time_p95"] for r in records if r.get("solve_time_p95") is not None]
     lines = [
-        "# Sec. 5.3: collision avoidance among multi-agents (Table 1-3, Fig. 9)",
+        "# Sec. 5.3: collision avoidance among multi-agents (Tables 1-3, Figs. 9-10)",
         "",
         f"{len(records)} episodes ({n_ep} per method and crowd size, seeds 0..{n_ep - 1}, the "
         f"same for every method); {res.n_run} run now, {res.n_skipped} read back from "
@@ -377,6 +487,12 @@ def run(
         *anova_md,
         "",
         f"![Fig. 9](fig9.png) {fig_info}",
+        "",
+        f"## Fig. 10: change rate of the success rate vs N = {sizes[0]}, ours (paper)",
+        "",
+        _md_table(cr_header, cr_rows) if len(sizes) > 1 else "(one crowd size only)",
+        "",
+        "![Fig. 10](fig10.png)" if len(sizes) > 1 else "",
         "",
     ]
     summary = out_dir / "summary.md"
