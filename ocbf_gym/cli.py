@@ -31,12 +31,19 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         get_section(name)  # fail fast on a bad name, before any long run
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    index = []
+    index, failed = [], []
     for name in names:
         t0 = time.perf_counter()
         print(f"== {name}: {SECTIONS[name][1]}", flush=True)
         extra = {"episodes": args.episodes} if args.episodes and name == "multi-agent" else {}
-        summary = get_section(name)(out / name, quick=args.quick, jobs=args.jobs, **extra)
+        try:
+            summary = get_section(name)(out / name, quick=args.quick, jobs=args.jobs, **extra)
+        except Exception as exc:  # report, go on with the other sections, exit non-zero
+            dt = time.perf_counter() - t0
+            print(f"   FAILED after {dt:.1f} s: {type(exc).__name__}: {exc}", flush=True)
+            failed.append(name)
+            index.append(f"- {name} ({SECTIONS[name][1]}): **failed**: {exc}")
+            continue
         dt = time.perf_counter() - t0
         print(f"   done in {dt:.1f} s -> {summary}", flush=True)
         index.append(
@@ -44,6 +51,9 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         )
     (out / "index.md").write_text("# ocbf-gym reproduce\n\n" + "\n".join(index) + "\n")
     print(f"index: {out / 'index.md'}")
+    if failed:
+        print(f"failed sections: {', '.join(failed)}", file=sys.stderr)
+        return 1
     return 0
 
 

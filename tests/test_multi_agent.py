@@ -58,6 +58,31 @@ def test_run_writes_tables_and_resumes(tmp_path):
     assert len(load_results(out / "results.jsonl")) == 8  # nothing ran twice
 
 
+def test_errored_episodes_are_retried_and_all_errors_raise(tmp_path):
+    """A results file poisoned by a broken run: reported loudly, and re-run by default."""
+    import json
+
+    pytest.importorskip("matplotlib")
+    pytest.importorskip("scipy")
+    out = tmp_path / "ma"
+    kw = {"episodes": 1, "n_agents": (4,), "executor": "serial", "progress": False}
+    multi_agent.run(out, **kw)
+    path = out / "results.jsonl"
+    recs = [json.loads(line) for line in path.read_text().splitlines()]
+    good = [r["success"] for r in recs]
+    path.write_text(
+        "".join(json.dumps({**r, "success": False, "error": "ImportError: x"}) + "\n" for r in recs)
+    )
+    with pytest.raises(RuntimeError, match="all 4 episodes errored"):
+        multi_agent.run(out, retry_errors=False, **kw)
+    assert "4 episodes errored" in (out / "summary.md").read_text()
+    multi_agent.run(out, **kw)  # retry_errors=True by default: the 4 episodes run again
+    latest = {r["key"]: r for r in load_results(path)}
+    assert len(latest) == 4 and not any(r.get("error") for r in latest.values())
+    assert sorted(r["success"] for r in latest.values()) == sorted(good)
+    assert "errored**" not in (out / "summary.md").read_text()
+
+
 def test_table1_rows_and_anova_from_records():
     pytest.importorskip("scipy")
     rng = np.random.default_rng(0)

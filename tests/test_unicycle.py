@@ -156,6 +156,10 @@ def test_zero_agents_pads_with_dummies():
         ({"start": (-3.0, 0.0, 0.0)}, "outside the arena"),
         ({"agent_radius": 0.0}, "agent_radius"),
         ({"max_episode_steps": 0}, "max_episode_steps"),
+        ({"max_episode_steps": 2.5}, "max_episode_steps"),  # was silently truncated to 2
+        ({"n_nearest": 0}, "n_nearest"),
+        ({"collision_tolerance": -1.0}, "collision_tolerance"),
+        ({"render_mode": "video"}, "render_mode"),
     ],
 )
 def test_constructor_validation(kwargs, match):
@@ -247,6 +251,8 @@ def test_swarm_goals_and_validation():
         unicycle_swarm_v0.parallel_env(n_agents=0)
     with pytest.raises(ValueError, match="start_separation"):
         unicycle_swarm_v0.parallel_env(start_separation=0.1)
+    with pytest.raises(ValueError, match="max_episode_steps"):
+        unicycle_swarm_v0.parallel_env(max_episode_steps=2.5)
 
 
 def test_swarm_mpc_agents_reach_goals():

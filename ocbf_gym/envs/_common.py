@@ -43,6 +43,15 @@ def check_positive_int(name: str, value) -> int:
     return int(value)
 
 
+def check_nonnegative_int(name: str, value) -> int:
+    """``value`` as an int >= 0, or ``ValueError`` naming it."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer, float)):
+        raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
+    if int(value) != value or value < 0:
+        raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
+    return int(value)
+
+
 def check_nonnegative(name: str, value) -> float:
     """``value`` as a finite float >= 0, or ``ValueError`` naming it."""
     if not (np.isfinite(value) and value >= 0):

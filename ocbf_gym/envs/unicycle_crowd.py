@@ -10,7 +10,14 @@ import numpy as np
 from gymnasium import spaces
 
 from ..spec import ControlSpec, QuadraticCost
-from ._common import check_action
+from ._common import (
+    check_action,
+    check_nonnegative,
+    check_nonnegative_int,
+    check_positive_int,
+    check_render_mode,
+    input_space,
+)
 from .rendering import PlanarRenderer, PlanarRenderMixin
 from .unicycle_world import (
     BOUNDS_TOLERANCE,
@@ -127,9 +134,7 @@ class UnicycleCrowdEnv(PlanarRenderMixin, gym.Env):
         collision_tolerance: float = 1e-6,
         render_mode: str | None = None,
     ) -> None:
-        if isinstance(n_agents, bool) or int(n_agents) != n_agents or n_agents < 0:
-            raise ValueError(f"n_agents must be an integer >= 0, got {n_agents!r}")
-        self.n_agents = int(n_agents)
+        self.n_agents = check_nonnegative_int("n_agents", n_agents)
         self.world = UnicycleWorld(arena_half_width, agent_radius, dt, v_max, omega_max, n_nearest)
         self.system = self.world.system
         self.start = self.world.check_pose("start", start)
@@ -142,29 +147,17 @@ class UnicycleCrowdEnv(PlanarRenderMixin, gym.Env):
                 f"other_input must be 2 finite numbers (v, omega), got {other_input!r}"
             )
         self.other_input = oi
-        if isinstance(max_episode_steps, bool) or int(max_episode_steps) < 1:
-            raise ValueError(
-                f"max_episode_steps must be an integer >= 1, got {max_episode_steps!r}"
-            )
-        self.max_episode_steps = int(max_episode_steps)
+        self.max_episode_steps = check_positive_int("max_episode_steps", max_episode_steps)
         if not (np.isfinite(spawn_clearance) and spawn_clearance >= self.world.d_safe):
             raise ValueError(
                 f"spawn_clearance must be >= d_safe = {self.world.d_safe} m, "
                 f"got {spawn_clearance!r}"
             )
         self.spawn_clearance = float(spawn_clearance)
-        if not (np.isfinite(collision_tolerance) and collision_tolerance >= 0):
-            raise ValueError(f"collision_tolerance must be >= 0, got {collision_tolerance!r}")
-        self.collision_tolerance = float(collision_tolerance)
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode {render_mode!r} not in {self.metadata['render_modes']}")
-        self.render_mode = render_mode
+        self.collision_tolerance = check_nonnegative("collision_tolerance", collision_tolerance)
+        self.render_mode = check_render_mode(render_mode, self.metadata)
 
-        self.action_space = spaces.Box(
-            self.system.u_lb.astype(np.float32),
-            self.system.u_ub.astype(np.float32),
-            dtype=np.float32,
-        )
+        self.action_space = input_space(self.system)
         self.observation_space = spaces.Box(
             -np.inf, np.inf, (self.world.decoder.obs_size,), dtype=np.float64
         )

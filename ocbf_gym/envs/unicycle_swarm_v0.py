@@ -21,7 +21,13 @@ from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
 from ..spec import ControlSpec, QuadraticCost
-from ._common import check_action
+from ._common import (
+    check_action,
+    check_nonnegative,
+    check_positive_int,
+    check_render_mode,
+    input_space,
+)
 from .rendering import PlanarRenderer, PlanarRenderMixin
 from .unicycle_world import BOUNDS_TOLERANCE, UnicycleWorld, in_rect, neighbour_block, step_poses
 
@@ -100,9 +106,7 @@ class UnicycleSwarmEnv(PlanarRenderMixin, ParallelEnv):
         collision_tolerance: float = 1e-6,
         render_mode: str | None = None,
     ) -> None:
-        if isinstance(n_agents, bool) or int(n_agents) != n_agents or n_agents < 1:
-            raise ValueError(f"n_agents must be an integer >= 1, got {n_agents!r}")
-        self.n_agents = int(n_agents)
+        self.n_agents = check_positive_int("n_agents", n_agents)
         self.world = UnicycleWorld(arena_half_width, agent_radius, dt, v_max, omega_max, n_nearest)
         self.system = self.world.system
         a = self.world.arena_half_width
@@ -115,31 +119,16 @@ class UnicycleSwarmEnv(PlanarRenderMixin, ParallelEnv):
                 f"start_separation must exceed d_safe = {self.world.d_safe} m, got "
                 f"{start_separation!r}"
             )
-        if isinstance(max_episode_steps, bool) or int(max_episode_steps) < 1:
-            raise ValueError(
-                f"max_episode_steps must be an integer >= 1, got {max_episode_steps!r}"
-            )
-        if not (np.isfinite(collision_tolerance) and collision_tolerance >= 0):
-            raise ValueError(f"collision_tolerance must be >= 0, got {collision_tolerance!r}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode {render_mode!r} not in {self.metadata['render_modes']}")
         self.goal_size = float(goal_size)
         self.min_goal_distance = float(min_goal_distance)
         self.start_separation = float(start_separation)
-        self.max_episode_steps = int(max_episode_steps)
-        self.collision_tolerance = float(collision_tolerance)
-        self.render_mode = render_mode
+        self.max_episode_steps = check_positive_int("max_episode_steps", max_episode_steps)
+        self.collision_tolerance = check_nonnegative("collision_tolerance", collision_tolerance)
+        self.render_mode = check_render_mode(render_mode, self.metadata)
         self.possible_agents = [f"agent_{i}" for i in range(self.n_agents)]
         self.agents: list[str] = []
         self._index = {name: i for i, name in enumerate(self.possible_agents)}
-        self._action_spaces = {
-            name: spaces.Box(
-                self.system.u_lb.astype(np.float32),
-                self.system.u_ub.astype(np.float32),
-                dtype=np.float32,
-            )
-            for name in self.possible_agents
-        }
+        self._action_spaces = {name: input_space(self.system) for name in self.possible_agents}
         self._observation_spaces = {
             name: spaces.Box(-np.inf, np.inf, (self.world.decoder.obs_size,), dtype=np.float64)
             for name in self.possible_agents

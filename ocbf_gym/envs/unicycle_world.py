@@ -37,6 +37,7 @@ import numpy as np
 from ..barriers import CircleObstacle
 from ..spec import BackupPolicy, ControlSpec, MPCInputs, ObservationDecoder, QuadraticCost
 from ..systems import Unicycle
+from ._common import check_positive_int
 
 __all__ = [
     "BOUNDS_TOLERANCE",
@@ -215,8 +216,7 @@ class UnicycleWorld:
         ).items():
             if not (np.isfinite(val) and val > 0):
                 raise ValueError(f"{name} must be a positive finite number, got {val!r}")
-        if isinstance(n_nearest, bool) or int(n_nearest) != n_nearest or n_nearest < 1:
-            raise ValueError(f"n_nearest must be an integer >= 1, got {n_nearest!r}")
+        n_nearest = check_positive_int("n_nearest", n_nearest)
         self.arena_half_width = float(arena_half_width)
         self.agent_radius = float(agent_radius)
         self.d_safe = 2.0 * self.agent_radius

@@ -28,6 +28,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -331,8 +332,9 @@ def run(
     executor: str = "process",
     progress: bool = True,
     backend: str | None = "ipopt",
+    retry_errors: bool = True,
 ) -> Path:
-    """Run the Table 1 sweep and write the tables, figure and ``summary.md``.
+    """Run the Table 1 sweep and write the tables, figures and ``summary.md``.
 
     Args:
         out_dir: output directory (created).
@@ -348,9 +350,15 @@ def run(
             back often here), and it is what the README's Table 1 was run with.  Episodes
             already in ``results.jsonl`` are not re-run whatever their backend; each record
             says which one it used.
+        retry_errors: run again the episodes ``results.jsonl`` records with an error (an
+            interrupted or broken earlier run must not poison the tables).
 
     Returns:
         The path of ``summary.md``.
+
+    Raises:
+        RuntimeError: when every episode errored (after writing ``summary.md``, which lists
+            the first error); some errored episodes only warn.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -368,6 +376,7 @@ def run(
         executor=executor,
         jobs=jobs,
         progress=progress,
+        retry_errors=retry_errors,
     )
     wall = time.perf_counter() - t0
     records = res.records
@@ -495,6 +504,19 @@ def run(
         "![Fig. 10](fig10.png)" if len(sizes) > 1 else "",
         "",
     ]
+    failed = [r for r in records if r.get("error")]
+    if failed:
+        lines += ["", f"**{len(failed)} episodes errored**; the first: `{failed[0]['error']}`"]
     summary = out_dir / "summary.md"
     summary.write_text("\n".join(lines))
+    if failed and len(failed) == len(records):
+        raise RuntimeError(
+            f"all {len(records)} episodes errored (first: {failed[0]['error']}); see {summary}"
+        )
+    if failed:
+        warnings.warn(
+            f"{len(failed)} of {len(records)} episodes errored (first: {failed[0]['error']})",
+            RuntimeWarning,
+            stacklevel=2,
+        )
     return summary

@@ -1,0 +1,49 @@
+"""The ``ocbf-gym`` command line: list, reproduce (a real quick section), failure reporting."""
+
+from __future__ import annotations
+
+import pytest
+
+from ocbf_gym import cli, experiments
+
+
+def test_list_names_envs_forms_and_sections(capsys):
+    assert cli.main(["list"]) == 0
+    out = capsys.readouterr().out
+    assert "ocbf_gym/DoubleIntegrator-v0" in out and "gocbf" in out and "multi-agent" in out
+
+
+def test_reproduce_rejects_an_unknown_section_before_running(tmp_path):
+    with pytest.raises(ValueError, match="unknown section 'bogus'"):
+        cli.main(["reproduce", "double-integrator", "bogus", "--out", str(tmp_path)])
+    assert not (tmp_path / "double-integrator").exists()  # nothing ran
+
+
+def test_reproduce_quick_section_writes_summary_and_index(tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    assert cli.main(["reproduce", "double-integrator", "--quick", "--out", str(tmp_path)]) == 0
+    assert (tmp_path / "double-integrator" / "summary.md").exists()
+    index = (tmp_path / "index.md").read_text()
+    assert "[double-integrator](double-integrator/summary.md)" in index
+    assert "done in" in capsys.readouterr().out
+
+
+def test_a_failing_section_is_reported_and_the_others_still_run(tmp_path, monkeypatch, capsys):
+    def broken(out_dir, **kwargs):
+        raise RuntimeError("all 4 episodes errored")
+
+    real = experiments.get_section
+
+    def get_section(name):
+        return broken if name == "acc" else real(name)
+
+    monkeypatch.setattr(cli, "get_section", get_section)
+    pytest.importorskip("matplotlib")
+    code = cli.main(["reproduce", "acc", "double-integrator", "--quick", "--out", str(tmp_path)])
+    assert code == 1
+    captured = capsys.readouterr()
+    assert "FAILED" in captured.out and "all 4 episodes errored" in captured.out
+    assert "failed sections: acc" in captured.err
+    index = (tmp_path / "index.md").read_text()
+    assert "acc" in index and "**failed**" in index
+    assert (tmp_path / "double-integrator" / "summary.md").exists()
