@@ -34,22 +34,22 @@ def check_action(action, space: spaces.Box) -> np.ndarray:
     return arr
 
 
+def _check_int(name: str, value, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer, float)):
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    if int(value) != value or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
 def check_positive_int(name: str, value) -> int:
     """``value`` as an int >= 1, or ``ValueError`` naming it."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer, float)):
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-    if int(value) != value or value < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-    return int(value)
+    return _check_int(name, value, 1)
 
 
 def check_nonnegative_int(name: str, value) -> int:
     """``value`` as an int >= 0, or ``ValueError`` naming it."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer, float)):
-        raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
-    if int(value) != value or value < 0:
-        raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
-    return int(value)
+    return _check_int(name, value, 0)
 
 
 def check_nonnegative(name: str, value) -> float:
