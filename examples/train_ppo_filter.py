@@ -15,8 +15,8 @@ Run (about 10 minutes on one loaded core with the defaults):
     python examples/train_ppo_filter.py --steps 20000 --out results/safe_rl
     python examples/train_ppo_filter.py --algos ppo sac --steps 10000   # SAC too
     python examples/train_ppo_filter.py --env ocbf_gym/UnicycleCrowd-v0 \
-        --env-kwargs '{"n_agents": 20}' --filters none gocbf:8 --backend ipopt \
-        --steps 8192 --eval-episodes 10 --out results/safe_rl_crowd   # the crowd
+        --env-kwargs '{"n_agents": 20}' --filters none gocbf:8 gocbf:8:s0=0.05,weight=1e4 \
+        --backend ipopt --steps 8192 --eval-episodes 10 --out results/safe_rl_crowd   # crowd
 """
 
 from __future__ import annotations
@@ -34,16 +34,31 @@ ENV_ID = "ocbf_gym/DoubleIntegrator-v0"
 ENV_KW = {"start_noise": 0.5}
 
 
-def parse_filter(text: str) -> tuple[str | None, int]:
-    """``"none"`` -> (None, 1); ``"gocbf:8"`` -> ("gocbf", 8)."""
+def parse_filter(text: str) -> tuple[str | None, int, dict[str, float]]:
+    """``"none"`` -> (None, 1, {}); ``"gocbf:8"`` -> ("gocbf", 8, {});
+    ``"gocbf:8:s0=0.05,weight=1e4"`` -> ("gocbf", 8, {"s0": 0.05, "weight": 1e4})."""
     if text.lower() == "none":
-        return None, 1
-    name, _, n = text.partition(":")
-    return name, int(n or 1)
+        return None, 1, {}
+    name, _, rest = text.partition(":")
+    n, _, params = rest.partition(":")
+    kwargs = {}
+    for item in filter(None, params.split(",")):
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"filter parameter {item!r} in {text!r} is not key=value")
+        kwargs[key.strip()] = float(value)
+    return name, int(n or 1), kwargs
 
 
 def label(res: TrainResult) -> str:
-    return f"{res.algo.upper()} + " + (f"{res.form} N={res.horizon}" if res.form else "no filter")
+    if not res.form:
+        return f"{res.algo.upper()} + no filter"
+    params = ", ".join(f"{k}={v:g}" for k, v in res.form_kwargs.items())
+    return (
+        f"{res.algo.upper()} + {res.form}"
+        + (f"({params})" if params else "")
+        + (f" N={res.horizon}")
+    )
 
 
 def table(results: list[TrainResult]) -> str:
@@ -104,7 +119,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=20_000)
     parser.add_argument("--algos", nargs="+", default=["ppo"])
     parser.add_argument(
-        "--filters", nargs="+", default=["none", "dcbf:1", "gocbf:8"], help="form:horizon"
+        "--filters",
+        nargs="+",
+        default=["none", "dcbf:1", "gocbf:8"],
+        help="form:horizon[:key=value,...], e.g. gocbf:8:s0=0.05,weight=1e4",
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-episodes", type=int, default=20)
@@ -127,12 +145,13 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     for algo in args.algos:
         for spec in args.filters:
-            form, horizon = parse_filter(spec)
+            form, horizon, form_kwargs = parse_filter(spec)
             print(f"== {algo} with filter {spec}, {args.steps} steps", flush=True)
             res = train(
                 args.env,
                 algo=algo,
                 form=form,
+                form_kwargs=form_kwargs,
                 horizon=horizon,
                 backend=args.backend,
                 steps=args.steps,
@@ -142,7 +161,8 @@ def main(argv: list[str] | None = None) -> int:
             )
             print(f"   {res.summary()}", flush=True)
             results.append(res)
-            name = f"{algo}_{(form or 'none')}_N{horizon}"
+            params = "".join(f"_{k}{v:g}" for k, v in form_kwargs.items())
+            name = f"{algo}_{(form or 'none')}{params}_N{horizon}"
             (out / f"{name}.json").write_text(
                 json.dumps({**res.summary(), "curve": res.curve}, indent=1)
             )

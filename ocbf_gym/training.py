@@ -21,6 +21,9 @@ from typing import Any
 
 import numpy as np
 
+from . import forms
+from .forms import CBFForm
+
 __all__ = ["ALGOS", "TrainResult", "add_arguments", "evaluate_agent", "run_cli", "train"]
 
 #: Algorithms :func:`train` accepts (continuous actions).
@@ -46,6 +49,7 @@ class TrainResult:
         curve: per training episode: ``timestep``, ``r``, ``l``, ``violations``,
             ``interventions``, ``is_success``.
         backend: the filter's MPC backend (None: the default).
+        form_kwargs: the filter form's parameters (empty: the form's defaults).
         cpu_time: training CPU time of this process [s] (less sensitive than the wall time
             to other load on the machine; SubprocVecEnv workers are not included).
     """
@@ -68,6 +72,7 @@ class TrainResult:
     curve: list[dict[str, float]] = field(default_factory=list)
     backend: str | None = None
     cpu_time: float = float("nan")
+    form_kwargs: dict[str, Any] = field(default_factory=dict)
 
     def summary(self) -> dict[str, Any]:
         """Everything but the curve."""
@@ -91,7 +96,7 @@ def evaluate_agent(
     model: Any,
     env_id: str,
     *,
-    form: str | None,
+    form: CBFForm | str | None,
     horizon: int,
     env_kwargs: dict[str, Any] | None = None,
     filter_kwargs: dict[str, Any] | None = None,
@@ -146,6 +151,7 @@ def train(
     form: str | None = "gocbf",
     horizon: int = 8,
     backend: str | None = None,
+    form_kwargs: dict[str, Any] | None = None,
     steps: int = 20_000,
     seed: int = 0,
     n_envs: int = 1,
@@ -165,6 +171,8 @@ def train(
         form: filter's CBF form name (``"gocbf"``, ``"dcbf"``, ...) or None for no filter.
         horizon: filter horizon N.
         backend: the filter's MPC backend (None: :data:`ocbf_gym.mpc.DEFAULT_BACKEND`).
+        form_kwargs: parameters of the filter form (e.g. ``{"s0": 0.05, "weight": 1e4}`` for
+            ``"gocbf"``); None: the form's defaults.
         steps: training environment steps (summed over sub-envs).
         seed: seed of the algorithm and of the training episodes.
         n_envs: parallel sub-environments; ``vec_env`` ``"dummy"`` or ``"subproc"``.
@@ -179,13 +187,18 @@ def train(
     from .sb3 import SafetyMetricsCallback, safe_env_fn
 
     cls = _algo_class(algo)
+    form_kwargs = dict(form_kwargs or {})
+    if form is None and form_kwargs:
+        raise ValueError(f"form_kwargs {form_kwargs} given without a filter form")
+    # the form object itself goes to the filters (validated here, before any training)
+    filter_form = forms.make(form, **form_kwargs) if form is not None else None
     filter_kwargs = dict(filter_kwargs or {})
     if backend is not None:
         filter_kwargs["backend"] = backend
     fns = [
         safe_env_fn(
             env_id,
-            form=form,
+            form=filter_form,
             horizon=horizon,
             env_kwargs=env_kwargs,
             filter_kwargs=filter_kwargs,
@@ -217,7 +230,11 @@ def train(
     if save_path is not None:
         model.save(str(save_path))
     ev_kw = {"env_kwargs": env_kwargs, "filter_kwargs": filter_kwargs, "episodes": eval_episodes}
-    ev = evaluate_agent(model, env_id, form=form, horizon=horizon, **ev_kw) if eval_episodes else {}
+    ev = (
+        evaluate_agent(model, env_id, form=filter_form, horizon=horizon, **ev_kw)
+        if eval_episodes
+        else {}
+    )
     ev_raw = (
         evaluate_agent(model, env_id, form=None, horizon=horizon, **ev_kw)
         if eval_episodes and form is not None
@@ -242,6 +259,7 @@ def train(
         eval_unfiltered=ev_raw,
         curve=callback.episodes,
         backend=backend,
+        form_kwargs=form_kwargs,
     )
 
 
@@ -252,6 +270,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--algo", default="ppo", choices=ALGOS)
     parser.add_argument(
         "--filter", default="gocbf", help="CBF form of the safety filter, or 'none' (default gocbf)"
+    )
+    parser.add_argument(
+        "--form-kwargs",
+        default="{}",
+        help='filter form parameters as JSON, e.g. \'{"s0": 0.05, "weight": 1e4}\' for gocbf',
     )
     parser.add_argument("--horizon", type=int, default=8, help="filter horizon N (default 8)")
     parser.add_argument("--backend", default=None, help="filter MPC backend (default: MPC's)")
@@ -288,6 +311,7 @@ def run_cli(args: argparse.Namespace) -> int:
         form=form,
         horizon=args.horizon,
         backend=args.backend,
+        form_kwargs=json.loads(args.form_kwargs),
         steps=args.steps,
         seed=args.seed,
         n_envs=args.n_envs,

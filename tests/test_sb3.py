@@ -140,3 +140,33 @@ def test_cli_train(tmp_path, capsys):
     assert rc == 0
     assert (tmp_path / "result.json").exists() and (tmp_path / "model.zip").exists()
     assert "train_violations: 0" in capsys.readouterr().out
+
+
+def test_train_with_form_kwargs_uses_that_form(tmp_path, monkeypatch):
+    """``--form-kwargs`` reaches the filter: GOCBF with s0 = 0.05 (not the default 1)."""
+    import json
+
+    import ocbf_gym.sb3 as sb3_mod
+    from ocbf_gym.cli import main
+    from ocbf_gym.training import train
+
+    seen = []
+    real = sb3_mod.safe_env_fn
+
+    def spy(env_id, **kwargs):
+        seen.append(kwargs["form"])
+        return real(env_id, **kwargs)
+
+    monkeypatch.setattr(sb3_mod, "safe_env_fn", spy)
+
+    with pytest.raises(ValueError, match="without a filter form"):
+        train(ENV_ID, form=None, form_kwargs={"s0": 0.05}, steps=10)
+    with pytest.raises((ValueError, TypeError)):
+        train(ENV_ID, form="gocbf", form_kwargs={"s0": -1.0}, steps=10)  # before training
+    args = ["train", ENV_ID, "--algo", "a2c", "--filter", "gocbf", "--horizon", "2"]
+    args += ["--form-kwargs", '{"s0": 0.05, "weight": 100}', "--steps", "60"]
+    args += ["--eval-episodes", "1", "--env-kwargs", '{"max_episode_steps": 20}']
+    assert main([*args, "--out", str(tmp_path)]) == 0
+    res = json.loads((tmp_path / "result.json").read_text())
+    assert res["form"] == "gocbf" and res["form_kwargs"] == {"s0": 0.05, "weight": 100}
+    assert seen == [forms.GOCBF(s0=0.05, weight=100)]  # the training filter's form
