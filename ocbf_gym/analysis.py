@@ -258,6 +258,7 @@ def _get_mpc(cfg: _Config) -> MPC:
             backend=cfg.backend,
             solver_options=dict(cfg.solver_options),
             check_tol=cfg.check_tol,
+            backoff_max=0,  # independent states: no run of hard steps to skip
         )
         _MPC_CACHE[cfg.key] = mpc
     return mpc
@@ -475,6 +476,7 @@ def _make_config(
         backend=backend,
         solver_options=dict(solver_options or {}),
         check_tol=check_tol,
+        backoff_max=0,
     )  # validates the form, horizon, backend; also warms this process's cache
     N, nb, npar = mpc.horizon, spec.n_barriers, spec.barrier.n_params
     n_ref = mpc.objective.reference_size(spec.system)

@@ -173,8 +173,9 @@ class MPCController:
         return self.mpc.horizon
 
     def reset(self) -> None:
-        """Forget warm starts and plans (call between episodes)."""
+        """Forget warm starts, plans and the MPC's solve history (call between episodes)."""
         self._memory.clear()
+        self.mpc.reset()
         self.last_solution = None
 
     def predict(

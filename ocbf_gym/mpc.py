@@ -47,7 +47,7 @@ from .forms import CBFForm
 from .objectives import Objective, StageTerm, TrackingObjective
 from .spec import ControlSpec
 
-__all__ = ["BACKENDS", "DEFAULT_BACKEND", "MPC", "MPCSolution"]
+__all__ = ["BACKENDS", "BACKOFF_MAX", "DEFAULT_BACKEND", "MPC", "SKIPPED", "MPCSolution"]
 
 #: Solver backends :class:`MPC` accepts (see :mod:`ocbf_gym.backends`).
 BACKENDS = tuple(_backends.BACKEND_INFO)
@@ -65,6 +65,10 @@ KKT_TOL = 1e-6
 VERIFY_SOLVES = 3
 #: Solves after which a ``"-c"`` backend queues the compilation of its generated solver.
 COMPILE_AFTER = 20
+#: Default longest run of solves sent straight to IPOPT after fast-backend rejections.
+BACKOFF_MAX = 8
+#: ``MPCSolution.primary_status`` of a solve that skipped the fast backend (``backoff_max``).
+SKIPPED = "skipped (fast backend rejected on a recent solve)"
 
 
 @dataclass(frozen=True)
@@ -169,6 +173,11 @@ class MPC:
         stage_terms: extra per-stage constraints with their own variables (e.g. a CLF with
             slack, :class:`~ocbf_gym.objectives.StageTerm`); their variables follow v_k in the
             stage's block and are returned in ``MPCSolution.extra`` as (N, n_var) arrays.
+        backoff_max: after a fast answer is rejected, the next 1, 2, 4, ... (at most
+            ``backoff_max``) solves go straight to ``"ipopt"`` (``primary_status`` says
+            :data:`SKIPPED`, :attr:`n_backend_skips` counts them); a rejection right after a
+            skip doubles the run, an accepted fast answer resets it.  0: always try the fast
+            backend first.
 
     Raises:
         ValueError: for a horizon < 1, an unknown backend, or a form that does not fit N.
@@ -176,6 +185,7 @@ class MPC:
     Attributes:
         n_solves: solves so far.
         n_backend_fallbacks: solves whose fast answer was rejected and IPOPT's used instead.
+        n_backend_skips: solves sent straight to IPOPT after a recent rejection (``backoff_max``).
         backend_impl: how the backend runs: ``"interpreted"``, ``"generated"`` (compiled C),
             ``"interpreted (compile pending)"`` (a ``"-c"`` backend before its compile),
             ``"unsupported"`` (the backend cannot take this problem; IPOPT solves every step).
@@ -192,6 +202,7 @@ class MPC:
         solver_options: dict[str, Any] | None = None,
         check_tol: float = 1e-6,
         stage_terms: tuple[StageTerm, ...] | list[StageTerm] = (),
+        backoff_max: int = BACKOFF_MAX,
     ) -> None:
         if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 1:
             raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
@@ -203,6 +214,9 @@ class MPC:
             raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
         if not (check_tol > 0):
             raise ValueError(f"check_tol must be > 0, got {check_tol!r}")
+        if isinstance(backoff_max, bool) or int(backoff_max) != backoff_max or backoff_max < 0:
+            raise ValueError(f"backoff_max must be an integer >= 0, got {backoff_max!r}")
+        self.backoff_max = int(backoff_max)
         self.spec = spec
         self.form = _forms.resolve(form)
         self.horizon = int(horizon)
@@ -349,6 +363,9 @@ class MPC:
             self._g_shift = None
         self.n_solves = 0
         self.n_backend_fallbacks = 0
+        self.n_backend_skips = 0
+        self._backoff = 0  # solves to skip after the next rejection (doubles, <= backoff_max)
+        self._skip_left = 0
         self._reference = None  # the fallback IPOPT solver, built on first use
         self._fast = None  # NLPBuffer of the fast backend
         self._verify = None  # interpreted twin of a generated solver, during verification
@@ -515,6 +532,12 @@ class MPC:
     def n_barriers(self) -> int:
         return self._nb
 
+    def reset(self) -> None:
+        """Forget the recent solve history (the ``backoff_max`` run); call between episodes,
+        so that an episode's solves do not depend on the previous episode's."""
+        self._backoff = 0
+        self._skip_left = 0
+
     def _param_vector(self, x0, reference, barrier_params) -> np.ndarray:
         sys, N = self.spec.system, self.horizon
         x0 = np.asarray(x0, dtype=float).ravel()
@@ -664,6 +687,16 @@ class MPC:
             return dataclasses.replace(sol, fallback_backend=REFERENCE_BACKEND)
         if self._codegen_src is not None:
             self._codegen_tick()
+        if self._skip_left > 0:
+            # the fast backend was rejected on a recent solve: failures come in runs (a hard
+            # stretch of the closed loop), and a failing fast attempt costs several IPOPT
+            # solves, so go straight to the reference for a few steps (see ``backoff_max``)
+            self._skip_left -= 1
+            self.n_backend_skips += 1
+            sol = self._solve_reference(p, w0, self._get_reference())
+            return dataclasses.replace(
+                sol, fallback_backend=REFERENCE_BACKEND, primary_status=SKIPPED
+            )
         t0 = time.perf_counter()
         buf = self._fast
         buf.x0[:] = w0
@@ -700,12 +733,15 @@ class MPC:
             ref = self._get_reference()
             sol = self._solve_reference(p, w0, ref)
             self.n_backend_fallbacks += 1
+            self._backoff = min(max(1, 2 * self._backoff), self.backoff_max)
+            self._skip_left = self._backoff
             return dataclasses.replace(
                 sol,
                 solve_time=time.perf_counter() - t0,
                 fallback_backend=REFERENCE_BACKEND,
                 primary_status=primary,
             )
+        self._backoff = 0
         w = buf.x.copy()
         elapsed = time.perf_counter() - t0
         sol = self._solution(w, p, status, True, iterations, elapsed, post, self.backend, kkt)
@@ -857,9 +893,11 @@ class MPC:
             "solver_options": self.solver_options,
             "check_tol": self.check_tol,
             "stage_terms": self.stage_terms,
+            "backoff_max": self.backoff_max,
         }
 
     def __setstate__(self, state: dict) -> None:
+        state.setdefault("backoff_max", BACKOFF_MAX)  # pickles from before the option
         self.__dict__.update(state)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

@@ -160,8 +160,10 @@ class SafetyFilterController:
         return self.mpc.form
 
     def reset(self) -> None:
-        """Forget plans and warm starts (call at every episode start)."""
+        """Forget plans, warm starts and the MPC's solve history (call at every episode
+        start)."""
         self._memory = PlanMemory()
+        self.mpc.reset()
         self.last_result = None
 
     def filter(self, obs: np.ndarray, proposed: np.ndarray) -> FilterResult:

@@ -322,3 +322,63 @@ def test_unknown_backend_rejected():
     spec = _env().unwrapped.control_spec()
     with pytest.raises(ValueError, match="unknown backend"):
         MPC(spec, "dcbf", 8, backend="nope")
+
+
+def test_backoff_sends_runs_of_solves_straight_to_the_reference():
+    """After a rejection the next 1, 2, 4, ... solves skip the fast backend (<= backoff_max)."""
+    from ocbf_gym.mpc import SKIPPED
+
+    env = _env()
+    spec = env.unwrapped.control_spec()
+    form = forms.DCBF(0.1)
+    with pytest.raises(ValueError, match="backoff_max"):
+        MPC(spec, form, 8, backend="sqp-qrqp", backoff_max=-1)
+    # a planted fast backend that always fails: every fast attempt is rejected
+    ctrl = MPCController(spec, 8, form, backend="sqp-qrqp")
+    ctrl.mpc._run_fast = lambda buf, w0: (False, "planted failure", -1)
+    ref = MPCController(spec, 8, form, backend=REFERENCE_BACKEND)
+    obs, _ = env.reset(seed=0)
+    kinds, xs, xs_ref = [], [], []
+    obs_ref = obs.copy()
+    env_ref = _env()
+    env_ref.reset(seed=0)
+    for _ in range(20):
+        a, _ = ctrl.predict(obs)
+        sol = ctrl.last_solution
+        assert sol.success and sol.fallback_backend == REFERENCE_BACKEND
+        kinds.append("s" if sol.primary_status == SKIPPED else "r")
+        obs, *_ = env.step(a)
+        b, _ = ref.predict(obs_ref)
+        obs_ref, *_ = env_ref.step(b)
+        xs.append(obs[:4].copy())
+        xs_ref.append(obs_ref[:4].copy())
+    assert "".join(kinds) == "rs" + "rss" + "rssss" + "rssssssss" + "r"
+    assert ctrl.mpc.n_backend_fallbacks == 5 and ctrl.mpc.n_backend_skips == 15
+    assert np.max(np.abs(np.array(xs) - np.array(xs_ref))) <= TOL  # IPOPT's loop throughout
+    # a new episode starts with the fast backend again
+    ctrl.reset()
+    ctrl.predict(env.reset(seed=0)[0])
+    assert ctrl.last_solution.primary_status != SKIPPED
+    # backoff_max = 0: every solve tries the fast backend first
+    off = MPCController(spec, 8, form, backend="sqp-qrqp", backoff_max=0)
+    off.mpc._run_fast = lambda buf, w0: (False, "planted failure", -1)
+    obs, _ = env.reset(seed=0)
+    for _ in range(3):
+        obs, *_ = env.step(off.predict(obs)[0])
+    assert off.mpc.n_backend_fallbacks == 3 and off.mpc.n_backend_skips == 0
+
+
+def test_backoff_resets_on_an_accepted_fast_answer():
+    """One hard step does not cost the following easy ones more than one skip."""
+    env = _env()
+    spec = env.unwrapped.control_spec()
+    mpc = MPC(spec, forms.DCBF(0.1), 8, backend="sqp-qrqp")
+    obs, _ = env.reset(seed=0)
+    inputs = spec.decoder.decode(obs, 8)
+    args = (inputs.x0, inputs.x_ref, inputs.barrier_params)
+    first = mpc.solve(*args)
+    assert first.fallback_backend is None
+    mpc._backoff, mpc._skip_left = 4, 1  # as if a run of rejections had just happened
+    assert mpc.solve(*args, warm_start=first).primary_status is not None  # the one skip
+    assert mpc.solve(*args, warm_start=first).fallback_backend is None  # fast again
+    assert mpc._backoff == 0  # reset by the accepted answer
