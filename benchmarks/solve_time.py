@@ -9,7 +9,8 @@ default options, primal warm start).
 
 Printed (Markdown): per form and method the median / p95 / max time [ms], the ratio of the
 baseline's median to the method's, mean / max solver iterations, failed solves, fallbacks to
-IPOPT, and the largest deviation of the closed-loop states from the baseline's; then a horizon
+IPOPT (rejected fast answers; "+k skipped": solves the MPC's backoff sent straight to IPOPT
+after them), and the largest deviation of the closed-loop states from the baseline's; then a horizon
 sweep N in {2, 4, 8, 16, 32}; then, if ``UnicycleCrowd-v0`` exists, the crowd MPC with 20 and
 50 agents.
 
@@ -36,7 +37,7 @@ import numpy as np
 import ocbf_gym  # noqa: F401
 from ocbf_gym import MPCController, forms
 from ocbf_gym.baseline import OptiBaseline
-from ocbf_gym.mpc import BACKENDS, DEFAULT_BACKEND
+from ocbf_gym.mpc import BACKENDS, DEFAULT_BACKEND, SKIPPED
 
 FORMS = {
     "DCBF gamma=0.1": forms.DCBF(0.1),
@@ -75,6 +76,7 @@ class _Run:
         self.iters: list[int] = []
         self.failures = 0
         self.fallbacks = 0
+        self.skips = 0  # solves sent straight to IPOPT by the MPC's backoff
         self.states: list[np.ndarray] = []
         self.done = False
 
@@ -97,7 +99,9 @@ class _Run:
             sol = self.ctrl.last_solution
             self.iters.append(sol.iterations)
             self.failures += not sol.success
-            self.fallbacks += sol.fallback_backend is not None
+            skipped = sol.primary_status == SKIPPED
+            self.skips += skipped
+            self.fallbacks += sol.fallback_backend is not None and not skipped
         self.obs, _, term, trunc, _ = self.env.step(action)
         self.states.append(_state_of(self.env, self.obs))
         self.done = bool(term or trunc)
@@ -116,7 +120,7 @@ class _Probe:
         self.a = np.random.default_rng(0).random((60, 60))
         self.times: list[float] = []
         self.iters: list[int] = [0]
-        self.failures = self.fallbacks = 0
+        self.failures = self.fallbacks = self.skips = 0
         self.states: list[np.ndarray] = []
 
     def reset(self) -> None:
@@ -194,6 +198,11 @@ def run_interleaved(
     return runs
 
 
+def _fallbacks(run) -> str:
+    """Rejected fast answers, and the solves the backoff sent straight to IPOPT after them."""
+    return f"{run.fallbacks}" + (f" (+{run.skips} skipped)" if run.skips else "")
+
+
 def _table(runs: list[_Run], header: str) -> list[str]:
     base = next((r for r in runs if r.name == "baseline"), None)
     base_med = float(np.median(base.times)) if base else float("nan")
@@ -215,7 +224,7 @@ def _table(runs: list[_Run], header: str) -> list[str]:
             dev_txt = "-"
         lines.append(
             f"| | {r.name} | {med:.3f} | {np.percentile(t, 95):.3f} | {t.max():.2f} | "
-            f"{base_med * 1e3 / med:.1f}x | {it_txt} | {r.failures} | {r.fallbacks} | {dev_txt} |"
+            f"{base_med * 1e3 / med:.1f}x | {it_txt} | {r.failures} | {_fallbacks(r)} | {dev_txt} |"
         )
     return lines
 
@@ -296,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
                     t = np.asarray(r.times) * 1e3
                     lines.append(
                         f"| {N} | {r.name} | {np.median(t):.3f} | {np.percentile(t, 95):.3f} | "
-                        f"{base_med * 1e3 / np.median(t):.1f}x | {r.failures} | {r.fallbacks} |"
+                        f"{base_med * 1e3 / np.median(t):.1f}x | {r.failures} | {_fallbacks(r)} |"
                     )
             emit("\n".join([*lines, ""]))
         crowd_sweep(sweep, quick=args.quick)
@@ -330,7 +339,7 @@ def crowd_sweep(methods: list[str], quick: bool = False) -> None:
             t = np.asarray(r.times) * 1e3
             lines.append(
                 f"| {n} | {r.name} | {np.median(t):.3f} | {np.percentile(t, 95):.3f} | "
-                f"{base_med * 1e3 / np.median(t):.1f}x | {r.failures} | {r.fallbacks} |"
+                f"{base_med * 1e3 / np.median(t):.1f}x | {r.failures} | {_fallbacks(r)} |"
             )
     emit("\n".join([*lines, ""]))
 
