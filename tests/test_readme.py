@@ -79,3 +79,20 @@ def test_readme_section_examples_run(index, tmp_path, monkeypatch):
         if block.lstrip().startswith("from stable_baselines3"):
             pytest.importorskip("stable_baselines3")
         exec(compile(_cut(block), f"README section {index}", "exec"), namespace)
+
+
+def test_custom_env_example_filters_remove_the_violations(capsys):
+    """examples/custom_env.py: a user's env with control_spec(); both filters keep it safe."""
+    import runpy
+
+    example = README.parent / "examples" / "custom_env.py"
+    runpy.run_path(str(example), run_name="__main__")
+    rows = {
+        line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
+        for line in capsys.readouterr().out.splitlines()
+        if line.startswith("| ") and not line.startswith("| filter")
+    }
+    # columns: success, violations/episode, interventions/episode, min h, steps
+    assert float(rows["no filter"][1]) > 0
+    assert float(rows["CBF-QP (DCBF, N=1)"][1]) == 0 and float(rows["GOCBF (N=8)"][1]) == 0
+    assert float(rows["GOCBF (N=8)"][2]) < float(rows["CBF-QP (DCBF, N=1)"][2])  # less intrusive
