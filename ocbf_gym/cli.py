@@ -61,17 +61,24 @@ def _cmd_list(args: argparse.Namespace) -> int:
     import gymnasium as gym
 
     from . import envs, forms
+    from .mpc import BACKENDS, DEFAULT_BACKEND
 
-    print("environments:")
+    print("environments (gym.make):")
     for env_id in envs.ENV_IDS:
         print(f"  {env_id}" + ("" if env_id in gym.registry else "  (not registered)"))
+    print("PettingZoo: ocbf_gym.envs.unicycle_swarm_v0.parallel_env()")
     print("forms: " + ", ".join(forms.available()))
+    print("MPC backends: " + ", ".join(BACKENDS) + f" (default {DEFAULT_BACKEND})")
     print("sections: " + ", ".join(available_sections()))
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="ocbf-gym", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="ocbf-gym",
+        description="Optimizable CBF environments and MPC: reproduce the paper's experiments, "
+        "list what is installed, train agents with a safety filter.",
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     rep = sub.add_parser("reproduce", help="reproduce the paper's figures and tables")
     rep.add_argument(
