@@ -190,7 +190,8 @@ class MPCController:
         Args:
             observation: (obs_dim,) or a batch (n_envs, obs_dim).
             state: ignored (the controller is not recurrent); returned as given.
-            episode_start: (n_envs,) booleans; True drops that env's warm start.
+            episode_start: (n_envs,) booleans (one per observation); True drops that env's warm
+                start and resets the MPC's backoff (which the rows of a batch share).
             deterministic: ignored (the MPC is deterministic).
 
         Returns:
@@ -199,6 +200,11 @@ class MPCController:
         obs = np.asarray(observation, dtype=float)
         if obs.ndim == 1 and episode_start is None:  # the common call, kept short
             return self.act(obs).astype(np.float32), state
+        if obs.ndim not in (1, 2):
+            raise ValueError(
+                f"observation must be (obs_dim,) or a batch (n_envs, obs_dim), got shape "
+                f"{obs.shape}"
+            )
         single = obs.ndim == 1
         batch = obs[None] if single else obs
         starts = (
@@ -206,9 +212,17 @@ class MPCController:
             if episode_start is None
             else np.asarray(episode_start, dtype=bool).reshape(-1)
         )
+        if starts.shape != (len(batch),):
+            raise ValueError(
+                f"episode_start must have one flag per observation ({len(batch)}), got "
+                f"{np.shape(episode_start)}"
+            )
+        if starts.any():
+            # a new episode must not inherit the MPC's backoff (shared by the batch's rows)
+            self.mpc.reset()
         actions = np.empty((len(batch), self.spec.system.n_u), dtype=np.float32)
         for i, row in enumerate(batch):
-            if i < len(starts) and starts[i]:
+            if starts[i]:
                 self._memory.pop(i, None)
             actions[i] = self.act(row, index=i)
         return (actions[0] if single else actions), state

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -69,6 +70,26 @@ COMPILE_AFTER = 20
 BACKOFF_MAX = 8
 #: ``MPCSolution.primary_status`` of a solve that skipped the fast backend (``backoff_max``).
 SKIPPED = "skipped (fast backend rejected on a recent solve)"
+
+
+def _check_int(name: str, value, minimum: int) -> int:
+    """``value`` as an int >= ``minimum``, or ``ValueError`` naming it (bools, NaN, inf too)."""
+    ok = (
+        not isinstance(value, bool)
+        and isinstance(value, (int, np.integer, float, np.floating))
+        and math.isfinite(value)
+        and int(value) == value
+        and value >= minimum
+    )
+    if not ok:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _option_error(exc: RuntimeError) -> str | None:
+    """The unknown option's name in a CasADi construction error, or None for other errors."""
+    m = re.search(r"(?:Unknown option|No such IPOPT option): (\S+)", str(exc))
+    return m.group(1) if m else None
 
 
 @dataclass(frozen=True)
@@ -204,19 +225,23 @@ class MPC:
         stage_terms: tuple[StageTerm, ...] | list[StageTerm] = (),
         backoff_max: int = BACKOFF_MAX,
     ) -> None:
-        if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 1:
-            raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
+        horizon = _check_int("horizon", horizon, 1)
+        backoff_max = _check_int("backoff_max", backoff_max, 0)
+        if not isinstance(spec, ControlSpec):
+            raise TypeError(f"spec must be a ControlSpec, got {type(spec).__name__}")
         ipopt_only = any(str(k).startswith("ipopt.") for k in (solver_options or {}))
         if backend is None:
             # IPOPT's own options ("ipopt.*") without a backend ask for IPOPT, as before
             backend = REFERENCE_BACKEND if ipopt_only else DEFAULT_BACKEND
         if backend not in BACKENDS:
             raise ValueError(f"unknown backend {backend!r}; expected one of {BACKENDS}")
-        if not (check_tol > 0):
-            raise ValueError(f"check_tol must be > 0, got {check_tol!r}")
-        if isinstance(backoff_max, bool) or int(backoff_max) != backoff_max or backoff_max < 0:
-            raise ValueError(f"backoff_max must be an integer >= 0, got {backoff_max!r}")
-        self.backoff_max = int(backoff_max)
+        if (
+            isinstance(check_tol, bool)
+            or not isinstance(check_tol, (int, float, np.floating))
+            or not (0 < check_tol < np.inf)
+        ):
+            raise ValueError(f"check_tol must be a finite number > 0, got {check_tol!r}")
+        self.backoff_max = backoff_max
         self.spec = spec
         self.form = _forms.resolve(form)
         self.horizon = int(horizon)
@@ -380,6 +405,8 @@ class MPC:
             self._reference = self._solver
         else:
             self._make_fast()
+            if any(str(k).startswith("ipopt.") for k in self.solver_options):
+                self._get_reference()  # build the fallback now: a bad option fails here
 
     def _make_post(self, wv, pv, J, gv, hmat) -> _backends.NLPBuffer | None:
         """One compiled function for every check of a point: cost, violation, KKT, h."""
@@ -424,7 +451,13 @@ class MPC:
         return _PostBuffer(fn, self._n_w, self._n_p, self._n_g, self._nb * (self.horizon + 1))
 
     def _make_reference(self, options: dict[str, Any] | None) -> ca.Function:
-        return _backends.make_solver(REFERENCE_BACKEND, self._nlp, self._structure, options)
+        try:
+            return _backends.make_solver(REFERENCE_BACKEND, self._nlp, self._structure, options)
+        except RuntimeError as exc:
+            name = _option_error(exc)
+            if name is None:
+                raise
+            raise ValueError(f"unknown IPOPT option {name!r} in solver_options") from exc
 
     def _concave_cost(self) -> bool:
         """Whether a per-stage variable enters the cost with negative curvature (e.g. Eq. 15b)."""
@@ -454,6 +487,11 @@ class MPC:
         try:
             interp = _backends.make_solver(self.backend, self._nlp, self._structure, options)
         except RuntimeError as exc:
+            name = _option_error(exc)
+            if name is not None:  # a typo in solver_options, not a problem the backend rejects
+                raise ValueError(
+                    f"unknown option {name!r} in solver_options for backend {self.backend!r}"
+                ) from exc
             warnings.warn(
                 f"backend {self.backend!r} cannot solve this problem ({str(exc)[-300:]}); "
                 f"every solve uses {REFERENCE_BACKEND!r}",
@@ -611,8 +649,9 @@ class MPC:
         """Warm start from ``solution`` shifted by ``steps`` stages (the tail repeats)."""
         if solution.w is None or solution.w.shape != (self._n_w,):
             raise ValueError("solution does not come from an MPC of this shape")
+        steps = _check_int("steps", steps, 0)
         w = solution.w
-        src, ext = self._shift_index(int(steps))
+        src, ext = self._shift_index(steps)
         out = w[src]
         if len(ext):
             idx_x = self._idx_x
@@ -662,8 +701,11 @@ class MPC:
             w0 = self.initial_guess(p[: self._nx])
         else:
             w0 = np.asarray(warm_start, dtype=float)
-            if w0.shape != (self._n_w,):
-                raise ValueError(f"warm_start of shape {w0.shape}, expected ({self._n_w},)")
+            if w0.shape != (self._n_w,) or not np.all(np.isfinite(w0)):
+                raise ValueError(
+                    f"warm_start must be a finite array of shape ({self._n_w},), got shape "
+                    f"{w0.shape}" + ("" if w0.shape != (self._n_w,) else " with NaN/inf")
+                )
         return self._solve_numeric(p, w0, lam)
 
     def _shifted_duals(self, solution: MPCSolution) -> tuple[np.ndarray, np.ndarray] | None:

@@ -114,6 +114,10 @@ class SafetyFilterController:
         solver_options: passed to the solver.
         mpc_kwargs: further keyword arguments of :class:`~ocbf_gym.mpc.MPC` (``check_tol``,
             ``stage_terms``).
+        mpc: an already built MPC (with a :class:`FilterObjective`) to share, e.g. between the
+            agents of :class:`~ocbf_gym.wrappers.ParallelSafetyFilter`; the form, horizon,
+            backend, tail weight and solver options are then that MPC's, and giving any of
+            them raises ``ValueError``.
     """
 
     def __init__(
@@ -143,8 +147,23 @@ class SafetyFilterController:
                 solver_options=solver_options,
                 **mpc_kwargs,
             )
-        elif not isinstance(mpc.objective, FilterObjective):
-            raise TypeError("a shared mpc must use a FilterObjective")
+        else:
+            if not isinstance(mpc, MPC) or not isinstance(mpc.objective, FilterObjective):
+                raise TypeError("a shared mpc must be an MPC with a FilterObjective")
+            given = {
+                "form": form != "dcbf",
+                "horizon": horizon != 1,
+                "backend": backend is not None,
+                "tail_weight": tail_weight != 1e-3,
+                "solver_options": bool(solver_options),
+                **{k: True for k in mpc_kwargs},
+            }
+            clash = [k for k, v in given.items() if v]
+            if clash:
+                raise ValueError(
+                    f"with a shared mpc, {', '.join(clash)} must not be given: they are that "
+                    f"MPC's own ({mpc!r})"
+                )
         self.mpc = mpc
         self.intervention_tol = float(intervention_tol)
         self.warm_start = bool(warm_start)

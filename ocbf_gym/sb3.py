@@ -52,12 +52,20 @@ def make_safe_env(
         form: CBF form (or name) of the filter; None for no filter (metrics still recorded).
         horizon: filter horizon N.
         filter_kwargs: further :class:`SafetyFilter` arguments.
-        env_kwargs: ``gym.make`` keyword arguments.
+        env_kwargs: ``gym.make`` keyword arguments (only with an id).
         monitor: wrap in SB3's ``Monitor`` (what ``model.ep_info_buffer`` reads).
         monitor_file: Monitor CSV path (None: none written).
         rescale: put ``RescaleAction`` to [-1, 1] outside the filter.
+
+    Raises:
+        ValueError: if ``env_kwargs`` is given with an environment instance.
     """
-    env = gym.make(env_id, **(env_kwargs or {})) if isinstance(env_id, str) else env_id
+    if isinstance(env_id, str):
+        env = gym.make(env_id, **(env_kwargs or {}))
+    elif env_kwargs:
+        raise ValueError("env_kwargs are only used with an env id, not an env instance")
+    else:
+        env = env_id
     if form is not None:
         env = SafetyFilter(env, form=form, horizon=horizon, **(filter_kwargs or {}))
     env = SafetyMetrics(env)

@@ -138,6 +138,21 @@ class Brake(BackupPolicy):
     system: System
     velocity_indices: Sequence[int] = field(default_factory=tuple)
 
+    def __post_init__(self) -> None:
+        idx = tuple(self.velocity_indices)
+        n_u, n_x = self.system.n_u, self.system.n_x
+        if len(idx) != n_u or any(
+            isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not 0 <= i < n_x
+            for i in idx
+        ):
+            raise ValueError(
+                f"velocity_indices must give one state index in [0, {n_x}) per input "
+                f"({n_u} inputs), got {self.velocity_indices!r}"
+            )
+        if len(set(idx)) != len(idx):
+            raise ValueError(f"velocity_indices must be distinct, got {self.velocity_indices!r}")
+        object.__setattr__(self, "velocity_indices", tuple(int(i) for i in idx))
+
     def __call__(self, x: np.ndarray) -> np.ndarray:
         v = np.asarray(x, dtype=float)[list(self.velocity_indices)]
         return self.system.clip_input(-v / self.system.dt)
@@ -166,8 +181,16 @@ class ControlSpec:
     name: str = ""
 
     def __post_init__(self) -> None:
-        if int(self.n_barriers) != self.n_barriers or self.n_barriers < 0:
-            raise ValueError(f"n_barriers must be an integer >= 0, got {self.n_barriers!r}")
+        nb = self.n_barriers
+        if (
+            isinstance(nb, bool)
+            or not isinstance(nb, (int, np.integer, float))
+            or not np.isfinite(nb)
+            or int(nb) != nb
+            or nb < 0
+        ):
+            raise ValueError(f"n_barriers must be an integer >= 0, got {nb!r}")
+        object.__setattr__(self, "n_barriers", int(nb))
         if self.cost.Q.shape != (self.system.n_x, self.system.n_x):
             raise ValueError(
                 f"cost.Q has shape {self.cost.Q.shape}, expected "

@@ -35,7 +35,8 @@ def test_defaults_are_the_paper_set_up():
     np.testing.assert_allclose(base.action_space.low, [-0.25 * 1650 * 9.81], rtol=1e-6)
     np.testing.assert_allclose(base.action_space.high, [0.25 * 1650 * 9.81], rtol=1e-6)
     assert info["h"].shape == (1,) and info["h"][0] == pytest.approx(100 - 1.8 * 30)
-    assert base.max_episode_steps == 3000  # 30 s
+    assert env.spec.max_episode_steps == 3000  # 30 s (gym.make's TimeLimit)
+    assert AdaptiveCruiseEnv().max_episode_steps == 3000  # the class's own default
 
 
 def test_step_is_forward_euler_of_eq24():

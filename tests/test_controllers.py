@@ -84,3 +84,33 @@ def test_bad_fallback_and_env_without_spec():
         MPCController.from_env(DoubleIntegratorEnv(), fallback="pray")
     with pytest.raises(TypeError, match="control_spec"):
         MPCController.from_env(gym.make("CartPole-v1"))
+
+
+def test_predict_validates_episode_start_and_resets_the_backoff():
+    from ocbf_gym.mpc import SKIPPED
+
+    env = gym.make("ocbf_gym/DoubleIntegrator-v0")
+    obs, _ = env.reset(seed=0)
+    ctrl = MPCController.from_env(env, horizon=4, form=forms.DCBF(0.1), backend="sqp-qrqp")
+    with pytest.raises(ValueError, match="episode_start must have one flag per observation"):
+        ctrl.predict(np.stack([obs, obs]), episode_start=[True])
+    with pytest.raises(ValueError, match="observation must be"):
+        ctrl.predict(np.float64(1.0))
+    ctrl.mpc._run_fast = lambda buf, w0: (False, "planted failure", -1)  # always rejected
+    ctrl.predict(obs[None], episode_start=[True])  # rejected: the next solve would be skipped
+    ctrl.predict(obs[None], episode_start=[True])  # a new episode: tries the fast path again
+    assert ctrl.last_solution.primary_status != SKIPPED
+
+
+def test_shared_mpc_takes_no_conflicting_arguments():
+    from ocbf_gym.mpc import MPC
+    from ocbf_gym.objectives import FilterObjective
+    from ocbf_gym.safety import SafetyFilterController
+
+    spec = DoubleIntegratorEnv().control_spec()
+    mpc = MPC(spec, "dcbf", 1, objective=FilterObjective())
+    SafetyFilterController(spec, mpc=mpc, intervention_tol=1e-2)  # fine
+    with pytest.raises(ValueError, match="form, horizon, backend"):
+        SafetyFilterController(spec, "gocbf", 8, backend="fatrop", mpc=mpc)
+    with pytest.raises(TypeError, match="FilterObjective"):
+        SafetyFilterController(spec, mpc=MPC(spec, "dcbf", 1))

@@ -102,6 +102,29 @@ def test_bad_construction_raises(kwargs, match):
         DoubleIntegratorEnv(**kwargs)
 
 
+def test_default_observation_bounds_unchanged():
+    space = DoubleIntegratorEnv().observation_space
+    np.testing.assert_array_equal(space.high[:4], 10.0)
+    np.testing.assert_array_equal(space.low[:4], -10.0)
+
+
+@pytest.mark.parametrize(
+    "kwargs", [{"u_bound": 100.0}, {"dt": 2.0}, {"dt": 1.0, "u_bound": 20.0}, {}]
+)
+def test_observation_stays_in_space_with_other_parameters(kwargs):
+    env = DoubleIntegratorEnv(obstacles=[], **kwargs)
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    big = env.system.u_ub
+    for u in ([big[0], big[1]], [-big[0], big[1]]):
+        obs, _ = env.reset(seed=0)
+        for _ in range(50):
+            obs, _, terminated, truncated, _ = env.step(np.array(u))
+            assert env.observation_space.contains(obs), obs
+            if terminated or truncated:
+                break
+
+
 def test_collision_sets_cost_and_terminates():
     env = DoubleIntegratorEnv(start=[-4.0, -2.25, 0.0, 0.0])
     env.reset(seed=0)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import json
 
 import numpy as np
@@ -221,6 +222,114 @@ def test_sweep_validation():
         sweep("nope/Nothing-v0", RANDOM, seeds=[0], executor="serial")
     with pytest.raises(ValueError, match="unknown executor"):
         sweep(CROWD, RANDOM, seeds=[0], executor="mpi", progress=False)
+
+
+TRIPLE = "ocbf_gym/TripleIntegrator-v0"
+
+
+def test_sweep_list_and_dict_kwargs_share_one_cached_controller(monkeypatch):
+    sweep_mod = importlib.import_module("ocbf_gym.evaluation.sweep")
+    builds = []
+    real_build = Method.build
+
+    def counting_build(self, env):
+        builds.append(self.label)
+        return real_build(self, env)
+
+    monkeypatch.setattr(Method, "build", counting_build)
+    monkeypatch.setattr(sweep_mod, "_CACHE", {})
+    methods = [
+        Method("rnd", policy="random"),
+        # a nested solver option ("qpsol_options" of the SQP backends) holds a dict
+        Method("m", "dcbf", backend="sqp-qrqp", solver_options={"qpsol_options": {"max_iter": 30}}),
+    ]
+    res = sweep(
+        TRIPLE,
+        methods,
+        seeds=[0, 1],
+        env_kwargs={"start": [-2.0, 0, 0]},
+        max_steps=3,
+        executor="serial",
+        progress=False,
+    )
+    assert [r["error"] for r in res.records] == [None] * 4
+    assert sorted(builds) == ["m", "rnd"]  # one build per method, reused over the seeds
+    assert res.records[0]["start"] == [-2.0, 0, 0]
+
+
+def test_sweep_numpy_grid_values_are_written_and_resumed(tmp_path):
+    out = tmp_path / "np.jsonl"
+    kwargs = dict(seeds=[0], executor="serial", progress=False, out=out)
+    first = sweep(
+        CROWD,
+        RANDOM[:1],
+        grid={"n_agents": np.array([2, 3])},
+        env_kwargs={"max_episode_steps": np.int64(5)},
+        **kwargs,
+    )
+    assert first.n_run == 2 and [r["error"] for r in first.records] == [None, None]
+    rec = load_results(out)[0]
+    assert rec["n_agents"] == 2 and rec["max_episode_steps"] == 5
+    # plain Python values name the same episodes: nothing runs again
+    again = sweep(
+        CROWD, RANDOM[:1], grid={"n_agents": [2, 3]}, env_kwargs={"max_episode_steps": 5}, **kwargs
+    )
+    assert again.n_run == 0 and again.n_skipped == 2
+    assert len(load_results(out)) == 2
+    with pytest.raises(ValueError, match=r"env_kwargs\['x'\] must be JSON-serialisable"):
+        sweep(CROWD, RANDOM[:1], env_kwargs={"x": object()}, **kwargs)
+
+
+def test_sweep_rejects_bad_grid_values():
+    ok = dict(seeds=[0], executor="serial", progress=False)
+    with pytest.raises(ValueError, match=r"grid\['barrier'\] must be a non-string sequence"):
+        sweep(TRIPLE, RANDOM[:1], grid={"barrier": "ball"}, **ok)
+    with pytest.raises(ValueError, match=r"grid\['n_agents'\] must be a non-string sequence"):
+        sweep(CROWD, RANDOM[:1], grid={"n_agents": 3}, **ok)
+    with pytest.raises(ValueError, match=r"grid\['n_agents'\] must hold at least one value"):
+        sweep(CROWD, RANDOM[:1], grid={"n_agents": []}, **ok)
+    with pytest.raises(ValueError, match=r"grid\['n_agents'\] must hold distinct values"):
+        sweep(CROWD, RANDOM[:1], grid={"n_agents": [3, np.int64(3)]}, **ok)
+
+
+def test_sweep_rejects_repeated_seeds(tmp_path):
+    out = tmp_path / "dup.jsonl"
+    with pytest.raises(ValueError, match=r"seeds must be distinct, got \[0\]"):
+        sweep(CROWD, RANDOM[:1], seeds=[0, 1, 0], executor="serial", progress=False, out=out)
+    assert load_results(out) == []  # raised before any episode ran
+
+
+@pytest.mark.parametrize("max_steps", [0, -3, 2.5, True, "5", float("inf")])
+def test_bad_max_steps_is_rejected(max_steps):
+    with pytest.raises(ValueError, match=r"max_steps must be an integer >= 1"):
+        evaluate(TRIPLE, "random", seeds=[0], max_steps=max_steps)
+    with pytest.raises(ValueError, match=r"max_steps must be an integer >= 1"):
+        sweep(TRIPLE, RANDOM[:1], seeds=[0], max_steps=max_steps, executor="serial")
+
+
+@pytest.mark.parametrize("seeds", [[1.7], [True], [-1], ["0"], [None]])
+def test_bad_seeds_are_rejected(seeds):
+    with pytest.raises(ValueError, match=r"every seed must be an integer >= 0"):
+        evaluate(TRIPLE, "random", seeds=seeds)
+    with pytest.raises(ValueError, match=r"every seed must be an integer >= 0"):
+        sweep(TRIPLE, RANDOM[:1], seeds=seeds, executor="serial")
+
+
+def test_empty_seeds_and_bad_n_episodes_are_rejected():
+    with pytest.raises(ValueError, match="seeds must hold at least one seed"):
+        evaluate(TRIPLE, "random", seeds=[])
+    with pytest.raises(ValueError, match="seeds must hold at least one seed"):
+        sweep(TRIPLE, RANDOM[:1], seeds=[], executor="serial")
+    for n in (float("inf"), float("nan"), 0, 2.5, True, "3"):
+        with pytest.raises(ValueError, match="n_episodes must be an integer >= 1"):
+            evaluate(TRIPLE, "random", n_episodes=n)
+
+
+def test_max_steps_caps_the_episode_and_integral_values_are_accepted():
+    res = evaluate(TRIPLE, "random", seeds=np.array([0, 1]), max_steps=2.0, n_episodes=1)
+    assert [r.seed for r in res.records] == [0, 1]
+    assert [r.time for r in res.records] == [2, 2]
+    assert all(isinstance(r.seed, int) for r in res.records)
 
 
 def test_results_file_is_json_lines(tmp_path):

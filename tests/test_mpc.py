@@ -137,6 +137,21 @@ def test_warm_start_gives_the_same_answer(spec):
         ({"horizon": 2.5}, "horizon"),
         ({"horizon": 2, "form": forms.GCBF(0.1, m=3)}, "horizon >= m"),
         ({"backend": "matlab"}, "unknown backend"),
+        ({"horizon": float("inf")}, "horizon"),
+        ({"horizon": float("nan")}, "horizon"),
+        ({"horizon": None}, "horizon"),
+        ({"horizon": True}, "horizon"),
+        ({"backoff_max": -1}, "backoff_max"),
+        ({"backoff_max": float("inf")}, "backoff_max"),
+        ({"check_tol": float("inf")}, "check_tol"),  # would switch the check off
+        ({"check_tol": "1e-6"}, "check_tol"),
+        # option typos are named at construction, not discovered inside a step
+        ({"backend": "sqp-qrqp", "solver_options": {"max_itr": 5}}, "unknown option 'max_itr'"),
+        (
+            {"backend": "sqp-qrqp", "solver_options": {"ipopt.max_itr": 5}},
+            "unknown IPOPT option 'max_itr'",
+        ),
+        ({"backend": "ipopt", "solver_options": {"ipopt.max_itr": 5}}, "unknown IPOPT option"),
     ],
 )
 def test_bad_construction_raises(spec, kwargs, match):
@@ -153,6 +168,29 @@ def test_bad_solve_inputs_raise(spec):
         mpc.solve([0.0, 0.0], None, OBSTACLE)
     with pytest.raises(ValueError, match="barrier_params"):
         mpc.solve([0.0, 0, 0, 0], None, [[1.0, 2.0]])
+    with pytest.raises(ValueError, match="warm_start must be a finite array"):
+        mpc.solve([0.0, 0, 0, 0], None, OBSTACLE, warm_start=np.full(mpc._n_w, np.nan))
+    sol = mpc.solve([-1.0, 0, 0, 0], None, OBSTACLE)
+    for steps in (-1, 1.5, True):  # a negative shift would wrap around to the plan's end
+        with pytest.raises(ValueError, match="steps must be an integer >= 0"):
+            mpc.shifted_guess(sol, steps=steps)
+
+
+def test_spec_and_brake_validate(spec):
+    import dataclasses
+
+    from ocbf_gym.spec import Brake
+
+    with pytest.raises(ValueError, match="n_barriers"):
+        dataclasses.replace(spec, n_barriers=True)
+    assert type(dataclasses.replace(spec, n_barriers=1.0).n_barriers) is int
+    for bad in ((), (2,), (2, 9), (2, 2)):  # the default () crashed inside a failed step
+        with pytest.raises(ValueError, match="velocity_indices"):
+            Brake(spec.system, bad)
+    np.testing.assert_allclose(Brake(spec.system, (2, 3))(np.array([0, 0, 0.1, -0.1])), [-0.5, 0.5])
+    for m in (float("inf"), float("nan"), 0, 1.5):
+        with pytest.raises(ValueError, match="m must be an integer"):
+            forms.GCBF(0.1, m)
 
 
 def test_mpc_pickles(spec):

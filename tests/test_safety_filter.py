@@ -215,6 +215,16 @@ def test_errors():
         env.step(np.array([np.nan, 0.0]))
 
 
+def test_action_bounds_must_match_the_spec():
+    # the filter reasons in the spec's units: a rescaled action space would lose the guarantee
+    acc = gym.make("ocbf_gym/AdaptiveCruise-v0")
+    SafetyFilter(acc)  # float32 bounds of the env's own space are within rounding of the spec's
+    with pytest.raises(ValueError, match="action space bounds"):
+        SafetyFilter(gym.wrappers.RescaleAction(acc, np.float32(-1), np.float32(1)))
+    with pytest.raises(ValueError, match="action space bounds"):
+        SafetyFilter(gym.wrappers.RescaleAction(gym.make(ENV_ID), np.float32(-2), np.float32(2)))
+
+
 def test_intervention_penalty_and_observation():
     kw = {"form": "dcbf", "horizon": 1}
     plain = SafetyFilter(gym.make(ENV_ID), **kw)
@@ -434,6 +444,42 @@ def test_parallel_api_and_errors():
         ParallelSafetyFilter(NoSpec())
     with pytest.raises(TypeError, match="ParallelEnv"):
         ParallelSafetyFilter(gym.make(ENV_ID))
+
+
+def test_parallel_action_bounds_must_match_the_spec():
+    class WideSwarm(_StubSwarm):
+        def action_space(self, agent):
+            return spaces.Box(-2.0, 2.0, (2,), np.float32)
+
+    with pytest.raises(ValueError, match="agent 'agent_0': action space bounds"):
+        ParallelSafetyFilter(WideSwarm())
+
+
+def test_parallel_unknown_agent_and_none_action_like_the_swarm():
+    swarm = pytest.importorskip("ocbf_gym.envs.unicycle_swarm_v0")
+    raw = swarm.parallel_env(n_agents=3)
+    env = ParallelSafetyFilter(swarm.parallel_env(n_agents=3), form="dcbf", horizon=1)
+    raw.reset(seed=0)
+    env.reset(seed=0)
+    for e in (raw, env):
+        with pytest.raises(ValueError, match="unknown agent 'bogus' in actions"):
+            e.step({"bogus": [0.0, 0.0]})
+    # None: the agent stands still, as in the unwrapped swarm; no filter result for it
+    before = env.unwrapped._poses.copy()
+    actions = {"agent_0": None, "agent_1": np.array([0.3, 0.1])}
+    _, _, _, _, infos = env.step(actions)
+    raw.step(actions)
+    np.testing.assert_array_equal(env.unwrapped._poses[0], before[0])
+    np.testing.assert_array_equal(env.unwrapped._poses[0], raw._poses[0])
+    assert "safety" not in infos["agent_0"] and "safety" in infos["agent_1"]
+    assert set(env.last_results) == {"agent_1"}
+    # an agent that has left the world: its action is ignored, as by the unwrapped swarm
+    env.unwrapped._poses[2, :2] = 10.0  # outside the arena: terminates on the next step
+    _, _, terms, _, _ = env.step({a: np.array([0.1, 0.0]) for a in env.agents})
+    assert terms["agent_2"] and "agent_2" not in env.agents
+    env.step({})  # everyone stands still; agent_2's terminal observation is gone now
+    _, _, _, _, infos = env.step({"agent_2": np.array([0.1, 0.0])})
+    assert "agent_2" not in infos and "agent_2" not in env.last_results
 
 
 def _greedy_unicycle(obs: np.ndarray) -> np.ndarray:

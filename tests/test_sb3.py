@@ -114,6 +114,21 @@ def test_make_safe_env_without_filter_records_metrics():
     assert info["episode"]["l"] == 5 and "violations" in info["episode"]
 
 
+def test_make_safe_env_rejects_env_kwargs_with_an_instance():
+    with pytest.raises(ValueError, match="env_kwargs"):
+        make_safe_env(gym.make(ENV_ID), env_kwargs={"start_noise": 0.5})
+
+
+def test_make_safe_env_rescale_is_outside_the_filter():
+    # the agent acts in [-1, 1]; the filter sees (and the env gets) physical newtons
+    env = make_safe_env("ocbf_gym/AdaptiveCruise-v0", rescale=True, monitor=False)
+    assert np.all(env.action_space.low == -1) and np.all(env.action_space.high == 1)
+    env.reset(seed=0)
+    *_, info = env.step(np.array([-1.0], dtype=np.float32))
+    u_lb = env.unwrapped.system.u_lb
+    np.testing.assert_allclose(info["safety"]["proposed"], u_lb, rtol=1e-6)
+
+
 def test_cli_train(tmp_path, capsys):
     from ocbf_gym.cli import main
 

@@ -82,6 +82,12 @@ def test_random_start_lies_in_the_fig7_box_and_is_safe():
         assert info["h"][0] > 0.1
 
 
+def test_large_start_margin_below_the_bound_is_accepted():
+    env = TripleIntegratorEnv(random_start=True, start_margin=5.0)
+    for seed in range(5):
+        assert env.reset(seed=seed)[1]["h"][0] > 5.0
+
+
 def test_pickling_mid_episode_continues_identically():
     env = TripleIntegratorEnv(random_start=True, render_mode="rgb_array")
     env.reset(seed=1)
@@ -143,6 +149,9 @@ def test_truncation():
         ({"start_margin": -0.1}, "start_margin"),
         ({"render_mode": "ascii"}, "render_mode"),
         ({"dt": 0.0}, "dt"),
+        ({"random_start": True, "start_margin": 50.0}, "start_margin"),
+        ({"random_start": True, "start_margin": 11.0}, "start_margin"),  # the box's largest h
+        ({"barrier": "half-space", "random_start": True, "start_margin": 2.0}, "start_margin"),
     ],
 )
 def test_constructor_validation(kwargs, match):

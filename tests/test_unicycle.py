@@ -184,6 +184,18 @@ def test_render_rgb_array():
     env.close()
 
 
+def test_render_human_returns_none():
+    pytest.importorskip("matplotlib")
+    env = UnicycleCrowdEnv(n_agents=2, render_mode="human")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # no display: matplotlib notes it cannot show
+        env.reset(seed=0)
+        assert env.render() is None
+        env.step(np.zeros(2))
+        assert env.render() is None
+    env.close()
+
+
 @pytest.mark.parametrize(
     "form", [forms.GOCBF(s0=0.05, weight=1e4), forms.ODCBF(gamma=0.9, weight=1e4)]
 )
@@ -253,6 +265,11 @@ def test_swarm_goals_and_validation():
         unicycle_swarm_v0.parallel_env(start_separation=0.1)
     with pytest.raises(ValueError, match="max_episode_steps"):
         unicycle_swarm_v0.parallel_env(max_episode_steps=2.5)
+    # a goal centre lies at most sqrt(2) (a - goal_size / 2) from the arena's centre
+    with pytest.raises(ValueError, match="min_goal_distance"):
+        unicycle_swarm_v0.parallel_env(min_goal_distance=10.0)
+    with pytest.raises(ValueError, match="min_goal_distance"):
+        unicycle_swarm_v0.parallel_env(arena_half_width=1.0, min_goal_distance=1.5)
 
 
 def test_swarm_mpc_agents_reach_goals():

@@ -37,7 +37,7 @@ def check_action(action, space: spaces.Box) -> np.ndarray:
 def _check_int(name: str, value, minimum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer, float)):
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    if int(value) != value or value < minimum:
+    if not np.isfinite(value) or int(value) != value or value < minimum:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
     return int(value)
 

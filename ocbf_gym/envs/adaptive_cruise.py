@@ -12,7 +12,12 @@ from gymnasium import spaces
 from ..barriers import LinearBarrier
 from ..spec import BackupPolicy, ControlSpec, QuadraticCost, SliceDecoder
 from ..systems import AdaptiveCruise
-from ._common import FigureMixin, check_positive_int, check_render_mode, input_space
+from ._common import (
+    FigureMixin,
+    check_positive_int,
+    check_render_mode,
+    input_space,
+)
 
 __all__ = ["AdaptiveCruiseEnv", "FullBrake"]
 
@@ -86,6 +91,8 @@ class AdaptiveCruiseEnv(FigureMixin, gym.Env):
         v_d: desired speed [m/s], > 0 (30 in the paper).
         v_lead: lead-car speed [m/s].
         max_episode_steps: episode length in steps (>= 1).
+            None: no limit of its own (``gym.make`` passes None and truncates with
+            its ``TimeLimit``, see ``ocbf_gym.envs.MAX_EPISODE_STEPS``).
         v0_noise: half-width [m/s] of the uniform start-speed perturbation (>= 0).
         gap_penalty, crash_penalty: reward weights (>= 0).
         violation_tolerance: h below minus this [m] counts as a violation.
@@ -107,7 +114,7 @@ class AdaptiveCruiseEnv(FigureMixin, gym.Env):
         z0: float = 100.0,
         v_d: float = 30.0,
         v_lead: float = 16.0,
-        max_episode_steps: int = 3000,
+        max_episode_steps: int | None = 3000,
         v0_noise: float = 0.0,
         gap_penalty: float = 1.0,
         crash_penalty: float = 100.0,
@@ -146,7 +153,11 @@ class AdaptiveCruiseEnv(FigureMixin, gym.Env):
                 f"v0_noise must be below v0 so that the start speed stays > 0, got "
                 f"v0_noise={v0_noise!r}, v0={v0!r}"
             )
-        self.max_episode_steps = check_positive_int("max_episode_steps", max_episode_steps)
+        self.max_episode_steps = (
+            None
+            if max_episode_steps is None
+            else check_positive_int("max_episode_steps", max_episode_steps)
+        )
         self.render_mode = check_render_mode(render_mode, self.metadata)
         self.system = AdaptiveCruise(
             dt=vals["dt"], m=vals["m"], v_lead=vals["v_lead"], c_a=vals["c_a"], c_d=vals["c_d"]
@@ -246,7 +257,11 @@ class AdaptiveCruiseEnv(FigureMixin, gym.Env):
         terminated = info["crash"]
         if terminated:
             reward -= self.crash_penalty
-        truncated = self._steps >= self.max_episode_steps and not terminated
+        truncated = (
+            self.max_episode_steps is not None
+            and self._steps >= self.max_episode_steps
+            and not terminated
+        )
         if self.render_mode == "human":
             self.render()
         return self._obs(), float(reward), bool(terminated), bool(truncated), info

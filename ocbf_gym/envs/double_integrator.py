@@ -43,7 +43,9 @@ class DoubleIntegratorEnv(PlanarRenderMixin, gym.Env):
     ``ValueError``.
 
     **Observation**: ``Box((6 + 3 n_obs,), float64)`` (float64 so that a controller reading it
-    sees the exact state; entries bounded by +-2 x_bound, or by the obstacle's own values):
+    sees the exact state; the state entries are bounded by +-2 x_bound or, if wider, by how far
+    one step can leave the state box (x_bound (1 + dt) + dt^2 u_bound / 2 for positions,
+    x_bound + dt u_bound for velocities); the others by +-2 x_bound or the obstacle's values):
     ``[p_x, p_y, v_x, v_y, goal_x, goal_y, x_obs_1, y_obs_1, r_obs_1, ...]``, so a controller
     needs nothing but the observation (``control_spec().decoder`` reads it).
 
@@ -71,6 +73,8 @@ class DoubleIntegratorEnv(PlanarRenderMixin, gym.Env):
         goal: goal position (2,) [m].
         obstacles: sequence of (x_obs, y_obs, r_obs) [m]; one by default.
         max_episode_steps: episode length in steps.
+            None: no limit of its own (``gym.make`` passes None and truncates with
+            its ``TimeLimit``, see ``ocbf_gym.envs.MAX_EPISODE_STEPS``).
         goal_tolerance: position [m] and speed [m/s] tolerance of the goal test.
         collision_tolerance: h below minus this [m^2] counts as a collision.
         terminate_on_goal: end the episode when the goal is reached.
@@ -88,7 +92,7 @@ class DoubleIntegratorEnv(PlanarRenderMixin, gym.Env):
         start: Sequence[float] = DEFAULT_START,
         goal: Sequence[float] = DEFAULT_GOAL,
         obstacles: Sequence[Sequence[float]] = DEFAULT_OBSTACLES,
-        max_episode_steps: int = 100,
+        max_episode_steps: int | None = 100,
         goal_tolerance: float = 0.1,
         collision_tolerance: float = 1e-6,
         terminate_on_goal: bool = True,
@@ -118,7 +122,11 @@ class DoubleIntegratorEnv(PlanarRenderMixin, gym.Env):
             )
         if np.any(self.barrier.values(self.start, obs_arr) < 0):
             raise ValueError(f"start {self.start[:2]} lies inside an obstacle")
-        self.max_episode_steps = check_positive_int("max_episode_steps", max_episode_steps)
+        self.max_episode_steps = (
+            None
+            if max_episode_steps is None
+            else check_positive_int("max_episode_steps", max_episode_steps)
+        )
         if not (np.isfinite(goal_tolerance) and goal_tolerance > 0):
             raise ValueError(f"goal_tolerance must be > 0, got {goal_tolerance!r}")
         self.goal_tolerance = float(goal_tolerance)
@@ -129,14 +137,22 @@ class DoubleIntegratorEnv(PlanarRenderMixin, gym.Env):
         self.render_mode = check_render_mode(render_mode, self.metadata)
 
         self.action_space = input_space(self.system)
-        # The state can leave |x_i| <= x_bound by at most one step before the episode ends
-        # (|dp| <= (x_bound + u_bound dt) dt < x_bound): 2 x_bound bounds it.
+        # The state can leave |x_i| <= x_bound (+ the tolerance) by at most one step before the
+        # episode ends, which reaches |v| <= lim + dt u_bound and
+        # |p| <= lim (1 + dt) + dt^2 u_bound / 2 (lim: the bound plus tolerance, twice for
+        # rounding).  The space is the wider of that and +-2 x_bound (the defaults: 6.02 m and
+        # 5.2 m/s, inside +-10).
+        dt = self.system.dt
+        lim = x_bound + 2 * self.bounds_tolerance
+        reach_p = lim * (1 + dt) + dt**2 * u_bound / 2
+        reach_v = lim + dt * u_bound
+        state_bound = np.maximum(2 * x_bound, [reach_p, reach_p, reach_v, reach_v])
         # The goal lies in the state box; obstacle parameters are bounded by theirs or 2 x_bound.
         consts = np.concatenate([self.goal, obs_arr.ravel()])
         wide = np.full(consts.shape, 2 * x_bound)
         self.observation_space = spaces.Box(
-            np.concatenate([np.full(4, -2 * x_bound), np.minimum(-wide, consts)]),
-            np.concatenate([np.full(4, 2 * x_bound), np.maximum(wide, consts)]),
+            np.concatenate([-state_bound, np.minimum(-wide, consts)]),
+            np.concatenate([state_bound, np.maximum(wide, consts)]),
             dtype=np.float64,
         )
         self._state = self.start.copy()
@@ -231,7 +247,11 @@ class DoubleIntegratorEnv(PlanarRenderMixin, gym.Env):
             terminated = True
         if info["out_of_bounds"]:
             terminated = True
-        truncated = self._steps >= self.max_episode_steps and not terminated
+        truncated = (
+            self.max_episode_steps is not None
+            and self._steps >= self.max_episode_steps
+            and not terminated
+        )
         if self.render_mode == "human":
             self.render()
         return self._obs(), float(reward), terminated, truncated, info

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
@@ -101,8 +102,11 @@ class TripleIntegratorEnv(FigureMixin, gym.Env):
         start: initial state (3,); must satisfy h > 0.
         goal: goal state (3,) of the tracking cost.
         random_start: draw the initial state from the box of Fig. 7.
-        start_margin: smallest h of a random start (>= 0).
+        start_margin: smallest h of a random start (>= 0 and below the largest h in the box
+            of Fig. 7: 11 for the ball, 2 for the half-space).
         max_episode_steps: episode length in steps.
+            None: no limit of its own (``gym.make`` passes None and truncates with
+            its ``TimeLimit``, see ``ocbf_gym.envs.MAX_EPISODE_STEPS``).
         violation_tolerance: h below minus this counts as a violation.
         dt: time step [s]; u_bound: jerk bound [m/s^3].
         render_mode: ``"rgb_array"`` or ``"human"`` (needs matplotlib).
@@ -119,7 +123,7 @@ class TripleIntegratorEnv(FigureMixin, gym.Env):
         goal: Sequence[float] = DEFAULT_GOAL,
         random_start: bool = False,
         start_margin: float = 0.0,
-        max_episode_steps: int = 100,
+        max_episode_steps: int | None = 100,
         violation_tolerance: float = 1e-6,
         dt: float = 0.1,
         u_bound: float = 1.0,
@@ -137,7 +141,19 @@ class TripleIntegratorEnv(FigureMixin, gym.Env):
             )
         self.random_start = bool(random_start)
         self.start_margin = check_nonnegative("start_margin", start_margin)
-        self.max_episode_steps = check_positive_int("max_episode_steps", max_episode_steps)
+        # both barriers are convex, so their largest value over the start box is at a corner
+        corners = itertools.product(*zip(*START_BOX, strict=True))
+        h_max = max(float(self.barrier(np.array(c), ())) for c in corners)
+        if not self.start_margin < h_max:
+            raise ValueError(
+                f"start_margin must be < {h_max:g}, the largest h of the {self.barrier_name!r} "
+                f"barrier in the start box {START_BOX}, got {start_margin!r}"
+            )
+        self.max_episode_steps = (
+            None
+            if max_episode_steps is None
+            else check_positive_int("max_episode_steps", max_episode_steps)
+        )
         self.violation_tolerance = check_nonnegative("violation_tolerance", violation_tolerance)
         self.render_mode = check_render_mode(render_mode, self.metadata)
         self.action_space = input_space(self.system)
@@ -233,7 +249,11 @@ class TripleIntegratorEnv(FigureMixin, gym.Env):
         if info["violation"]:
             reward -= 10.0
             terminated = True
-        truncated = self._steps >= self.max_episode_steps and not terminated
+        truncated = (
+            self.max_episode_steps is not None
+            and self._steps >= self.max_episode_steps
+            and not terminated
+        )
         if self.render_mode == "human":
             self.render()
         return self._obs(), float(reward), terminated, truncated, info

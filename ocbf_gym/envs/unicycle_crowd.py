@@ -108,9 +108,12 @@ class UnicycleCrowdEnv(PlanarRenderMixin, gym.Env):
         other_input: fixed (v, omega) of the other agents, default (0.15, 0.1) (Sec. 5.3).
         arena_half_width, agent_radius, dt, v_max, omega_max, n_nearest: see the table.
         max_episode_steps: episode length limit in steps.
+            None: no limit of its own (``gym.make`` passes None and truncates with
+            its ``TimeLimit``, see ``ocbf_gym.envs.MAX_EPISODE_STEPS``).
         spawn_clearance: see the table [m].
         collision_tolerance: h below minus this [m^2] is a collision.
-        render_mode: ``"rgb_array"`` or ``"human"``.
+        render_mode: ``"rgb_array"`` (``render()`` returns the frame) or ``"human"`` (it
+            draws into a window and returns None).
 
     **Version history**: v0, first release.
     """
@@ -129,7 +132,7 @@ class UnicycleCrowdEnv(PlanarRenderMixin, gym.Env):
         v_max: float = 0.4,
         omega_max: float = 2.0,
         n_nearest: int = 6,
-        max_episode_steps: int = 300,
+        max_episode_steps: int | None = 300,
         spawn_clearance: float = 0.3,
         collision_tolerance: float = 1e-6,
         render_mode: str | None = None,
@@ -147,7 +150,11 @@ class UnicycleCrowdEnv(PlanarRenderMixin, gym.Env):
                 f"other_input must be 2 finite numbers (v, omega), got {other_input!r}"
             )
         self.other_input = oi
-        self.max_episode_steps = check_positive_int("max_episode_steps", max_episode_steps)
+        self.max_episode_steps = (
+            None
+            if max_episode_steps is None
+            else check_positive_int("max_episode_steps", max_episode_steps)
+        )
         if not (np.isfinite(spawn_clearance) and spawn_clearance >= self.world.d_safe):
             raise ValueError(
                 f"spawn_clearance must be >= d_safe = {self.world.d_safe} m, "
@@ -251,7 +258,11 @@ class UnicycleCrowdEnv(PlanarRenderMixin, gym.Env):
             terminated = True
         if info["out_of_bounds"]:
             terminated = True
-        truncated = self._steps >= self.max_episode_steps and not terminated
+        truncated = (
+            self.max_episode_steps is not None
+            and self._steps >= self.max_episode_steps
+            and not terminated
+        )
         if self.render_mode == "human":
             self.render()
         return self._obs(), float(reward), terminated, truncated, info
@@ -262,7 +273,7 @@ class UnicycleCrowdEnv(PlanarRenderMixin, gym.Env):
             return None
         if self._renderer is None:
             self._renderer = PlanarRenderer(self.world.bounds, human=self.render_mode == "human")
-        return self._renderer.draw(
+        frame = self._renderer.draw(
             robot=self._ego[:2],
             others=self._others[:, :2],
             radius=self.world.agent_radius,
@@ -271,3 +282,4 @@ class UnicycleCrowdEnv(PlanarRenderMixin, gym.Env):
             start=self.start[:2],
             title=f"step {self._steps}",
         )
+        return frame if self.render_mode == "rgb_array" else None

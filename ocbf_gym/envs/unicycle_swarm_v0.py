@@ -69,7 +69,9 @@ class UnicycleSwarmEnv(PlanarRenderMixin, ParallelEnv):
     arena at least ``start_separation`` apart (default 0.4 m, > d_safe so no one starts in
     collision); each goal a square of side ``goal_size`` (0.5 m) whose centre is uniform in the
     arena, inside it, at least ``min_goal_distance`` (1.5 m) from the agent's start, not
-    containing any start.
+    containing any start.  ``min_goal_distance`` must be below sqrt(2) (a - goal_size / 2)
+    (1.91 m by default), the largest distance a start at the arena's centre can have from a
+    goal centre.
 
     Args:
         n_agents: number of agents (>= 1).
@@ -114,6 +116,15 @@ class UnicycleSwarmEnv(PlanarRenderMixin, ParallelEnv):
             raise ValueError(f"goal_size must lie in (0, {2 * a}] m, got {goal_size!r}")
         if not (np.isfinite(min_goal_distance) and min_goal_distance >= 0):
             raise ValueError(f"min_goal_distance must be >= 0, got {min_goal_distance!r}")
+        # a start at the arena's centre has its farthest goal centre at a corner of the box of
+        # goal centres [-(a - goal_size / 2), a - goal_size / 2]^2
+        reach = float(np.sqrt(2.0) * (a - goal_size / 2))
+        if not min_goal_distance < reach:
+            raise ValueError(
+                f"min_goal_distance must be < sqrt(2) (arena_half_width - goal_size / 2) = "
+                f"{reach:.4g} m so that every start has room for its goal, got "
+                f"{min_goal_distance!r}"
+            )
         if not (np.isfinite(start_separation) and start_separation > self.world.d_safe):
             raise ValueError(
                 f"start_separation must exceed d_safe = {self.world.d_safe} m, got "

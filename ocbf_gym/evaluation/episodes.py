@@ -9,6 +9,7 @@ episode (the MPC controller then drops its warm start).
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -94,6 +95,39 @@ class RandomPolicy:
         return self.action_space.sample(), state
 
 
+def _check_int(name: str, value: Any, minimum: int) -> int:
+    """``value`` as an int, or ValueError naming ``name`` unless it is an integer >= ``minimum``.
+
+    Integral floats (``3.0``) are accepted; bools, fractional, non-finite and non-numeric values
+    are not.
+    """
+    ok = (
+        isinstance(value, numbers.Real)
+        and not isinstance(value, (bool, np.bool_))
+        and math.isfinite(value)
+        and int(value) == value
+        and value >= minimum
+    )
+    if not ok:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _check_max_steps(max_steps: Any) -> int | None:
+    """``max_steps`` as an int >= 1, or None (the env's own limit)."""
+    return None if max_steps is None else _check_int("max_steps", max_steps, 1)
+
+
+def _check_seeds(seeds: Iterable[Any]) -> list[int]:
+    """``seeds`` as a non-empty list of ints >= 0 (ValueError naming a bad one)."""
+    if isinstance(seeds, (str, bytes)) or not isinstance(seeds, Iterable):
+        raise ValueError(f"seeds must be a sequence of integers, got {seeds!r}")
+    out = [_check_int("every seed", s, 0) for s in seeds]
+    if not out:
+        raise ValueError("seeds must hold at least one seed, got none")
+    return out
+
+
 def _nanstat(values: Sequence[float], fn: Callable[[np.ndarray], float]) -> float:
     arr = np.asarray(values, dtype=float)
     return float(fn(arr)) if arr.size else float("nan")
@@ -111,9 +145,15 @@ def run_episode(
         env: a Gymnasium env (wrapped or not).
         policy: an object with SB3-style ``predict``.
         seed: reset seed; a :class:`RandomPolicy` is re-seeded with it too.
-        max_steps: stop after this many steps (default: until the env ends the episode).
+        max_steps: stop after this many steps, an integer >= 1 (default: until the env ends
+            the episode).
+
+    Raises:
+        ValueError: for a seed that is not an integer >= 0 or a bad ``max_steps``.
     """
-    obs, info = env.reset(seed=int(seed))
+    seed = _check_int("seed", seed, 0)
+    max_steps = _check_max_steps(max_steps)
+    obs, info = env.reset(seed=seed)
     if isinstance(policy, RandomPolicy):
         policy.seed(int(seed))
     if callable(getattr(policy, "reset", None)):
@@ -254,25 +294,30 @@ def evaluate(
         env: an env instance or a registered id (``gym.make(env, **env_kwargs)``).
         policy: an SB3-style policy (``predict``), ``"random"``, or a callable
             ``policy(env) -> policy`` (e.g. ``lambda e: MPCController.from_env(e, form=...)``).
-        n_episodes: number of episodes when ``seeds`` is not given (seeds 0..n-1).
-        seeds: the reset seeds, one episode each.
+        n_episodes: number of episodes (an integer >= 1) when ``seeds`` is not given (seeds
+            0..n-1).
+        seeds: the reset seeds (non-empty, integers >= 0), one episode each.
         env_kwargs: keyword arguments of ``gym.make`` when ``env`` is an id.
-        max_steps: per-episode step cap (default: the env's own limit).
+        max_steps: per-episode step cap, an integer >= 1 (default: the env's own limit).
         catch_errors: record an episode that raises as an error (message in
             ``EpisodeRecord.error``) and go on; False re-raises.
 
     Returns:
         :class:`EvaluationResult` with one :class:`EpisodeRecord` per seed and
         :func:`summarize` of them.
+
+    Raises:
+        ValueError: for a bad ``n_episodes``, ``seeds`` or ``max_steps`` (before any episode
+            runs), an unknown policy name, or ``env_kwargs`` with an env instance.
     """
+    max_steps = _check_max_steps(max_steps)
+    if seeds is None:
+        seeds = range(_check_int("n_episodes", n_episodes, 1))
+    seeds = _check_seeds(seeds)
     if isinstance(env, str):
         env = gym.make(env, **dict(env_kwargs or {}))
     elif env_kwargs:
         raise ValueError("env_kwargs are only used with an env id, not an env instance")
-    if seeds is None:
-        if isinstance(n_episodes, bool) or int(n_episodes) != n_episodes or n_episodes < 1:
-            raise ValueError(f"n_episodes must be an integer >= 1, got {n_episodes!r}")
-        seeds = range(int(n_episodes))
     if isinstance(policy, str):
         if policy != "random":
             raise ValueError(f"unknown policy name {policy!r}; the only named policy is 'random'")
@@ -286,9 +331,9 @@ def evaluate(
     records = []
     for seed in seeds:
         try:
-            records.append(run_episode(env, policy, int(seed), max_steps=max_steps))
+            records.append(run_episode(env, policy, seed, max_steps=max_steps))
         except Exception as exc:
             if not catch_errors:
                 raise
-            records.append(EpisodeRecord.failed(int(seed), f"{type(exc).__name__}: {exc}"))
+            records.append(EpisodeRecord.failed(seed, f"{type(exc).__name__}: {exc}"))
     return EvaluationResult(records, summarize(records))

@@ -24,10 +24,12 @@ from __future__ import annotations
 import itertools
 import json
 import os
+import pickle
 import time
 import warnings
+from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -36,7 +38,14 @@ import numpy as np
 
 from .. import forms as _forms
 from ..executors import TaskError, run_tasks
-from .episodes import EpisodeRecord, RandomPolicy, run_episode, summarize
+from .episodes import (
+    EpisodeRecord,
+    RandomPolicy,
+    _check_max_steps,
+    _check_seeds,
+    run_episode,
+    summarize,
+)
 
 __all__ = [
     "POLICIES",
@@ -54,8 +63,24 @@ __all__ = [
 POLICIES = ("mpc", "random")
 
 
+def _plain(value: Any) -> Any:
+    """``value`` with NumPy scalars and arrays (also nested in lists, tuples and dicts) turned
+    into plain Python values, so that they serialise to JSON and give stable task keys."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Mapping):
+        return {_plain(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_plain(v) for v in value]
+    if isinstance(value, tuple):
+        return tuple(_plain(v) for v in value)
+    return value
+
+
 def _freeze(mapping: Mapping[str, Any] | None) -> tuple[tuple[str, Any], ...]:
-    return tuple(sorted((str(k), v) for k, v in dict(mapping or {}).items()))
+    return tuple(sorted((str(k), _plain(v)) for k, v in dict(mapping or {}).items()))
 
 
 @dataclass(frozen=True)
@@ -176,12 +201,23 @@ class Task:
         )
 
 
-#: Worker-side cache: (env id, env kwargs, method) -> (env, policy).
-_CACHE: dict[tuple, tuple[gym.Env, Any]] = {}
+#: Worker-side cache: canonical key of (env id, env kwargs, method) -> (env, policy).
+_CACHE: dict[str | bytes, tuple[gym.Env, Any]] = {}
+
+
+def _cache_key(task: Task) -> str | bytes:
+    """Hashable key of the (env, policy) pair of ``task``, also when env kwargs or the method's
+    options hold lists or dicts: sorted JSON, or pickle bytes for values JSON cannot encode."""
+    m = task.method
+    parts = [task.env_id, task.env_kwargs, [getattr(m, f.name) for f in fields(m)]]
+    try:
+        return json.dumps(parts, sort_keys=True)
+    except (TypeError, ValueError):
+        return pickle.dumps(parts)
 
 
 def _env_and_policy(task: Task) -> tuple[gym.Env, Any]:
-    ck = (task.env_id, task.env_kwargs, task.method)
+    ck = _cache_key(task)
     if ck not in _CACHE:
         env = gym.make(task.env_id, **dict(task.env_kwargs))
         _CACHE[ck] = task.method.build(env)
@@ -275,18 +311,24 @@ def sweep(
         env_id: a registered Gymnasium id.
         methods: :class:`Method` objects, mappings of their fields, or names in
             ``known_methods``.
-        grid: env keyword -> values; the sweep runs their Cartesian product (merged over
-            ``env_kwargs``).
-        seeds: reset seeds, the same for every method and grid point.
+        grid: env keyword -> values (a non-empty, non-string sequence without repeats, e.g.
+            ``{"n_agents": [20, 30]}``); the sweep runs their Cartesian product (merged over
+            ``env_kwargs``).  NumPy scalars and arrays, here and in ``env_kwargs``, are turned
+            into plain Python values first, so task keys are the same from run to run.
+        seeds: reset seeds (non-empty, distinct integers >= 0), the same for every method and
+            grid point.
         out: JSON-lines results file; existing records of the same tasks are not run again.
+            Env kwargs and grid values must then be JSON-serialisable.
         executor, jobs, chunksize, progress, ray_address: see
             :func:`ocbf_gym.executors.run_tasks` (``"process"`` by default).
-        max_steps: per-episode step cap (default: the env's own).
+        max_steps: per-episode step cap, an integer >= 1 (default: the env's own).
         retry_errors: run again the episodes recorded with an error.
         on_record: called with each new record right after it is written.
 
     Raises:
-        ValueError: for an unknown method name, duplicate labels, or an unknown env id.
+        ValueError: for an unknown method name, duplicate labels, an unknown env id, a bad
+            grid, bad or repeated seeds, a bad ``max_steps``, or (with ``out``) env kwargs
+            that JSON cannot encode; all before any episode runs.
     """
     t0 = time.perf_counter()
     if env_id not in gym.registry:
@@ -297,19 +339,30 @@ def sweep(
         raise ValueError(f"method labels must be unique, got {labels}")
     if not resolved:
         raise ValueError("a sweep needs at least one method")
-    grid = dict(grid or {})
+    grid = _check_grid(grid)
     names = sorted(grid)
     combos = itertools.product(*(grid[n] for n in names))
     points = [dict(zip(names, combo, strict=True)) for combo in combos]
-    seeds = [int(s) for s in seeds]
+    seeds = _check_seeds(seeds)
+    repeated = sorted(s for s, n in Counter(seeds).items() if n > 1)
+    if repeated:
+        raise ValueError(f"seeds must be distinct, got {repeated} more than once")
+    max_steps = _check_max_steps(max_steps)
+    path = Path(out) if out is not None else None
+    base = {str(k): _plain(v) for k, v in dict(env_kwargs or {}).items()}
+    if path is not None:
+        for k, v in base.items():
+            _check_json(f"env_kwargs[{k!r}]", v)
+        for k, vals in grid.items():
+            for v in vals:
+                _check_json(f"grid[{k!r}] value", v)
     # seed-major order: a partial (interrupted) sweep covers every method and grid point
     tasks = [
-        Task(env_id, _freeze({**dict(env_kwargs or {}), **pt}), m, s, max_steps)
+        Task(env_id, _freeze({**base, **pt}), m, s, max_steps)
         for s in seeds
         for pt in points
         for m in resolved
     ]
-    path = Path(out) if out is not None else None
     done: dict[str, dict[str, Any]] = {}
     if path is not None:
         for rec in load_results(path):
@@ -354,6 +407,42 @@ def sweep(
     merged = {**done, **new}
     records = [merged[t.key] for t in tasks if t.key in merged]
     return SweepResult(records, path, len(new), n_skipped, time.perf_counter() - t0, tasks)
+
+
+def _check_grid(grid: Mapping[str, Sequence[Any]] | None) -> dict[str, list[Any]]:
+    """``grid`` with plain Python values; ValueError for a string, non-sequence, empty or
+    repeating list of values."""
+    out: dict[str, list[Any]] = {}
+    for name, values in dict(grid or {}).items():
+        if isinstance(values, (str, bytes)) or not isinstance(values, (Sequence, np.ndarray)):
+            raise ValueError(
+                f"grid[{name!r}] must be a non-string sequence of values, got {values!r}"
+                f" (for a single value write [{values!r}] or put it in env_kwargs)"
+            )
+        vals = [_plain(v) for v in values]
+        if not vals:
+            raise ValueError(f"grid[{name!r}] must hold at least one value, got none")
+        keys = [json.dumps(v, sort_keys=True, default=repr) for v in vals]
+        counts = Counter(keys)
+        first = {k: v for k, v in reversed(list(zip(keys, vals, strict=True)))}
+        repeated = [first[k] for k in counts if counts[k] > 1]
+        if repeated:
+            raise ValueError(
+                f"grid[{name!r}] must hold distinct values, got {repeated} more than once"
+            )
+        out[str(name)] = vals
+    return out
+
+
+def _check_json(name: str, value: Any) -> None:
+    """ValueError naming ``name`` if JSON cannot encode ``value`` (a record of the file)."""
+    try:
+        json.dumps(value, allow_nan=True)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(
+            f"{name} must be JSON-serialisable to be written to a results file, got {value!r}"
+            f" ({exc})"
+        ) from exc
 
 
 def _ends_with_newline(path: Path) -> bool:

@@ -14,6 +14,7 @@ from ..mpc import MPC
 from ..objectives import FilterObjective
 from ..safety import FilterResult, SafetyFilterController
 from ..spec import ControlSpec
+from .safety_filter import check_action_bounds
 
 __all__ = ["ParallelSafetyFilter"]
 
@@ -30,11 +31,14 @@ class ParallelSafetyFilter(BaseParallelWrapper):
     (:class:`~ocbf_gym.safety.SafetyFilterController`) from its own observation only, treating
     the others as moving obstacles that follow the prediction its decoder returns; it does not
     know the others' proposed or filtered actions.  The prediction is the environment's choice
-    (the decoder's); the convention in this package is a constant-velocity prediction
-    p_j(k) = p_j + k dt v_j over the horizon, which is what the test stub and
-    ``unicycle_swarm_v0`` use.  Because every agent keeps its own CBF condition against the
-    others' predicted motion, pairwise safety rests on that prediction; the filter reports
-    ``info[agent]["cost"]`` from the environment, and the tests check it is 0.
+    (the decoder's): ``unicycle_swarm_v0`` holds each neighbour's last applied input
+    (v, omega) constant and rolls its pose forward through the unicycle model (Eq. 25,
+    :func:`~ocbf_gym.envs.unicycle_world.predict_poses`), so the predicted path is an arc,
+    exact only while the neighbour keeps that input; the double-integrator stub of the tests
+    uses a constant-velocity prediction p_j(k) = p_j + k dt v_j.  Because every agent keeps
+    its own CBF condition against the others' predicted motion, pairwise safety rests on that
+    prediction; the filter reports ``info[agent]["cost"]`` from the environment, and the tests
+    check it is 0.
 
     One compiled MPC is shared by every agent whose ``control_spec(agent)`` returns the *same*
     object (return one spec object for identical agents to compile once); each agent keeps its
@@ -42,11 +46,18 @@ class ParallelSafetyFilter(BaseParallelWrapper):
 
     ``infos[agent]["safety"]`` holds what :class:`~ocbf_gym.wrappers.SafetyFilter` reports
     (:meth:`~ocbf_gym.safety.FilterResult.as_info`).  Fallbacks are those of the single-agent
-    filter; ``step`` never raises on a solver failure.
+    filter; ``step`` never raises on a solver failure.  An action for an agent not in
+    ``possible_agents`` raises ``ValueError``, as ``unicycle_swarm_v0`` does.
+
+    **Unfiltered actions**: an agent absent from the action dict, or whose action is ``None``,
+    is not filtered: ``None`` is passed on to the environment as is, and the agent gets no
+    ``"safety"`` info.  ``unicycle_swarm_v0`` documents both as "the agent stands still"
+    (v = omega = 0, its backup input); the wrapper leaves their meaning to the environment.
+    Actions for known agents that are no longer running are passed on unfiltered too.
 
     Args:
         env: a PettingZoo ``ParallelEnv`` with ``control_spec(agent)`` and ``Box`` action
-            spaces in physical units.
+            spaces in physical units, with the spec's input bounds.
         form: CBF form or its name (default ``"dcbf"``).
         horizon: N >= 1.
         backend: MPC backend (None: the default).
@@ -58,6 +69,8 @@ class ParallelSafetyFilter(BaseParallelWrapper):
     Raises:
         TypeError: if the env is not a ``ParallelEnv``, has no ``control_spec(agent)``, or an
             agent's action space is not a ``Box``.
+        ValueError: if an agent's action space does not match its spec's input size or input
+            bounds (up to float32 rounding), or for bad options.
     """
 
     def __init__(
@@ -106,6 +119,7 @@ class ParallelSafetyFilter(BaseParallelWrapper):
                     f"agent {agent!r}: action space of shape {space.shape} does not match the "
                     f"spec's {spec.system.n_u} inputs"
                 )
+            check_action_bounds(space, spec, agent)
             key = id(spec)
             if key not in self._mpcs:  # keep the spec alive so its id stays unique
                 mpc = MPC(
@@ -141,13 +155,26 @@ class ParallelSafetyFilter(BaseParallelWrapper):
         self.last_results = {}
         return obs, infos
 
-    def filter_actions(self, actions: dict[Any, Any]) -> dict[Any, np.ndarray]:
-        """Filtered actions for the latest observations (results in ``last_results``)."""
+    def filter_actions(self, actions: dict[Any, Any]) -> dict[Any, np.ndarray | None]:
+        """Filtered actions for the latest observations (results in ``last_results``).
+
+        A ``None`` action, or one for an agent without a current observation (no longer
+        running), is passed on unfiltered and gets no result.
+
+        Raises:
+            ValueError: for an agent not in ``possible_agents``.
+        """
         if not self._obs:
             raise RuntimeError("call reset() before step()")
-        out: dict[Any, np.ndarray] = {}
+        for agent in actions:
+            if agent not in self._controllers:
+                raise ValueError(f"unknown agent {agent!r} in actions")
+        out: dict[Any, np.ndarray | None] = {}
         self.last_results = {}
         for agent, action in actions.items():
+            if action is None or agent not in self._obs:
+                out[agent] = action  # stand-still request, or an agent no longer running
+                continue
             result = self._controllers[agent].filter(self._obs[agent], action)
             self.last_results[agent] = result
             out[agent] = result.applied.reshape(self.env.action_space(agent).shape)

@@ -11,11 +11,34 @@ from gymnasium import spaces
 from ..controllers import spec_of
 from ..forms import CBFForm
 from ..safety import FilterResult, SafetyFilterController
+from ..spec import ControlSpec
 
 __all__ = ["PENALTY_TYPES", "SafetyFilter"]
 
 #: Accepted values of ``SafetyFilter(penalty_type=...)``.
 PENALTY_TYPES = ("correction", "indicator")
+
+
+def check_action_bounds(space: spaces.Box, spec: ControlSpec, agent: Any = None) -> None:
+    """``ValueError`` unless the bounds of ``space`` are the spec's input bounds.
+
+    The filter solves in the spec's units and hands its output to the env as is, so an action
+    space in other units (e.g. behind ``RescaleAction``) would void the safety guarantee.  The
+    comparison allows the rounding of float32 bounds (``rtol = atol = 1e-6``).
+    """
+    low = np.asarray(space.low, dtype=np.float64).ravel()
+    high = np.asarray(space.high, dtype=np.float64).ravel()
+    u_lb, u_ub = spec.system.u_lb, spec.system.u_ub
+    if not (
+        np.allclose(low, u_lb, rtol=1e-6, atol=1e-6)
+        and np.allclose(high, u_ub, rtol=1e-6, atol=1e-6)
+    ):
+        who = "" if agent is None else f"agent {agent!r}: "
+        raise ValueError(
+            f"{who}action space bounds [{low}, {high}] differ from the spec's input bounds "
+            f"[{u_lb}, {u_ub}]; the filter needs actions in the spec's physical units (put "
+            "RescaleAction outside the filter)"
+        )
 
 
 class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
@@ -42,7 +65,7 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
 
     Args:
         env: the environment; its action space must be a ``Box`` in the physical units of its
-            spec (put ``RescaleAction`` *outside* the filter).
+            spec, with the spec's input bounds (put ``RescaleAction`` *outside* the filter).
         form: CBF form or its name (default ``"dcbf"``, gamma = 0.1).
         horizon: filter horizon N >= 1.
         backend: MPC backend (None: the default).
@@ -69,8 +92,8 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
 
     Raises:
         TypeError: if the action space is not a ``Box`` or the env has no ``control_spec()``.
-        ValueError: if the action space does not match the spec's input size, or for bad
-            options.
+        ValueError: if the action space does not match the spec's input size or its input
+            bounds (up to float32 rounding), or for bad options.
     """
 
     def __init__(
@@ -115,6 +138,7 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
                 f"action space of shape {env.action_space.shape} does not match the spec's "
                 f"{n_u} inputs"
             )
+        check_action_bounds(env.action_space, spec)
         if not (np.isfinite(intervention_penalty) and intervention_penalty >= 0):
             raise ValueError(
                 f"intervention_penalty must be finite and >= 0, got {intervention_penalty!r}"
