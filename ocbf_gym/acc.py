@@ -113,6 +113,26 @@ __all__ = [
     "qp_feasible",
 ]
 
+
+def _require_acc(name: str, system: Any) -> None:
+    """TypeError unless ``system`` is the :class:`~ocbf_gym.systems.AdaptiveCruise` model."""
+    if not isinstance(system, AdaptiveCruise):
+        raise TypeError(
+            f"{name} must be the AdaptiveCruise system (ocbf_gym.systems.AdaptiveCruise), "
+            f"got {type(system).__name__}"
+        )
+
+
+def _check_dt(dt: Any) -> float:
+    if isinstance(dt, (bool, np.bool_)) or not isinstance(
+        dt, (int, float, np.integer, np.floating)
+    ):
+        raise TypeError(f"dt must be a number of seconds, got {dt!r} ({type(dt).__name__})")
+    if not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
+    return float(dt)
+
+
 #: IPOPT options of the ACC controllers (tight tolerances: the input is O(4000 N)).
 SOLVER_OPTIONS: dict[str, Any] = {
     "ipopt.tol": 1e-8,
@@ -143,6 +163,9 @@ class ACCObjective(Objective):
 
     system: AdaptiveCruise
 
+    def __post_init__(self) -> None:
+        _require_acc("ACCObjective's system", self.system)
+
     def reference_size(self, system: System) -> int:
         return system.n_x
 
@@ -172,6 +195,7 @@ class CLFConstraint(StageTerm):
     name = "delta"
 
     def __init__(self, system: AdaptiveCruise, rate: float = 1.0, weight: float = 1.0) -> None:
+        _require_acc("CLFConstraint's system", system)
         for label, val in (("rate", rate), ("weight", weight)):
             if not (np.isfinite(val) and val >= 0):
                 raise ValueError(f"{label} must be finite and >= 0, got {val!r}")
@@ -232,6 +256,7 @@ def make_form(name: str, dt: float) -> CBFForm:
     """The CBF form of one of Fig. 8's controllers (a key of :data:`CONTROLLERS`)."""
     if name not in CONTROLLERS:
         raise ValueError(f"unknown ACC controller {name!r}; expected one of {list(CONTROLLERS)}")
+    dt = _check_dt(dt)
     c = CONTROLLERS[name]
     if c["kind"] == "fixed":
         return fixed_rate_form(c["gamma"], dt)
@@ -266,6 +291,7 @@ def filter_form(name: str, system: AdaptiveCruise) -> CBFForm:
     c = CONTROLLERS.get(name)
     if c is None:
         raise ValueError(f"unknown ACC controller {name!r}; expected one of {list(CONTROLLERS)}")
+    _require_acc("filter_form's system", system)
     m2, dt = system.m**2, system.dt
     if c["kind"] == "fixed":
         return fixed_rate_form(c["gamma"], dt)
@@ -301,6 +327,7 @@ def make_controller(
 
     spec = spec_of(env)
     system = spec.system
+    _require_acc("make_controller's env (its control_spec().system)", system)
     ipopt = backend in (None, "ipopt")
     kwargs = dict(
         form=make_form(name, system.dt),
@@ -326,7 +353,16 @@ def qp_feasible(system: AdaptiveCruise, x, form: CBFForm, tol: float = 0.0) -> t
         (feasible, margin): margin [m] is the CBF row's value at full braking (>= -tol means
         feasible).
     """
+    _require_acc("qp_feasible's system", system)
     x = np.asarray(x, dtype=float)
+    if x.shape != (system.n_x,) or not np.all(np.isfinite(x)):
+        raise ValueError(f"x must be {system.n_x} finite numbers [x1, v, z], got {x!r}")
+    if isinstance(tol, (bool, np.bool_)) or not isinstance(
+        tol, (int, float, np.integer, np.floating)
+    ):
+        raise TypeError(f"tol must be a number, got {tol!r} ({type(tol).__name__})")
+    if not (np.isfinite(tol) and tol >= 0):
+        raise ValueError(f"tol must be finite and >= 0, got {tol!r}")
     h = x[2] - 1.8 * x[1]
     x1 = system.step(x, system.u_lb)
     h1 = x1[2] - 1.8 * x1[1]

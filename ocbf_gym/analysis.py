@@ -100,8 +100,10 @@ def grid_points(*axes: Sequence[float]) -> np.ndarray:
     """
     if not axes:
         raise ValueError("grid_points needs at least one axis")
-    arrs = [np.asarray(a, dtype=float).ravel() for a in axes]
+    arrs = [np.asarray(a, dtype=float) for a in axes]
     for i, a in enumerate(arrs):
+        if a.ndim != 1:
+            raise ValueError(f"axis {i} of the grid must be 1-D, got shape {a.shape}")
         if a.size == 0:
             raise ValueError(f"axis {i} of the grid is empty")
     mesh = np.meshgrid(*arrs, indexing="ij")
@@ -502,6 +504,19 @@ def _make_config(
     return cfg, mpc
 
 
+def _check_count(name: str, value: Any, allow_none: bool = False) -> int | None:
+    """``value`` as an int >= 1 (an integral float is accepted); None only if ``allow_none``."""
+    if value is None and allow_none:
+        return None
+    if isinstance(value, (bool, np.bool_)) or not isinstance(
+        value, (int, float, np.integer, np.floating)
+    ):
+        raise TypeError(f"{name} must be an integer >= 1, got {value!r} ({type(value).__name__})")
+    if not (np.isfinite(value) and int(value) == value and value >= 1):
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    return int(value)
+
+
 def feasibility_maps(
     spec: ControlSpec,
     methods: Mapping[str, CBFForm | str],
@@ -530,10 +545,18 @@ def feasibility_maps(
     Returns:
         label -> :class:`FeasibilityMap`, in the order of ``methods``.
     """
+    if not isinstance(methods, Mapping):
+        raise TypeError(
+            "methods must be a mapping label -> form (or form name), e.g. "
+            f"{{'dcbf': 'dcbf'}}, got {type(methods).__name__} {methods!r}"
+        )
     if not methods:
         raise ValueError("methods is empty; give at least one label -> form")
-    if isinstance(chunk_points, bool) or int(chunk_points) != chunk_points or chunk_points < 1:
-        raise ValueError(f"chunk_points must be an integer >= 1, got {chunk_points!r}")
+    chunk_points = _check_count("chunk_points", chunk_points)
+    _check_count("jobs", jobs, allow_none=True)
+    if not isinstance(cross_check, (bool, np.bool_)):
+        raise TypeError(f"cross_check must be a bool, got {cross_check!r}")
+    cross_check = bool(cross_check)
     pts = _validate_grid(grid, spec.system.n_x)
     configs = {
         label: _make_config(
@@ -552,8 +575,8 @@ def feasibility_maps(
     }
     tasks: list[_Task] = []
     for label, cfg in configs.items():
-        for start in range(0, len(pts), int(chunk_points)):
-            idx = np.arange(start, min(start + int(chunk_points), len(pts)))
+        for start in range(0, len(pts), chunk_points):
+            idx = np.arange(start, min(start + chunk_points, len(pts)))
             tasks.append(_Task(label, cfg, idx, pts[idx]))
     n = len(pts)
     store = {

@@ -9,12 +9,42 @@ solver serves every obstacle placement.
 
 from __future__ import annotations
 
+import operator
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 
 import numpy as np
 
 __all__ = ["Barrier", "CircleObstacle", "LinearBarrier", "NormBall"]
+
+
+def _as_index(name: str, value) -> int:
+    """``value`` as a non-negative int; a bool, float or non-integer raises TypeError."""
+    if isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be a non-negative integer, got the bool {value!r}")
+    try:
+        i = operator.index(value)
+    except TypeError:
+        raise TypeError(
+            f"{name} must be a non-negative integer, got {value!r} ({type(value).__name__})"
+        ) from None
+    if i < 0:
+        raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+    return i
+
+
+def _as_indices(name: str, value, length: int | None = None) -> tuple[int, ...]:
+    """``value`` as a non-empty tuple of distinct non-negative state indices."""
+    if isinstance(value, (str, bytes)) or not isinstance(value, (Sequence, range, np.ndarray)):
+        raise TypeError(f"{name} must be a sequence of state indices, got {value!r}")
+    idx = tuple(_as_index(f"{name}[{k}]", v) for k, v in enumerate(value))
+    if length is not None and len(idx) != length:
+        raise ValueError(f"{name} must be {length} state indices, got {value!r}")
+    if not idx:
+        raise ValueError(f"{name} must be a non-empty sequence of state indices, got {value!r}")
+    if len(set(idx)) != len(idx):
+        raise ValueError(f"{name} must be distinct state indices, got {value!r}")
+    return idx
 
 
 class Barrier(ABC):
@@ -45,8 +75,21 @@ class Barrier(ABC):
         return float(self.expr(np.asarray(x, dtype=float), np.asarray(p, dtype=float)))
 
     def values(self, x, params) -> np.ndarray:
-        """h for every instance: ``params`` (n_instances, n_params) -> (n_instances,)."""
-        params = np.atleast_2d(np.asarray(params, dtype=float))
+        """h for every instance: ``params`` (n_instances, n_params) -> (n_instances,).
+
+        A 1-D ``params`` of size ``n_params`` is one instance.  Any other shape raises a
+        ValueError (a flat vector of several instances must be reshaped to (-1, n_params)).
+        """
+        raw = np.asarray(params, dtype=float)
+        if raw.ndim <= 1 and raw.size == self.n_params:
+            params = raw.reshape(1, self.n_params)
+        elif raw.ndim == 2 and raw.shape[1] == self.n_params:
+            params = raw
+        else:
+            raise ValueError(
+                f"params must be (n_params,) = ({self.n_params},) for one instance or "
+                f"(n_instances, {self.n_params}) for several, got shape {raw.shape}"
+            )
         return np.array([self(x, p) for p in params], dtype=float)
 
 
@@ -64,12 +107,7 @@ class CircleObstacle(Barrier):
     param_names = ("x_obs", "y_obs", "r_obs")
 
     def __init__(self, position_indices: Sequence[int] = (0, 1)) -> None:
-        idx = tuple(int(i) for i in position_indices)
-        if len(idx) != 2 or min(idx) < 0:
-            raise ValueError(
-                f"position_indices must be two non-negative state indices, got {position_indices}"
-            )
-        self.position_indices = idx
+        self.position_indices = _as_indices("position_indices", position_indices, length=2)
 
     def expr(self, x, p):
         i, j = self.position_indices
@@ -90,7 +128,9 @@ class LinearBarrier(Barrier):
     param_names = ()
 
     def __init__(self, c, d: float = 0.0) -> None:
-        c = np.asarray(c, dtype=float).ravel()
+        c = np.asarray(c, dtype=float)
+        if c.ndim != 1:
+            raise ValueError(f"c must be a 1-D (n_x,) coefficient vector, got shape {c.shape}")
         if c.size == 0 or not np.all(np.isfinite(c)) or not np.isfinite(d):
             raise ValueError(f"c must be finite and non-empty and d finite, got c={c}, d={d!r}")
         self.c = c
@@ -126,8 +166,14 @@ class NormBall(Barrier):
         if indices is None:
             if n_x is None:
                 raise ValueError("give indices or n_x")
-            indices = range(int(n_x))
-        self.indices = tuple(int(i) for i in indices)
+            if _as_index("n_x", n_x) < 1:
+                raise ValueError(f"n_x must be an integer >= 1, got {n_x!r}")
+            indices = range(operator.index(n_x))
+        elif n_x is not None and _as_index("n_x", n_x) < 1:
+            raise ValueError(f"n_x must be an integer >= 1, got {n_x!r}")
+        self.indices = _as_indices("indices", indices)
+        if n_x is not None and max(self.indices) >= n_x:
+            raise ValueError(f"indices must be < n_x = {n_x}, got {self.indices}")
         self.radius = float(radius)
 
     def expr(self, x, p):

@@ -53,7 +53,19 @@ class OptiBaseline:
     """
 
     def __init__(self, spec: ControlSpec, horizon: int = 8, form: CBFForm | str = "dcbf") -> None:
-        if isinstance(horizon, bool) or int(horizon) != horizon or horizon < 1:
+        if not isinstance(spec, ControlSpec):
+            raise TypeError(
+                f"spec must be an ocbf_gym.spec.ControlSpec (e.g. env.unwrapped.control_spec()), "
+                f"got {type(spec).__name__}"
+            )
+        ok = (
+            not isinstance(horizon, (bool, np.bool_))
+            and isinstance(horizon, (int, np.integer, float, np.floating))
+            and np.isfinite(horizon)
+            and int(horizon) == horizon
+            and horizon >= 1
+        )
+        if not ok:
             raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
         self.spec = spec
         self.form = _forms.resolve(form)
@@ -127,6 +139,15 @@ class OptiBaseline:
         """Solve for one observation and return the applied input (n_u,)."""
         opti, N = self._opti, self.horizon
         inputs = self.spec.decoder.decode(obs, N)
+        for name, arr in (
+            ("x0", inputs.x0),
+            ("x_ref", inputs.x_ref),
+            ("barrier_params", inputs.barrier_params),
+        ):
+            if arr is not None and not np.all(np.isfinite(np.asarray(arr, dtype=float))):
+                raise ValueError(
+                    f"the observation must be finite: its decoded {name} is {np.asarray(arr)}"
+                )
         opti.set_value(self._x0, inputs.x0)
         opti.set_value(self._x_ref, inputs.x_ref)
         for i, par in enumerate(self._bp):

@@ -35,7 +35,11 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     for name in names:
         t0 = time.perf_counter()
         print(f"== {name}: {SECTIONS[name][1]}", flush=True)
-        extra = {"episodes": args.episodes} if args.episodes and name == "multi-agent" else {}
+        extra = (
+            {"episodes": args.episodes}
+            if args.episodes is not None and name == "multi-agent"
+            else {}
+        )
         try:
             summary = get_section(name)(out / name, quick=args.quick, jobs=args.jobs, **extra)
         except Exception as exc:  # report, go on with the other sections, exit non-zero
@@ -93,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--episodes",
         type=int,
         default=None,
-        help="episodes per method and crowd size (multi-agent; default 100)",
+        help="episodes per method and crowd size (multi-agent; default 100, 5 with --quick)",
     )
     rep.set_defaults(func=_cmd_reproduce)
     lst = sub.add_parser("list", help="list environments, forms and sections")

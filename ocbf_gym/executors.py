@@ -26,12 +26,15 @@ Executors:
 
 from __future__ import annotations
 
+import math
 import os
 import traceback
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from typing import Any
+
+import numpy as np
 
 __all__ = ["EXECUTORS", "TaskError", "default_jobs", "run_tasks"]
 
@@ -76,6 +79,19 @@ def _progress(total: int, desc: str, enabled: bool):
     return tqdm(total=total, desc=desc, unit="task", dynamic_ncols=True)
 
 
+def _check_count(name: str, value: Any) -> int:
+    ok = (
+        not isinstance(value, bool)
+        and isinstance(value, (int, float, np.integer, np.floating))
+        and math.isfinite(value)
+        and int(value) == value
+        and value >= 1
+    )
+    if not ok:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    return int(value)
+
+
 def run_tasks(
     fn: Callable[[Any], Any],
     items: Iterable[Any],
@@ -94,24 +110,31 @@ def run_tasks(
         items: task inputs.
         executor: one of :data:`EXECUTORS`.
         jobs: worker processes (default :func:`default_jobs`); ``jobs=1`` with ``"process"``
-            runs serially in this process (no pool start-up cost).
+            runs serially in this process (no pool start-up cost).  With ``"ray"`` it bounds
+            the tasks in flight.
         chunksize: items per inter-process message.
         progress: show a tqdm bar (tasks done, rate, time left) when tqdm is installed.
         desc: label of the bar.
         ray_address: address for ``ray.init`` (executor ``"ray"`` only).
 
+    A task that raises, returns what cannot be sent back, or whose worker process dies comes
+    back as a :class:`TaskError`; the other tasks go on.  Leaving the iteration early cancels
+    the tasks not started yet.
+
     Raises:
-        ValueError: for an unknown executor or a bad ``jobs``/``chunksize``.
+        ValueError: for an unknown executor or a bad ``jobs``/``chunksize`` (at the call, not
+            at the first ``next``).
         ImportError: for ``"ray"`` without Ray installed (names the extra).
     """
     if executor not in EXECUTORS:
         raise ValueError(f"unknown executor {executor!r}; expected one of {EXECUTORS}")
-    if jobs is not None and (int(jobs) != jobs or jobs < 1):
-        raise ValueError(f"jobs must be an integer >= 1, got {jobs!r}")
-    if int(chunksize) != chunksize or chunksize < 1:
-        raise ValueError(f"chunksize must be an integer >= 1, got {chunksize!r}")
+    jobs = default_jobs() if jobs is None else _check_count("jobs", jobs)
+    chunksize = _check_count("chunksize", chunksize)
     indexed: Sequence[tuple[int, Any]] = list(enumerate(items))
-    jobs = default_jobs() if jobs is None else int(jobs)
+    return _iterate(fn, indexed, executor, jobs, chunksize, progress, desc, ray_address)
+
+
+def _iterate(fn, indexed, executor, jobs, chunksize, progress, desc, ray_address):
     bar = _progress(len(indexed), desc, progress)
     try:
         if executor == "serial" or (executor == "process" and jobs == 1):
@@ -119,7 +142,7 @@ def run_tasks(
         elif executor == "process":
             gen = _run_pool(fn, indexed, jobs, chunksize)
         else:
-            gen = _run_ray(fn, indexed, chunksize, ray_address)
+            gen = _run_ray(fn, indexed, jobs, chunksize, ray_address)
         for pair in gen:
             if bar is not None:
                 bar.update(1)
@@ -136,13 +159,25 @@ def _chunks(indexed: Sequence[tuple[int, Any]], size: int) -> list[list[tuple[in
 def _run_pool(fn, indexed, jobs, chunksize) -> Iterator[tuple[int, Any]]:
     if not indexed:
         return
-    with ProcessPoolExecutor(max_workers=min(jobs, len(indexed))) as pool:
-        futures = [pool.submit(_call_chunk, fn, c) for c in _chunks(indexed, chunksize)]
+    pool = ProcessPoolExecutor(max_workers=min(jobs, len(indexed)))
+    try:
+        chunks = _chunks(indexed, chunksize)
+        futures = {pool.submit(_call_chunk, fn, c): c for c in chunks}
         for fut in as_completed(futures):
-            yield from fut.result()
+            try:
+                results = fut.result()
+            except Exception as exc:  # unpicklable result, dead worker: data, not a crash
+                msg = f"{type(exc).__name__}: {exc}"
+                results = [(i, TaskError(msg, traceback.format_exc())) for i, _ in futures[fut]]
+            yield from results
+    finally:
+        # an early exit (the caller stopped iterating) must not wait for the queued tasks
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _run_ray(fn, indexed, chunksize, address) -> Iterator[tuple[int, Any]]:
+def _run_ray(fn, indexed, jobs, chunksize, address) -> Iterator[tuple[int, Any]]:
+    if not indexed:
+        return
     try:
         import ray
     except ImportError as exc:
@@ -152,8 +187,15 @@ def _run_ray(fn, indexed, chunksize, address) -> Iterator[tuple[int, Any]]:
             address=address, ignore_reinit_error=True, log_to_driver=False, include_dashboard=False
         )
     remote = ray.remote(_call_chunk)
-    pending = [remote.remote(fn, c) for c in _chunks(indexed, chunksize)]
-    while pending:
-        done, pending = ray.wait(pending, num_returns=1)
-        for ref in done:
-            yield from ray.get(ref)
+    waiting = _chunks(indexed, chunksize)
+    pending: list = []
+    try:
+        while waiting or pending:
+            while waiting and len(pending) < jobs:  # at most ``jobs`` chunks in flight
+                pending.append(remote.remote(fn, waiting.pop(0)))
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                yield from ray.get(ref)
+    finally:
+        for ref in pending:  # an early exit cancels what is still running
+            ray.cancel(ref)

@@ -26,10 +26,31 @@ __all__ = [
 
 
 def _as_bounds(name: str, value, size: int) -> np.ndarray:
-    arr = np.broadcast_to(np.asarray(value, dtype=float), (size,)).copy()
+    raw = np.asarray(value, dtype=float)
+    try:
+        arr = np.broadcast_to(raw, (size,)).copy()
+    except ValueError:
+        raise ValueError(
+            f"{name} must be a scalar or have shape ({size},), got shape {raw.shape}"
+        ) from None
     if np.isnan(arr).any():
         raise ValueError(f"{name} contains NaN: got {arr}, expected numbers or +-inf")
     return arr
+
+
+def _as_pair(name: str, value) -> tuple[float, float]:
+    """``value`` as a (lo, hi) pair of real numbers with lo <= hi."""
+    if isinstance(value, (str, bytes)) or not isinstance(value, (tuple, list, np.ndarray)):
+        raise TypeError(f"{name} must be a (min, max) pair of numbers, got {value!r}")
+    if len(value) != 2:
+        raise ValueError(f"{name} must be exactly two numbers (min, max), got {value!r}")
+    for v in value:
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.number)):
+            raise TypeError(f"{name} must be a (min, max) pair of numbers, got {value!r}")
+    lo, hi = float(value[0]), float(value[1])
+    if not lo <= hi:
+        raise ValueError(f"{name} must satisfy min <= max, got {value!r}")
+    return lo, hi
 
 
 class System(ABC):
@@ -59,6 +80,11 @@ class System(ABC):
         self.u_ub = _as_bounds("u_ub", u_ub, self.n_u)
         if np.any(self.x_lb > self.x_ub):
             raise ValueError(f"state bounds cross: x_lb={self.x_lb} > x_ub={self.x_ub}")
+        if np.any(self.x_lb == np.inf) or np.any(self.x_ub == -np.inf):
+            raise ValueError(
+                f"state bounds leave no feasible state: x_lb={self.x_lb} must be < +inf and "
+                f"x_ub={self.x_ub} > -inf"
+            )
         if np.any(self.u_lb > self.u_ub) or not np.all(np.isfinite(self.u_lb + self.u_ub)):
             raise ValueError(
                 f"input bounds must be finite with u_lb <= u_ub, got u_lb={self.u_lb}, "
@@ -102,11 +128,13 @@ class LinearSystem(System):
     """
 
     def __init__(self, A, B, dt: float, x_lb=-np.inf, x_ub=np.inf, u_lb=-1.0, u_ub=1.0):
-        A = np.atleast_2d(np.asarray(A, dtype=float))
+        A = np.asarray(A, dtype=float)
         B = np.asarray(B, dtype=float)
+        if A.ndim != 2 or A.shape[0] != A.shape[1] or A.shape[0] == 0:
+            raise ValueError(f"A must be a 2-D square (n, n) matrix, got shape {A.shape}")
         if B.ndim == 1:
             B = B.reshape(-1, 1)
-        if A.shape[0] != A.shape[1] or B.shape[0] != A.shape[0]:
+        if B.ndim != 2 or B.shape[0] != A.shape[0] or B.shape[1] == 0:
             raise ValueError(f"A must be (n, n) and B (n, m); got A {A.shape} and B {B.shape}")
         if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
             raise ValueError("A and B must be finite")
@@ -254,6 +282,8 @@ class Unicycle(System):
         omega_bounds=(-1.0, 1.0),
         xy_bound: float = np.inf,
     ):
+        v_bounds = _as_pair("v_bounds", v_bounds)
+        omega_bounds = _as_pair("omega_bounds", omega_bounds)
         lb = np.array([-xy_bound, -xy_bound, -np.inf])
         super().__init__(
             3, 2, dt, lb, -lb, (v_bounds[0], omega_bounds[0]), (v_bounds[1], omega_bounds[1])

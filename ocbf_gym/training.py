@@ -81,6 +81,30 @@ class TrainResult:
         return out
 
 
+def _check_int(name: str, value: Any, minimum: int) -> int:
+    ok = (
+        not isinstance(value, bool)
+        and isinstance(value, (int, np.integer, float, np.floating))
+        and np.isfinite(value)
+        and int(value) == value
+        and value >= minimum
+    )
+    if not ok:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _json_safe(value: Any) -> Any:
+    """``value`` with NaN/inf floats as None (standard JSON has no NaN), nested too."""
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, (float, np.floating)) and not np.isfinite(value):
+        return None
+    return value
+
+
 def _algo_class(name: str):
     try:
         import stable_baselines3 as sb3
@@ -109,6 +133,7 @@ def evaluate_agent(
     """
     from .sb3 import make_safe_env
 
+    episodes = _check_int("episodes", episodes, 1)
     env = make_safe_env(
         env_id,
         form=form,
@@ -187,9 +212,21 @@ def train(
     from .sb3 import SafetyMetricsCallback, safe_env_fn
 
     cls = _algo_class(algo)
+    steps = _check_int("steps", steps, 1)
+    n_envs = _check_int("n_envs", n_envs, 1)
+    eval_episodes = _check_int("eval_episodes", eval_episodes, 0)
     form_kwargs = dict(form_kwargs or {})
-    if form is None and form_kwargs:
-        raise ValueError(f"form_kwargs {form_kwargs} given without a filter form")
+    unused = [
+        name
+        for name, value in (
+            ("form_kwargs", form_kwargs),
+            ("backend", backend),
+            ("filter_kwargs", filter_kwargs),
+        )
+        if value
+    ]
+    if form is None and unused:
+        raise ValueError(f"{', '.join(unused)} given without a filter form (form=None)")
     # the form object itself goes to the filters (validated here, before any training)
     filter_form = forms.make(form, **form_kwargs) if form is not None else None
     filter_kwargs = dict(filter_kwargs or {})
@@ -292,11 +329,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tensorboard", default=None, help="TensorBoard log directory")
 
 
+def _json_arg(option: str, text: str) -> dict[str, Any]:
+    """The JSON object given to ``option``; ``SystemExit`` (argparse style) naming it."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise SystemExit(f"ocbf-gym train: {option} is not valid JSON ({exc}): {text!r}") from exc
+    if not isinstance(value, dict):
+        raise SystemExit(f"ocbf-gym train: {option} must be a JSON object, got {text!r}")
+    return value
+
+
 def run_cli(args: argparse.Namespace) -> int:
     """Run ``ocbf-gym train``; prints a summary, writes ``result.json`` under ``--out``."""
     import ocbf_gym  # noqa: F401  (registers the environments)
 
     form = None if str(args.filter).lower() in ("none", "off", "") else args.filter
+    form_kwargs = _json_arg("--form-kwargs", args.form_kwargs)  # before anything is written
+    env_kwargs = _json_arg("--env-kwargs", args.env_kwargs)
     out = Path(args.out) if args.out else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
@@ -311,12 +361,12 @@ def run_cli(args: argparse.Namespace) -> int:
         form=form,
         horizon=args.horizon,
         backend=args.backend,
-        form_kwargs=json.loads(args.form_kwargs),
+        form_kwargs=form_kwargs,
         steps=args.steps,
         seed=args.seed,
         n_envs=args.n_envs,
         vec_env="subproc" if args.subproc else "dummy",
-        env_kwargs=json.loads(args.env_kwargs),
+        env_kwargs=env_kwargs,
         eval_episodes=args.eval_episodes,
         tensorboard_log=args.tensorboard,
         save_path=out / "model.zip" if out else None,
@@ -325,7 +375,7 @@ def run_cli(args: argparse.Namespace) -> int:
         print(f"  {key}: {value}")
     if out is not None:
         (out / "result.json").write_text(
-            json.dumps({**res.summary(), "curve": res.curve}, indent=1)
+            json.dumps(_json_safe({**res.summary(), "curve": res.curve}), indent=1)
         )
         print(f"wrote {out / 'result.json'}")
     return 0

@@ -174,6 +174,65 @@ def test_clf_constraint_validation():
         acc.CLFConstraint(AdaptiveCruise(), rate=float("nan"))
 
 
+@pytest.mark.parametrize(
+    "dt, exc",
+    [
+        (0.0, ValueError),
+        (-0.01, ValueError),
+        (float("nan"), ValueError),
+        (float("inf"), ValueError),
+        (None, TypeError),
+        (True, TypeError),
+        ("0.01", TypeError),
+    ],
+)
+@pytest.mark.parametrize("name", list(acc.CONTROLLERS))
+def test_make_form_bad_dt_raises(name, dt, exc):
+    with pytest.raises(exc, match="dt"):
+        acc.make_form(name, dt)
+
+
+def test_make_form_valid_dt_unchanged():
+    assert acc.make_form("cbf", DT) == acc.fixed_rate_form(0.5, DT)
+
+
+def _non_acc_helpers():
+    from ocbf_gym.systems import TripleIntegrator
+
+    tri = TripleIntegrator()
+    tri_env = gym.make("ocbf_gym/TripleIntegrator-v0")
+    return [
+        ("make_controller", lambda: acc.make_controller(tri_env, "cbf")),
+        ("filter_form", lambda: acc.filter_form("cbf", tri)),
+        ("ACCObjective", lambda: acc.ACCObjective(tri)),
+        ("CLFConstraint", lambda: acc.CLFConstraint(tri)),
+        ("qp_feasible", lambda: acc.qp_feasible(tri, [0.0, 1.0, 2.0], forms.DCBF(0.1))),
+    ]
+
+
+@pytest.mark.parametrize("case", range(5))
+def test_acc_helpers_reject_other_systems(case):
+    _label, call = _non_acc_helpers()[case]
+    with pytest.raises(TypeError, match="AdaptiveCruise"):
+        call()
+
+
+@pytest.mark.parametrize(
+    "x, tol, exc, match",
+    [
+        ([0.0, np.nan, 60.0], 0.0, ValueError, "x must"),
+        ([0.0, 32.0], 0.0, ValueError, "x must"),
+        ([0.0, 32.0, 60.0, 1.0], 0.0, ValueError, "x must"),
+        ([0.0, 32.0, 60.0], float("nan"), ValueError, "tol"),
+        ([0.0, 32.0, 60.0], -1.0, ValueError, "tol"),
+        ([0.0, 32.0, 60.0], None, TypeError, "tol"),
+    ],
+)
+def test_qp_feasible_bad_inputs_raise(env, x, tol, exc, match):
+    with pytest.raises(exc, match=match):
+        acc.qp_feasible(env.system, x, acc.fixed_rate_form(0.5, DT), tol=tol)
+
+
 # ----------------------------------------------------------------------------- Fig. 8 claims
 @functools.cache
 def _episode(name, v0, duration=30.0, stop_after_failure=None):

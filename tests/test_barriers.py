@@ -48,3 +48,47 @@ def test_bad_barrier_arguments():
         CircleObstacle((0,))
     with pytest.raises(ValueError, match="radius"):
         NormBall(-1, n_x=3)
+
+
+@pytest.mark.parametrize(
+    "make, exc, match",
+    [
+        (lambda: NormBall(n_x=-1), ValueError, "n_x"),
+        (lambda: NormBall(n_x=0), ValueError, "n_x"),
+        (lambda: NormBall(n_x=True), TypeError, "n_x"),
+        (lambda: NormBall(indices=()), ValueError, "indices"),
+        (lambda: NormBall(indices=(0, 0)), ValueError, "distinct"),
+        (lambda: NormBall(indices=(0.5,)), TypeError, "indices"),
+        (lambda: NormBall(indices=(True,)), TypeError, "indices"),
+        (lambda: NormBall(indices=(-1,)), ValueError, "indices"),
+        (lambda: NormBall(indices=(0, 3), n_x=3), ValueError, "n_x"),
+        (lambda: CircleObstacle((0.7, 1.9)), TypeError, "position_indices"),
+        (lambda: CircleObstacle((0, 0)), ValueError, "distinct"),
+        (lambda: CircleObstacle((0, 1, 2)), ValueError, "position_indices"),
+        (lambda: CircleObstacle(0), TypeError, "position_indices"),
+        (lambda: LinearBarrier([[1, 2], [3, 4]]), ValueError, "1-D"),
+    ],
+)
+def test_bad_indices_and_coefficients_raise(make, exc, match):
+    with pytest.raises(exc, match=match):
+        make()
+
+
+def test_valid_indices_are_kept():
+    assert NormBall(n_x=3).indices == (0, 1, 2)
+    assert NormBall(indices=np.arange(2)).indices == (0, 1)
+    assert CircleObstacle((np.int64(2), 3)).position_indices == (2, 3)
+
+
+@pytest.mark.parametrize(
+    "params", [[1, 0, 0.5, 3, 0, 0.5], [1, 0, 0.5, 9, 9], [[1, 2], [3, 4]], np.zeros((1, 1, 3))]
+)
+def test_values_rejects_params_of_the_wrong_shape(params):
+    with pytest.raises(ValueError, match="params"):
+        CircleObstacle().values([0, 0], params)
+
+
+def test_values_accepts_one_instance_and_none():
+    np.testing.assert_allclose(CircleObstacle().values([0, 0], [1, 0, 0.5]), [0.75])
+    assert CircleObstacle().values([0, 0], np.zeros((0, 3))).shape == (0,)
+    np.testing.assert_allclose(LinearBarrier([1.0, 2.0]).values([1, 1], []), [3.0])

@@ -47,3 +47,17 @@ def test_a_failing_section_is_reported_and_the_others_still_run(tmp_path, monkey
     index = (tmp_path / "index.md").read_text()
     assert "acc" in index and "**failed**" in index
     assert (tmp_path / "double-integrator" / "summary.md").exists()
+
+
+def test_reproduce_passes_episodes_zero_through(tmp_path, monkeypatch):
+    seen = {}
+
+    def fake(out_dir, **kwargs):
+        seen.update(kwargs)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "summary.md").write_text("x")
+        return out_dir / "summary.md"
+
+    monkeypatch.setattr(cli, "get_section", lambda name: fake)
+    cli.main(["reproduce", "multi-agent", "--episodes", "0", "--out", str(tmp_path)])
+    assert seen["episodes"] == 0  # was dropped (falsy), so the default 100 ran

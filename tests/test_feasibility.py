@@ -222,3 +222,81 @@ def test_phase1_is_not_fooled_by_an_unbounded_variable():
         progress=False,
     )
     assert m.status[0] == INFEASIBLE and m.phase1[0] > 1e-4
+
+
+@pytest.mark.parametrize(
+    "axes, match",
+    [(([[0, 1], [0, 1], [0, 1]],), "axis 0"), (([0, 1], [[0, 1]]), "axis 1"), ((0.5,), "axis 0")],
+)
+def test_grid_points_axes_must_be_1d(axes, match):
+    with pytest.raises(ValueError, match=match):
+        grid_points(*axes)
+
+
+@pytest.mark.parametrize(
+    "kwargs, exc, match",
+    [
+        ({"chunk_points": float("inf")}, ValueError, "chunk_points"),
+        ({"chunk_points": float("nan")}, ValueError, "chunk_points"),
+        ({"chunk_points": None}, TypeError, "chunk_points"),
+        ({"chunk_points": True}, TypeError, "chunk_points"),
+        ({"chunk_points": 0}, ValueError, "chunk_points"),
+        ({"chunk_points": 2.5}, ValueError, "chunk_points"),
+        ({"jobs": float("inf")}, ValueError, "jobs"),
+        ({"jobs": float("nan")}, ValueError, "jobs"),
+        ({"jobs": True}, TypeError, "jobs"),
+        ({"jobs": "2"}, TypeError, "jobs"),
+        ({"jobs": 0}, ValueError, "jobs"),
+        ({"cross_check": "no"}, TypeError, "cross_check"),
+        ({"cross_check": 0}, TypeError, "cross_check"),
+    ],
+)
+def test_bad_counts_and_flags_raise(spec, kwargs, exc, match):
+    with pytest.raises(exc, match=match):
+        feasibility_maps(
+            spec,
+            {"dcbf": "dcbf"},
+            [[0.0, 0.0, 2.0]],
+            8,
+            executor="serial",
+            progress=False,
+            **kwargs,
+        )
+
+
+@pytest.mark.parametrize("methods", [["dcbf"], "dcbf", forms.DCBF(0.1)])
+def test_methods_must_be_a_mapping(spec, methods):
+    with pytest.raises(TypeError, match="mapping label -> form"):
+        feasibility_maps(spec, methods, [[0.0, 0.0, 2.0]], 8, executor="serial", progress=False)
+
+
+# ------------------------------------------------------------- OptiBaseline input validation
+@pytest.mark.parametrize("horizon", [float("inf"), float("nan"), None, True, 0, 2.5, "8"])
+def test_opti_baseline_bad_horizon_raises(spec, horizon):
+    from ocbf_gym.baseline import OptiBaseline
+
+    with pytest.raises(ValueError, match="horizon"):
+        OptiBaseline(spec, horizon=horizon)
+
+
+@pytest.mark.parametrize("bad", [None, "triple", TripleIntegratorEnv()])
+def test_opti_baseline_needs_a_spec(bad):
+    from ocbf_gym.baseline import OptiBaseline
+
+    with pytest.raises(TypeError, match="ControlSpec"):
+        OptiBaseline(bad, horizon=2)
+
+
+@pytest.mark.parametrize("entry", [0, 3])
+def test_opti_baseline_nan_observation_raises(spec, entry):
+    from ocbf_gym.baseline import OptiBaseline
+
+    base = OptiBaseline(spec, horizon=2)
+    obs, _ = TripleIntegratorEnv().reset(seed=0)
+    obs = np.array(obs, dtype=float)  # [x (3), reference (3)]
+    obs[entry] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        base.act(obs)
+    with pytest.raises(ValueError, match="finite"):
+        base.predict(obs)
+    assert np.all(np.isfinite(base.act(np.nan_to_num(obs))))

@@ -185,3 +185,37 @@ def test_train_with_form_kwargs_uses_that_form(tmp_path, monkeypatch):
     res = json.loads((tmp_path / "result.json").read_text())
     assert res["form"] == "gocbf" and res["form_kwargs"] == {"s0": 0.05, "weight": 100}
     assert seen == [forms.GOCBF(s0=0.05, weight=100)]  # the training filter's form
+
+
+def test_train_validates_its_counts_and_filter_only_options():
+    from ocbf_gym.training import evaluate_agent, train
+
+    for kw, match in (
+        ({"steps": 0}, "steps"),
+        ({"steps": 10.7}, "steps"),
+        ({"n_envs": 0}, "n_envs"),
+        ({"eval_episodes": -1}, "eval_episodes"),
+        ({"form": None, "backend": "ipopt"}, "backend given without a filter form"),
+        ({"form": None, "filter_kwargs": {"horizon": 2}}, "filter_kwargs"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            train(ENV_ID, **{"form": "dcbf", "steps": 64, **kw})
+    with pytest.raises(ValueError, match="episodes"):
+        evaluate_agent(None, ENV_ID, form=None, horizon=1, episodes=0)
+
+
+def test_cli_train_names_bad_json_and_writes_standard_json(tmp_path):
+    import json
+
+    from ocbf_gym.cli import main
+
+    base = ["train", ENV_ID, "--algo", "a2c", "--filter", "none", "--steps", "20"]
+    with pytest.raises(SystemExit, match="--env-kwargs is not valid JSON"):
+        main([*base, "--env-kwargs", "{bad", "--out", str(tmp_path / "a")])
+    with pytest.raises(SystemExit, match="--form-kwargs must be a JSON object"):
+        main([*base, "--form-kwargs", "[1, 2]", "--out", str(tmp_path / "a")])
+    assert not (tmp_path / "a").exists()  # nothing written before the arguments are checked
+    args = [*base, "--eval-episodes", "1", "--env-kwargs", '{"max_episode_steps": 10}']
+    assert main([*args, "--out", str(tmp_path / "b")]) == 0
+    text = (tmp_path / "b" / "result.json").read_text()
+    json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard JSON token {c}"))

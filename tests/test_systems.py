@@ -94,3 +94,57 @@ def test_bad_parameters_raise(kwargs, match):
 def test_linear_system_shape_mismatch_raises():
     with pytest.raises(ValueError, match="A must be"):
         LinearSystem(np.eye(3), np.ones((2, 1)), 0.1)
+
+
+@pytest.mark.parametrize(
+    "args, kwargs, match",
+    [
+        ((1.0, 1.0, 0.1), {}, "A must be"),
+        ((np.ones(2), np.ones(2), 0.1), {}, "A must be"),
+        ((np.ones((2, 3)), np.ones(2), 0.1), {}, "A must be"),
+        ((np.eye(2), np.ones((2, 1, 1)), 0.1), {}, "B"),
+        ((np.eye(2), 1.0, 0.1), {}, "B"),
+        ((np.eye(2), np.ones(2), 0.1), {"x_lb": [0, 0, 0]}, "x_lb"),
+        ((np.eye(2), np.ones(2), 0.1), {"x_ub": [[1, 1]] * 3}, "x_ub"),
+        ((np.eye(2), np.ones(2), 0.1), {"u_lb": [-1, -1]}, "u_lb"),
+        ((np.eye(2), np.ones((2, 2)), 0.1), {"u_ub": [1, 1, 1]}, "u_ub"),
+        ((np.eye(2), np.ones(2), 0.1), {"x_lb": 1.0, "x_ub": 0.0}, "x_lb"),
+        ((np.eye(2), np.ones(2), 0.1), {"x_lb": np.inf}, "x_lb"),
+        ((np.eye(2), np.ones(2), 0.1), {"x_ub": -np.inf}, "x_ub"),
+        ((np.eye(2), np.ones(2), 0.1), {"u_lb": 2.0, "u_ub": 1.0}, "u_lb"),
+    ],
+)
+def test_linear_system_bad_matrices_and_bounds_raise(args, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        LinearSystem(*args, **kwargs)
+
+
+def test_linear_system_valid_shapes_kept():
+    sys = LinearSystem(np.eye(2), [0.0, 1.0], 0.1, x_lb=[-1, -2], x_ub=3.0)
+    assert sys.B.shape == (2, 1) and sys.n_u == 1
+    np.testing.assert_array_equal(sys.x_lb, [-1, -2])
+
+
+@pytest.mark.parametrize(
+    "kwargs, exc, match",
+    [
+        ({"v_bounds": (0.0, 0.2, 9.0)}, ValueError, "v_bounds"),
+        ({"v_bounds": (0.0,)}, ValueError, "v_bounds"),
+        ({"v_bounds": 0.2}, TypeError, "v_bounds"),
+        ({"v_bounds": (0.3, 0.2)}, ValueError, "v_bounds"),
+        ({"v_bounds": (0.0, float("nan"))}, ValueError, "v_bounds"),
+        ({"v_bounds": (False, 0.2)}, TypeError, "v_bounds"),
+        ({"omega_bounds": (1.0, -1.0)}, ValueError, "omega_bounds"),
+        ({"omega_bounds": "ab"}, TypeError, "omega_bounds"),
+        ({"omega_bounds": (-1.0, 1.0, 2.0)}, ValueError, "omega_bounds"),
+    ],
+)
+def test_unicycle_bad_bounds_raise(kwargs, exc, match):
+    with pytest.raises(exc, match=match):
+        Unicycle(**kwargs)
+
+
+def test_unicycle_bounds_kept():
+    sys = Unicycle(v_bounds=[0.0, 0.5], omega_bounds=np.array([-2.0, 2.0]))
+    np.testing.assert_array_equal(sys.u_lb, [0.0, -2.0])
+    np.testing.assert_array_equal(sys.u_ub, [0.5, 2.0])

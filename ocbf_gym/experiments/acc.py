@@ -223,19 +223,28 @@ def run(
         controllers: subset of :data:`ocbf_gym.acc.CONTROLLERS` (default all four).
         v0s: initial speeds (default :data:`V0S`).
     """
-    out_dir = Path(out_dir)
-    (out_dir / "data").mkdir(parents=True, exist_ok=True)
+    from ..acc import CONTROLLERS
+    from ..executors import _check_count
+
     if duration is None:
         duration = 5.0 if quick else T_FINAL
-    from ..acc import CONTROLLERS
-
+    if isinstance(duration, bool) or not (np.isfinite(duration) and duration > 0):
+        raise ValueError(f"duration must be a finite number of seconds > 0, got {duration!r}")
     names = tuple(controllers) if controllers is not None else tuple(CONTROLLERS)
+    if not names:
+        raise ValueError("controllers must name at least one controller")
     for name in names:
         if name not in CONTROLLERS:
             raise ValueError(f"unknown controller {name!r}; expected some of {list(CONTROLLERS)}")
-    tasks = [(name, float(v0), duration) for name in names for v0 in (v0s or V0S)]
+    speeds = tuple(V0S if v0s is None else v0s)
+    if not speeds or not all(np.isfinite(v) and v > 0 for v in speeds):
+        raise ValueError(f"v0s must be speeds > 0 [m/s], at least one, got {v0s!r}")
+    jobs = (os.cpu_count() or 1) if jobs is None else _check_count("jobs", jobs)
+    out_dir = Path(out_dir)
+    (out_dir / "data").mkdir(parents=True, exist_ok=True)
+    tasks = [(name, float(v0), float(duration)) for name in names for v0 in speeds]
     t0 = time.perf_counter()
-    workers = max(1, min(int(jobs or os.cpu_count() or 1), len(tasks)))
+    workers = max(1, min(jobs, len(tasks)))
     if workers == 1:
         results = [_job(t) for t in tasks]
     else:
