@@ -54,6 +54,7 @@ import casadi as ca
 import numpy as np
 
 from . import forms as _forms
+from .checks import check_int
 from .executors import TaskError, run_tasks
 from .forms import CBFForm
 from .mpc import MPC, MPCSolution
@@ -512,9 +513,7 @@ def _check_count(name: str, value: Any, allow_none: bool = False) -> int | None:
         value, (int, float, np.integer, np.floating)
     ):
         raise TypeError(f"{name} must be an integer >= 1, got {value!r} ({type(value).__name__})")
-    if not (np.isfinite(value) and int(value) == value and value >= 1):
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-    return int(value)
+    return check_int(name, value, 1)
 
 
 def feasibility_maps(

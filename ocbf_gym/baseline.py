@@ -28,6 +28,7 @@ import casadi as ca
 import numpy as np
 
 from . import forms as _forms
+from .checks import check_int
 from .forms import CBFForm
 from .spec import ControlSpec
 
@@ -58,15 +59,7 @@ class OptiBaseline:
                 f"spec must be an ocbf_gym.spec.ControlSpec (e.g. env.unwrapped.control_spec()), "
                 f"got {type(spec).__name__}"
             )
-        ok = (
-            not isinstance(horizon, (bool, np.bool_))
-            and isinstance(horizon, (int, np.integer, float, np.floating))
-            and np.isfinite(horizon)
-            and int(horizon) == horizon
-            and horizon >= 1
-        )
-        if not ok:
-            raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
+        horizon = check_int("horizon", horizon, 1)
         self.spec = spec
         self.form = _forms.resolve(form)
         self.horizon = N = int(horizon)

@@ -26,7 +26,6 @@ Executors:
 
 from __future__ import annotations
 
-import math
 import os
 import traceback
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -34,7 +33,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
+from .checks import check_int
 
 __all__ = ["EXECUTORS", "TaskError", "default_jobs", "run_tasks"]
 
@@ -79,19 +78,6 @@ def _progress(total: int, desc: str, enabled: bool):
     return tqdm(total=total, desc=desc, unit="task", dynamic_ncols=True)
 
 
-def _check_count(name: str, value: Any) -> int:
-    ok = (
-        not isinstance(value, bool)
-        and isinstance(value, (int, float, np.integer, np.floating))
-        and math.isfinite(value)
-        and int(value) == value
-        and value >= 1
-    )
-    if not ok:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-    return int(value)
-
-
 def run_tasks(
     fn: Callable[[Any], Any],
     items: Iterable[Any],
@@ -128,8 +114,8 @@ def run_tasks(
     """
     if executor not in EXECUTORS:
         raise ValueError(f"unknown executor {executor!r}; expected one of {EXECUTORS}")
-    jobs = default_jobs() if jobs is None else _check_count("jobs", jobs)
-    chunksize = _check_count("chunksize", chunksize)
+    jobs = default_jobs() if jobs is None else check_int("jobs", jobs, 1)
+    chunksize = check_int("chunksize", chunksize, 1)
     indexed: Sequence[tuple[int, Any]] = list(enumerate(items))
     return _iterate(fn, indexed, executor, jobs, chunksize, progress, desc, ray_address)
 

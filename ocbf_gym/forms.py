@@ -28,11 +28,12 @@ Forms are built directly (``OCBF("conservative", weight=1e3)``) or by name with
 from __future__ import annotations
 
 import math
-import numbers
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
+
+from .checks import check_int
 
 __all__ = [
     "DC",
@@ -150,16 +151,7 @@ class GCBF(CBFForm):
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "gamma", _check_unit("gamma", self.gamma))
-        m = self.m
-        if (
-            isinstance(m, bool)
-            or not isinstance(m, numbers.Real)
-            or not math.isfinite(m)
-            or int(m) != m
-            or m < 1
-        ):
-            raise ValueError(f"m must be an integer >= 1, got {m!r}")
-        object.__setattr__(self, "m", int(self.m))
+        object.__setattr__(self, "m", check_int("m", self.m, 1))
 
     def check_horizon(self, horizon: int) -> None:
         if self.m > horizon:

@@ -44,6 +44,7 @@ import numpy as np
 
 from . import backends as _backends
 from . import forms as _forms
+from .checks import check_int
 from .forms import CBFForm
 from .objectives import Objective, StageTerm, TrackingObjective
 from .spec import ControlSpec
@@ -70,20 +71,6 @@ COMPILE_AFTER = 20
 BACKOFF_MAX = 8
 #: ``MPCSolution.primary_status`` of a solve that skipped the fast backend (``backoff_max``).
 SKIPPED = "skipped (fast backend rejected on a recent solve)"
-
-
-def _check_int(name: str, value, minimum: int) -> int:
-    """``value`` as an int >= ``minimum``, or ``ValueError`` naming it (bools, NaN, inf too)."""
-    ok = (
-        not isinstance(value, bool)
-        and isinstance(value, (int, np.integer, float, np.floating))
-        and math.isfinite(value)
-        and int(value) == value
-        and value >= minimum
-    )
-    if not ok:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
 
 
 def _option_error(exc: RuntimeError) -> str | None:
@@ -225,8 +212,8 @@ class MPC:
         stage_terms: tuple[StageTerm, ...] | list[StageTerm] = (),
         backoff_max: int = BACKOFF_MAX,
     ) -> None:
-        horizon = _check_int("horizon", horizon, 1)
-        backoff_max = _check_int("backoff_max", backoff_max, 0)
+        horizon = check_int("horizon", horizon, 1)
+        backoff_max = check_int("backoff_max", backoff_max, 0)
         if not isinstance(spec, ControlSpec):
             raise TypeError(f"spec must be a ControlSpec, got {type(spec).__name__}")
         ipopt_only = any(str(k).startswith("ipopt.") for k in (solver_options or {}))
@@ -649,7 +636,7 @@ class MPC:
         """Warm start from ``solution`` shifted by ``steps`` stages (the tail repeats)."""
         if solution.w is None or solution.w.shape != (self._n_w,):
             raise ValueError("solution does not come from an MPC of this shape")
-        steps = _check_int("steps", steps, 0)
+        steps = check_int("steps", steps, 0)
         w = solution.w
         src, ext = self._shift_index(steps)
         out = w[src]

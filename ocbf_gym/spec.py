@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .barriers import Barrier
+from .checks import check_int
 from .systems import System
 
 __all__ = [
@@ -181,16 +182,7 @@ class ControlSpec:
     name: str = ""
 
     def __post_init__(self) -> None:
-        nb = self.n_barriers
-        if (
-            isinstance(nb, bool)
-            or not isinstance(nb, (int, np.integer, float))
-            or not np.isfinite(nb)
-            or int(nb) != nb
-            or nb < 0
-        ):
-            raise ValueError(f"n_barriers must be an integer >= 0, got {nb!r}")
-        object.__setattr__(self, "n_barriers", int(nb))
+        object.__setattr__(self, "n_barriers", check_int("n_barriers", self.n_barriers, 0))
         if self.cost.Q.shape != (self.system.n_x, self.system.n_x):
             raise ValueError(
                 f"cost.Q has shape {self.cost.Q.shape}, expected "

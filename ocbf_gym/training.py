@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from . import forms
+from .checks import check_int
 from .forms import CBFForm
 
 __all__ = ["ALGOS", "TrainResult", "add_arguments", "evaluate_agent", "run_cli", "train"]
@@ -81,19 +82,6 @@ class TrainResult:
         return out
 
 
-def _check_int(name: str, value: Any, minimum: int) -> int:
-    ok = (
-        not isinstance(value, bool)
-        and isinstance(value, (int, np.integer, float, np.floating))
-        and np.isfinite(value)
-        and int(value) == value
-        and value >= minimum
-    )
-    if not ok:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
-
-
 def _json_safe(value: Any) -> Any:
     """``value`` with NaN/inf floats as None (standard JSON has no NaN), nested too."""
     if isinstance(value, dict):
@@ -133,7 +121,7 @@ def evaluate_agent(
     """
     from .sb3 import make_safe_env
 
-    episodes = _check_int("episodes", episodes, 1)
+    episodes = check_int("episodes", episodes, 1)
     env = make_safe_env(
         env_id,
         form=form,
@@ -212,9 +200,9 @@ def train(
     from .sb3 import SafetyMetricsCallback, safe_env_fn
 
     cls = _algo_class(algo)
-    steps = _check_int("steps", steps, 1)
-    n_envs = _check_int("n_envs", n_envs, 1)
-    eval_episodes = _check_int("eval_episodes", eval_episodes, 0)
+    steps = check_int("steps", steps, 1)
+    n_envs = check_int("n_envs", n_envs, 1)
+    eval_episodes = check_int("eval_episodes", eval_episodes, 0)
     form_kwargs = dict(form_kwargs or {})
     unused = [
         name

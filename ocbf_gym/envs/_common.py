@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 from gymnasium import spaces
 
+from ..checks import check_int
+
 __all__ = ["as_finite_vector", "check_action"]
 
 
@@ -34,22 +36,25 @@ def check_action(action, space: spaces.Box) -> np.ndarray:
     return arr
 
 
-def _check_int(name: str, value, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer, float)):
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    if not np.isfinite(value) or int(value) != value or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
-
-
 def check_positive_int(name: str, value) -> int:
     """``value`` as an int >= 1, or ``ValueError`` naming it."""
-    return _check_int(name, value, 1)
+    return check_int(name, value, 1)
 
 
 def check_nonnegative_int(name: str, value) -> int:
     """``value`` as an int >= 0, or ``ValueError`` naming it."""
-    return _check_int(name, value, 0)
+    return check_int(name, value, 0)
+
+
+def check_episode_limit(value) -> int | None:
+    """An env's ``max_episode_steps``: an int >= 1, or None (no limit of its own; under
+    ``gym.make`` Gymnasium's ``TimeLimit`` truncates, see ``ocbf_gym.envs.MAX_EPISODE_STEPS``)."""
+    return None if value is None else check_int("max_episode_steps", value, 1)
+
+
+def limit_reached(steps: int, limit: int | None) -> bool:
+    """Whether an episode of ``steps`` steps has reached the env's own ``limit`` (None: never)."""
+    return limit is not None and steps >= limit
 
 
 def check_nonnegative(name: str, value) -> float:

@@ -14,9 +14,10 @@ from ..spec import BackupPolicy, ControlSpec, QuadraticCost, SliceDecoder
 from ..systems import AdaptiveCruise
 from ._common import (
     FigureMixin,
-    check_positive_int,
+    check_episode_limit,
     check_render_mode,
     input_space,
+    limit_reached,
 )
 
 __all__ = ["AdaptiveCruiseEnv", "FullBrake"]
@@ -153,11 +154,7 @@ class AdaptiveCruiseEnv(FigureMixin, gym.Env):
                 f"v0_noise must be below v0 so that the start speed stays > 0, got "
                 f"v0_noise={v0_noise!r}, v0={v0!r}"
             )
-        self.max_episode_steps = (
-            None
-            if max_episode_steps is None
-            else check_positive_int("max_episode_steps", max_episode_steps)
-        )
+        self.max_episode_steps = check_episode_limit(max_episode_steps)
         self.render_mode = check_render_mode(render_mode, self.metadata)
         self.system = AdaptiveCruise(
             dt=vals["dt"], m=vals["m"], v_lead=vals["v_lead"], c_a=vals["c_a"], c_d=vals["c_d"]
@@ -257,11 +254,7 @@ class AdaptiveCruiseEnv(FigureMixin, gym.Env):
         terminated = info["crash"]
         if terminated:
             reward -= self.crash_penalty
-        truncated = (
-            self.max_episode_steps is not None
-            and self._steps >= self.max_episode_steps
-            and not terminated
-        )
+        truncated = limit_reached(self._steps, self.max_episode_steps) and not terminated
         if self.render_mode == "human":
             self.render()
         return self._obs(), float(reward), bool(terminated), bool(truncated), info

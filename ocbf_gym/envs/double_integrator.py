@@ -15,10 +15,11 @@ from ..systems import DoubleIntegrator2D
 from ._common import (
     as_finite_vector,
     check_action,
+    check_episode_limit,
     check_nonnegative,
-    check_positive_int,
     check_render_mode,
     input_space,
+    limit_reached,
 )
 from .rendering import PlanarRenderer, PlanarRenderMixin
 
@@ -122,11 +123,7 @@ class DoubleIntegratorEnv(PlanarRenderMixin, gym.Env):
             )
         if np.any(self.barrier.values(self.start, obs_arr) < 0):
             raise ValueError(f"start {self.start[:2]} lies inside an obstacle")
-        self.max_episode_steps = (
-            None
-            if max_episode_steps is None
-            else check_positive_int("max_episode_steps", max_episode_steps)
-        )
+        self.max_episode_steps = check_episode_limit(max_episode_steps)
         if not (np.isfinite(goal_tolerance) and goal_tolerance > 0):
             raise ValueError(f"goal_tolerance must be > 0, got {goal_tolerance!r}")
         self.goal_tolerance = float(goal_tolerance)
@@ -247,11 +244,7 @@ class DoubleIntegratorEnv(PlanarRenderMixin, gym.Env):
             terminated = True
         if info["out_of_bounds"]:
             terminated = True
-        truncated = (
-            self.max_episode_steps is not None
-            and self._steps >= self.max_episode_steps
-            and not terminated
-        )
+        truncated = limit_reached(self._steps, self.max_episode_steps) and not terminated
         if self.render_mode == "human":
             self.render()
         return self._obs(), float(reward), terminated, truncated, info

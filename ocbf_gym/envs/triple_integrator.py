@@ -17,10 +17,11 @@ from ._common import (
     FigureMixin,
     as_finite_vector,
     check_action,
+    check_episode_limit,
     check_nonnegative,
-    check_positive_int,
     check_render_mode,
     input_space,
+    limit_reached,
 )
 
 __all__ = ["BARRIERS", "START_BOX", "TripleIntegratorEnv"]
@@ -149,11 +150,7 @@ class TripleIntegratorEnv(FigureMixin, gym.Env):
                 f"start_margin must be < {h_max:g}, the largest h of the {self.barrier_name!r} "
                 f"barrier in the start box {START_BOX}, got {start_margin!r}"
             )
-        self.max_episode_steps = (
-            None
-            if max_episode_steps is None
-            else check_positive_int("max_episode_steps", max_episode_steps)
-        )
+        self.max_episode_steps = check_episode_limit(max_episode_steps)
         self.violation_tolerance = check_nonnegative("violation_tolerance", violation_tolerance)
         self.render_mode = check_render_mode(render_mode, self.metadata)
         self.action_space = input_space(self.system)
@@ -249,11 +246,7 @@ class TripleIntegratorEnv(FigureMixin, gym.Env):
         if info["violation"]:
             reward -= 10.0
             terminated = True
-        truncated = (
-            self.max_episode_steps is not None
-            and self._steps >= self.max_episode_steps
-            and not terminated
-        )
+        truncated = limit_reached(self._steps, self.max_episode_steps) and not terminated
         if self.render_mode == "human":
             self.render()
         return self._obs(), float(reward), terminated, truncated, info

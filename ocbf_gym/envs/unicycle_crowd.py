@@ -12,11 +12,12 @@ from gymnasium import spaces
 from ..spec import ControlSpec, QuadraticCost
 from ._common import (
     check_action,
+    check_episode_limit,
     check_nonnegative,
     check_nonnegative_int,
-    check_positive_int,
     check_render_mode,
     input_space,
+    limit_reached,
 )
 from .rendering import PlanarRenderer, PlanarRenderMixin
 from .unicycle_world import (
@@ -150,11 +151,7 @@ class UnicycleCrowdEnv(PlanarRenderMixin, gym.Env):
                 f"other_input must be 2 finite numbers (v, omega), got {other_input!r}"
             )
         self.other_input = oi
-        self.max_episode_steps = (
-            None
-            if max_episode_steps is None
-            else check_positive_int("max_episode_steps", max_episode_steps)
-        )
+        self.max_episode_steps = check_episode_limit(max_episode_steps)
         if not (np.isfinite(spawn_clearance) and spawn_clearance >= self.world.d_safe):
             raise ValueError(
                 f"spawn_clearance must be >= d_safe = {self.world.d_safe} m, "
@@ -258,11 +255,7 @@ class UnicycleCrowdEnv(PlanarRenderMixin, gym.Env):
             terminated = True
         if info["out_of_bounds"]:
             terminated = True
-        truncated = (
-            self.max_episode_steps is not None
-            and self._steps >= self.max_episode_steps
-            and not terminated
-        )
+        truncated = limit_reached(self._steps, self.max_episode_steps) and not terminated
         if self.render_mode == "human":
             self.render()
         return self._obs(), float(reward), terminated, truncated, info

@@ -9,13 +9,14 @@ episode (the MPC controller then drops its warm start).
 from __future__ import annotations
 
 import math
-import numbers
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
+
+from ..checks import check_int
 
 __all__ = [
     "EpisodeRecord",
@@ -95,34 +96,16 @@ class RandomPolicy:
         return self.action_space.sample(), state
 
 
-def _check_int(name: str, value: Any, minimum: int) -> int:
-    """``value`` as an int, or ValueError naming ``name`` unless it is an integer >= ``minimum``.
-
-    Integral floats (``3.0``) are accepted; bools, fractional, non-finite and non-numeric values
-    are not.
-    """
-    ok = (
-        isinstance(value, numbers.Real)
-        and not isinstance(value, (bool, np.bool_))
-        and math.isfinite(value)
-        and int(value) == value
-        and value >= minimum
-    )
-    if not ok:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
-
-
 def _check_max_steps(max_steps: Any) -> int | None:
     """``max_steps`` as an int >= 1, or None (the env's own limit)."""
-    return None if max_steps is None else _check_int("max_steps", max_steps, 1)
+    return None if max_steps is None else check_int("max_steps", max_steps, 1)
 
 
 def _check_seeds(seeds: Iterable[Any]) -> list[int]:
     """``seeds`` as a non-empty list of ints >= 0 (ValueError naming a bad one)."""
     if isinstance(seeds, (str, bytes)) or not isinstance(seeds, Iterable):
         raise ValueError(f"seeds must be a sequence of integers, got {seeds!r}")
-    out = [_check_int("every seed", s, 0) for s in seeds]
+    out = [check_int("every seed", s, 0) for s in seeds]
     if not out:
         raise ValueError("seeds must hold at least one seed, got none")
     return out
@@ -151,7 +134,7 @@ def run_episode(
     Raises:
         ValueError: for a seed that is not an integer >= 0 or a bad ``max_steps``.
     """
-    seed = _check_int("seed", seed, 0)
+    seed = check_int("seed", seed, 0)
     max_steps = _check_max_steps(max_steps)
     obs, info = env.reset(seed=seed)
     if isinstance(policy, RandomPolicy):
@@ -312,7 +295,7 @@ def evaluate(
     """
     max_steps = _check_max_steps(max_steps)
     if seeds is None:
-        seeds = range(_check_int("n_episodes", n_episodes, 1))
+        seeds = range(check_int("n_episodes", n_episodes, 1))
     seeds = _check_seeds(seeds)
     if isinstance(env, str):
         env = gym.make(env, **dict(env_kwargs or {}))

@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from ..checks import check_int
+
 __all__ = ["V0S", "run", "run_episode"]
 
 #: Initial speeds of Fig. 8 [m/s].
@@ -224,7 +226,6 @@ def run(
         v0s: initial speeds (default :data:`V0S`).
     """
     from ..acc import CONTROLLERS
-    from ..executors import _check_count
 
     if duration is None:
         duration = 5.0 if quick else T_FINAL
@@ -239,7 +240,7 @@ def run(
     speeds = tuple(V0S if v0s is None else v0s)
     if not speeds or not all(np.isfinite(v) and v > 0 for v in speeds):
         raise ValueError(f"v0s must be speeds > 0 [m/s], at least one, got {v0s!r}")
-    jobs = (os.cpu_count() or 1) if jobs is None else _check_count("jobs", jobs)
+    jobs = (os.cpu_count() or 1) if jobs is None else check_int("jobs", jobs, 1)
     out_dir = Path(out_dir)
     (out_dir / "data").mkdir(parents=True, exist_ok=True)
     tasks = [(name, float(v0), float(duration)) for name in names for v0 in speeds]
