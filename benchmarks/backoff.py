@@ -1,0 +1,107 @@
+"""The MPC's backoff (``backoff_max``) against always trying the fast backend, and IPOPT alone.
+
+Closed loops where the fast backend's answers get rejected in runs: the double integrator of
+Sec. 5.1 with DCBF gamma = 0.1 at N = 16 and with the aggressive OCBF (W = 1e3) at N = 8,
+100 steps each, and the 20-agent crowd with GOCBF s0 = 0.05 (Table 1's), 4 episodes.  The same
+seeds for every set-up, run one after the other in one process.  Printed (Markdown): total
+``predict`` time, median and p95 per call, rejected fast answers and skipped solves.
+
+Usage::
+
+    python benchmarks/backoff.py
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+import time
+import warnings
+
+import gymnasium as gym
+import numpy as np
+
+import ocbf_gym  # noqa: F401
+from ocbf_gym import MPCController, forms
+
+CASES = [
+    (
+        "DI, DCBF gamma=0.1, N=16",
+        "ocbf_gym/DoubleIntegrator-v0",
+        {"terminate_on_goal": False},
+        16,
+        forms.DCBF(0.1),
+        100,
+        (0,),
+    ),
+    (
+        "DI, OCBF aggressive W=1e3, N=8",
+        "ocbf_gym/DoubleIntegrator-v0",
+        {"terminate_on_goal": False},
+        8,
+        forms.OCBF("aggressive", 1e3),
+        100,
+        (0,),
+    ),
+    (
+        "crowd 20 agents, GOCBF s0=0.05, N=8",
+        "ocbf_gym/UnicycleCrowd-v0",
+        {"n_agents": 20},
+        8,
+        forms.GOCBF(0.05, 1e4),
+        300,
+        (0, 1, 2, 3),
+    ),
+]
+SETUPS = [
+    ("IPOPT alone", "ipopt", 0),
+    ("default, backoff_max=0", None, 0),
+    ("default, backoff_max=8", None, 8),
+]
+
+
+def run(env_id, kwargs, horizon, form, steps, seeds, backend, backoff):
+    env = gym.make(env_id, **kwargs)
+    ctrl = MPCController.from_env(
+        env, horizon=horizon, form=form, backend=backend, backoff_max=backoff
+    )
+    ctrl.mpc.wait_for_codegen()  # time the compiled solver, not its one-off compile
+    times = []
+    for seed in seeds:
+        obs, _ = env.reset(seed=seed)
+        ctrl.reset()
+        for _ in range(steps):
+            t0 = time.perf_counter()
+            action, _ = ctrl.predict(obs)
+            times.append(time.perf_counter() - t0)
+            obs, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                break
+    t = np.asarray(times) * 1e3
+    return t, ctrl.mpc.n_backend_fallbacks, ctrl.mpc.n_backend_skips
+
+
+def main() -> int:
+    warnings.simplefilter("ignore")
+    print(
+        f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC, "
+        f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}"
+    )
+    print("- command: `python benchmarks/backoff.py`\n")
+    print("| closed loop | set-up | total [ms] | median [ms] | p95 [ms] | rejected | skipped |")
+    print("|---|---|---|---|---|---|---|")
+    for label, env_id, kwargs, horizon, form, steps, seeds in CASES:
+        for name, backend, backoff in SETUPS:
+            t, rejected, skipped = run(
+                env_id, kwargs, horizon, form, steps, seeds, backend, backoff
+            )
+            print(
+                f"| {label} | {name} | {t.sum():.0f} | {np.median(t):.3f} | "
+                f"{np.percentile(t, 95):.2f} | {rejected} | {skipped} |",
+                flush=True,
+            )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
