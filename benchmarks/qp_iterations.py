@@ -66,9 +66,11 @@ def record(form, steps: int):
 class Replica:
     """CasADi's sqpmethod (exact Hessian, l1 line search) in Python around qrqp."""
 
-    def __init__(self, mpc, warm_start: str) -> None:
+    def __init__(self, mpc, warm_start: str, scaled: bool = True) -> None:
         nlp = mpc._nlp
-        x, p, f, g = nlp["x"], nlp["p"], nlp["f"], nlp["g"]
+        # the objective scaling of the qrqp backends (ocbf_gym.mpc._objective_scale)
+        self.scale = mpc._fast_scale if scaled else 1.0
+        x, p, f, g = nlp["x"], nlp["p"], self.scale * nlp["f"], nlp["g"]
         self.nx, ng = x.shape[0], g.shape[0]
         lam_g = ca.SX.sym("lam_g", ng)
         jac = ca.jacobian(g, x)
@@ -82,7 +84,7 @@ class Replica:
         self.lbz = np.concatenate([mpc._lbw, mpc._lbg])
         self.ubz = np.concatenate([mpc._ubw, mpc._ubg])
         self.warm_start = warm_start
-        self.tol = (SQP_DEFAULTS["tol_pr"], SQP_DEFAULTS["tol_du"])
+        self.tol = (SQP_DEFAULTS["tol_pr"], SQP_DEFAULTS["tol_du"] * self.scale)
         self.max_iter = SQP_DEFAULTS["max_iter"]
 
     def _viol(self, z):
@@ -96,7 +98,7 @@ class Replica:
         """(converged, QP iterations per SQP iteration)."""
         nx = self.nx
         z = w0.copy()
-        lam = np.concatenate(lam0) if lam0 is not None else np.zeros(len(self.lbz))
+        lam = np.zeros(len(self.lbz)) if lam0 is None else self.scale * np.concatenate(lam0)
         sigma, last_qp_lam, dx, counts = 0.0, None, np.zeros(nx), []
         for it in range(self.max_iter + 1):
             f, gf, g, jac = self._eval(z, p)
@@ -144,15 +146,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--form", choices=sorted(FORMS), default="dcbf")
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--warm-start", choices=("blend", "last"), default="blend")
+    ap.add_argument(
+        "--unscaled", action="store_true", help="J as it is, without the objective scaling"
+    )
     ap.add_argument("--min", type=int, default=15, help="print steps with more QP iterations")
     ap.add_argument("--log", default=None, help="STEP,ITER: print qrqp's log of that QP")
     args = ap.parse_args(argv)
     log = tuple(int(v) for v in args.log.split(",")) if args.log else None
     warnings.simplefilter("ignore")
     mpc, inputs = record(FORMS[args.form], args.steps)
-    replica = Replica(mpc, args.warm_start)
+    replica = Replica(mpc, args.warm_start, scaled=not args.unscaled)
     total, failed, solves = 0, 0, 0
-    print(f"{args.form}, warm start of the QPs: {args.warm_start}")
+    print(
+        f"{args.form}, objective scale {replica.scale:g}, warm start of the QPs: {args.warm_start}"
+    )
     print("step  converged  QP iterations per SQP iteration")
     for step, (p, w0, lam0) in enumerate(inputs):
         ok, counts = replica.solve(p, w0, lam0, log[1] if log and log[0] == step else None)

@@ -415,11 +415,25 @@ class NLPBuffer:
         fn: the solver (interpreted ``nlpsol`` or its ``external`` twin).
         lbx, ubx, lbg, ubg: the constant bounds of the problem.
         has_stats: whether ``fn`` keeps solver statistics (``external`` functions do not).
+        objective_scale: the factor ``fn``'s objective carries (``fn`` solves
+            min s J(w)); the multipliers written to ``lam_x0``/``lam_g0`` and read from
+            ``lam_x``/``lam_g``, and ``f``, stay in the units of the unscaled problem.
     """
 
-    def __init__(self, fn: ca.Function, lbx, ubx, lbg, ubg, *, has_stats: bool = True) -> None:
+    def __init__(
+        self,
+        fn: ca.Function,
+        lbx,
+        ubx,
+        lbg,
+        ubg,
+        *,
+        has_stats: bool = True,
+        objective_scale: float = 1.0,
+    ) -> None:
         self.fn = fn
         self.has_stats = has_stats
+        self.objective_scale = float(objective_scale)
         n_w, n_g = len(lbx), len(lbg)
         n_p = fn.nnz_in(1)
         self.x0 = np.zeros(n_w)
@@ -427,7 +441,13 @@ class NLPBuffer:
         self.lam_x0 = np.zeros(n_w)
         self.lam_g0 = np.zeros(n_g)
         self._bounds = [np.array(b, dtype=float) for b in (lbx, ubx, lbg, ubg)]
-        ins = [self.x0, self.p, *self._bounds, self.lam_x0, self.lam_g0]
+        if self.objective_scale == 1.0:
+            self._lam0_scaled = None  # the solver reads lam_x0 / lam_g0 directly
+            lam_in = [self.lam_x0, self.lam_g0]
+        else:
+            self._lam0_scaled = (np.zeros(n_w), np.zeros(n_g))
+            lam_in = list(self._lam0_scaled)
+        ins = [self.x0, self.p, *self._bounds, *lam_in]
         self.x = np.zeros(n_w)
         self.f = np.zeros(1)
         self.g = np.zeros(n_g)
@@ -449,7 +469,17 @@ class NLPBuffer:
             (solver_ok, status, iterations); without statistics (generated code) the status
             is ``"generated"`` and iterations -1, and the caller's own checks decide.
         """
-        self._eval()
+        scale = self.objective_scale
+        if self._lam0_scaled is None:
+            self._eval()
+        else:
+            np.multiply(self.lam_x0, scale, out=self._lam0_scaled[0])
+            np.multiply(self.lam_g0, scale, out=self._lam0_scaled[1])
+            self._eval()
+            self.lam_x /= scale
+            self.lam_g /= scale
+            self.lam_p /= scale
+            self.f /= scale
         if not self.has_stats:
             ok = self._buf.ret() == 0
             return ok, "generated" if ok else "generated_failed", -1

@@ -331,6 +331,7 @@ class MPC:
         self._n_p = pv.shape[0]
         self._n_g = gv.shape[0]
         self._nlp = {"x": wv, "p": pv, "f": J, "g": gv}
+        self.objective_scale = _objective_scale(J, wv, pv)
         self._structure = _backends.OCPStructure(
             N=N,
             nx=(0,) + (nx,) * N,
@@ -471,8 +472,20 @@ class MPC:
             # indefinite: the QP solvers then stall or the SQP settles on another local
             # minimum than IPOPT's.  Clipping its eigenvalues keeps every QP convex.
             options.setdefault("convexify_strategy", "eigen-clip")
+        nlp, scale = self._nlp, 1.0
+        if self.backend in _QRQP_BACKENDS and self.objective_scale != 1.0:
+            # min s J instead of min J: the same solution, a better balanced KKT matrix for
+            # qrqp (see _objective_scale); the dual tolerance scales with it, so the answer is
+            # as accurate in J's units as before.  (With qpOASES the scaled SQP found another
+            # local minimum on DCBF gamma = 0.9, so the other QP solvers get J as it is.)
+            scale = self.objective_scale
+            nlp = {**nlp, "f": scale * nlp["f"]}
+            tol_du = options.get("tol_du", _backends.SQP_DEFAULTS["tol_du"])
+            if isinstance(tol_du, (int, float)) and not isinstance(tol_du, bool):
+                options["tol_du"] = tol_du * scale
+        self._fast_scale = scale
         try:
-            interp = _backends.make_solver(self.backend, self._nlp, self._structure, options)
+            interp = _backends.make_solver(self.backend, nlp, self._structure, options)
         except RuntimeError as exc:
             name = _option_error(exc)
             if name is not None:  # a typo in solver_options, not a problem the backend rejects
@@ -489,7 +502,7 @@ class MPC:
             self._solver = None
             return
         self._solver = interp
-        self._fast = _backends.NLPBuffer(interp, *bounds)
+        self._fast = _backends.NLPBuffer(interp, *bounds, objective_scale=scale)
         if self.backend.endswith("-c"):
             # the check function goes into the same library: compiled, it takes ~1 us
             # instead of ~8 us in CasADi's virtual machine
@@ -511,7 +524,9 @@ class MPC:
             return
         bounds = (self._lbw, self._ubw, self._lbg, self._ubg)
         self._verify = self._fast  # the interpreted twins check the first solves
-        self._fast = _backends.NLPBuffer(ext, *bounds, has_stats=False)
+        self._fast = _backends.NLPBuffer(
+            ext, *bounds, has_stats=False, objective_scale=self._fast_scale
+        )
         self._verify_post = self._post
         self._post = self._post_buffer(ca.external(self._post_fn.name(), str(src.lib)))
         self._verify_left = VERIFY_SOLVES
@@ -931,6 +946,31 @@ class MPC:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             self._build()
+
+
+#: Backends whose SQP minimises objective_scale * J (qrqp decides with absolute thresholds).
+_QRQP_BACKENDS = ("sqp-qrqp", "sqp-qrqp-c")
+
+
+def _objective_scale(J: ca.SX, w: ca.SX, p: ca.SX) -> float:
+    """The factor s the SQP backends multiply the objective by: 1 / max(1, max |d2J/dw2|).
+
+    The tracking costs of the paper are large (Sec. 5.1: P = 100 I, J ~ 5e3 at the start), so
+    the multipliers of the CBF rows are too (~800), and the KKT matrices of the SQP's QPs mix
+    entries of ~1 (constraint Jacobians) with ~200 (cost Hessian) and ~1600 (multiplier times
+    the CBF row's curvature).  qrqp's decisions (dependent constraints, zero steps) use absolute
+    thresholds, and on these matrices it cycled (README, "Solver speed").  Scaling the
+    objective so that its largest curvature is 1 -- the same idea as IPOPT's gradient-based
+    objective scaling -- leaves the solution unchanged and balances the matrix.  The Hessian
+    is evaluated at w = 0, p = 0 (exact for the quadratic costs used here); a non-finite value
+    gives 1 (no scaling).  Costs whose curvature is already <= 1 are not scaled up.
+    """
+    hess = ca.Function("objective_hessian", [w, p], [ca.hessian(J, w)[0]])
+    val = np.asarray(hess(np.zeros(w.shape[0]), np.zeros(p.shape[0])), dtype=float)
+    peak = float(np.max(np.abs(val), initial=0.0))
+    if not np.isfinite(peak):
+        return 1.0
+    return 1.0 / max(1.0, peak)
 
 
 class _PostBuffer:

@@ -9,6 +9,7 @@ by ``benchmarks/solve_time.py``.
 
 from __future__ import annotations
 
+import dataclasses
 import pickle
 import tempfile
 import warnings
@@ -382,3 +383,51 @@ def test_backoff_resets_on_an_accepted_fast_answer():
     assert mpc.solve(*args, warm_start=first).primary_status is not None  # the one skip
     assert mpc.solve(*args, warm_start=first).fallback_backend is None  # fast again
     assert mpc._backoff == 0  # reset by the accepted answer
+
+
+def test_objective_scale_rule():
+    """qrqp's SQP minimises s J with s = 1 / max(1, largest curvature of J); others J itself."""
+    spec = _env().unwrapped.control_spec()
+    # Sec. 5.1's cost: P = 100 I (curvature 200) dominates Q = 10 I and R = I
+    assert MPC(spec, forms.DCBF(0.1), 8, backend="sqp-qrqp").objective_scale == pytest.approx(
+        1 / 200
+    )
+    # the form's own cost counts: W (gamma - gamma0)^2 with W = 1e3 has curvature 2e3
+    ocbf = MPC(spec, forms.OCBF("conservative", 1e3), 8, backend="sqp-qrqp")
+    assert ocbf.objective_scale == pytest.approx(1 / 2e3)
+    assert ocbf._fast.objective_scale == ocbf.objective_scale
+    # other QP solvers get J unscaled (with qpOASES the scaled SQP found another minimum)
+    assert MPC(spec, forms.DCBF(0.1), 8, backend="sqp-qpoases")._fast.objective_scale == 1.0
+    # a cost whose curvature is below 1 is not scaled up
+    small = dataclasses.replace(
+        spec, cost=QuadraticCost(Q=0.1 * np.eye(4), R=0.1 * np.eye(2), P=0.1 * np.eye(4))
+    )
+    assert MPC(small, forms.DCBF(0.1), 8, backend="sqp-qrqp").objective_scale == 1.0
+
+
+@pytest.mark.parametrize("backend", ["sqp-qrqp", "sqp-qrqp-c"])
+def test_scaled_backend_reports_cost_and_multipliers_in_the_units_of_j(backend):
+    """The scaling is invisible: cost and multipliers match IPOPT's, the warm start round-trips."""
+    env = _env()
+    spec = env.unwrapped.control_spec()
+    form = forms.DCBF(0.1)
+    fast = MPC(spec, form, 8, backend=backend)
+    fast.wait_for_codegen()
+    assert fast.objective_scale < 1
+    ref = MPC(spec, form, 8, backend=REFERENCE_BACKEND)
+    obs, _ = env.reset(seed=0)
+    inp = spec.decoder.decode(obs, 8)
+    a0 = fast.solve(inp.x0, inp.x_ref, inp.barrier_params)
+    b0 = ref.solve(inp.x0, inp.x_ref, inp.barrier_params)
+    x1 = spec.system.step(inp.x0, a0.u[0])
+    a = fast.solve(x1, inp.x_ref, inp.barrier_params, warm_start=a0)  # scaled duals in
+    b = ref.solve(x1, inp.x_ref, inp.barrier_params, warm_start=b0)
+    for s, r in ((a0, b0), (a, b)):
+        assert s.success and r.success and s.fallback_backend is None
+        assert s.cost == pytest.approx(r.cost, rel=1e-8)
+        np.testing.assert_allclose(s.lam_g, r.lam_g, rtol=1e-4, atol=1e-4 * np.abs(r.lam_g).max())
+        np.testing.assert_allclose(s.lam_x, r.lam_x, rtol=1e-4, atol=1e-4 * np.abs(r.lam_g).max())
+    buf = fast._fast
+    buf.lam_x0[:] = 1.0
+    buf.run()
+    assert np.all(buf.lam_x0 == 1.0)  # the inputs are not rescaled in place
