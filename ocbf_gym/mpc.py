@@ -319,7 +319,8 @@ class MPC:
             us.append(uk)
             vs.append(vk)
 
-        J = self.objective.expr(xs, us, ref) + form_cost
+        J_objective = self.objective.expr(xs, us, ref)
+        J = J_objective + form_cost
         wv = ca.vertcat(*w)
         pv = ca.vertcat(x0, ref, bp)
         gv = ca.vertcat(*g)
@@ -331,7 +332,7 @@ class MPC:
         self._n_p = pv.shape[0]
         self._n_g = gv.shape[0]
         self._nlp = {"x": wv, "p": pv, "f": J, "g": gv}
-        self.objective_scale = _objective_scale(J, wv, pv)
+        self.objective_scale = _objective_scale(J_objective, wv, pv)
         self._structure = _backends.OCPStructure(
             N=N,
             nx=(0,) + (nx,) * N,
@@ -953,17 +954,21 @@ _QRQP_BACKENDS = ("sqp-qrqp", "sqp-qrqp-c")
 
 
 def _objective_scale(J: ca.SX, w: ca.SX, p: ca.SX) -> float:
-    """The factor s the SQP backends multiply the objective by: 1 / max(1, max |d2J/dw2|).
+    """The factor s the qrqp backends multiply the objective by: 1 / max(1, max |d2J/dw2|).
 
-    The tracking costs of the paper are large (Sec. 5.1: P = 100 I, J ~ 5e3 at the start), so
-    the multipliers of the CBF rows are too (~800), and the KKT matrices of the SQP's QPs mix
-    entries of ~1 (constraint Jacobians) with ~200 (cost Hessian) and ~1600 (multiplier times
-    the CBF row's curvature).  qrqp's decisions (dependent constraints, zero steps) use absolute
-    thresholds, and on these matrices it cycled (README, "Solver speed").  Scaling the
-    objective so that its largest curvature is 1 -- the same idea as IPOPT's gradient-based
-    objective scaling -- leaves the solution unchanged and balances the matrix.  The Hessian
-    is evaluated at w = 0, p = 0 (exact for the quadratic costs used here); a non-finite value
-    gives 1 (no scaling).  Costs whose curvature is already <= 1 are not scaled up.
+    ``J`` is the task's own objective (tracking or filter cost), without the form's cost of
+    its per-stage variable and without stage-term costs.  The tracking costs of the paper are
+    large (Sec. 5.1: P = 100 I, J ~ 5e3 at the start), so the multipliers of the CBF rows are
+    too (~800), and the KKT matrices of the SQP's QPs mix entries of ~1 (constraint Jacobians)
+    with ~200 (cost Hessian) and ~1600 (multiplier times the CBF row's curvature).  qrqp decides
+    with absolute thresholds, and on these matrices it cycled (README, "Solver speed").
+    Scaling the objective so that the task cost's largest curvature is 1 -- the same idea as
+    IPOPT's gradient-based objective scaling -- leaves the solution unchanged and balances the
+    matrix.  The form's weight is left out because it regularises one variable per CBF row:
+    counting it (W = 1e3 gives curvature 2e3) shrank a safety filter's input curvature to 1e-3
+    and made the OCBF filter 2.7x slower per step.  The Hessian is evaluated at w = 0, p = 0
+    (exact for the quadratic costs used here); a non-finite value gives 1 (no scaling).  Costs
+    whose curvature is already <= 1 are not scaled up.
     """
     hess = ca.Function("objective_hessian", [w, p], [ca.hessian(J, w)[0]])
     val = np.asarray(hess(np.zeros(w.shape[0]), np.zeros(p.shape[0])), dtype=float)

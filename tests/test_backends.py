@@ -23,7 +23,7 @@ import ocbf_gym  # noqa: F401  (registers the envs)
 from ocbf_gym import MPCController, forms
 from ocbf_gym.barriers import CircleObstacle
 from ocbf_gym.mpc import BACKENDS, DEFAULT_BACKEND, MPC, REFERENCE_BACKEND
-from ocbf_gym.objectives import StageTerm
+from ocbf_gym.objectives import FilterObjective, StageTerm
 from ocbf_gym.spec import ControlSpec, QuadraticCost, SliceDecoder
 from ocbf_gym.systems import Unicycle
 
@@ -392,10 +392,15 @@ def test_objective_scale_rule():
     assert MPC(spec, forms.DCBF(0.1), 8, backend="sqp-qrqp").objective_scale == pytest.approx(
         1 / 200
     )
-    # the form's own cost counts: W (gamma - gamma0)^2 with W = 1e3 has curvature 2e3
+    # the form's own cost does not count (W (gamma - gamma0)^2, W = 1e3: curvature 2e3)
     ocbf = MPC(spec, forms.OCBF("conservative", 1e3), 8, backend="sqp-qrqp")
-    assert ocbf.objective_scale == pytest.approx(1 / 2e3)
+    assert ocbf.objective_scale == pytest.approx(1 / 200)
     assert ocbf._fast.objective_scale == ocbf.objective_scale
+    # a safety filter's cost |u - u_ref|^2 has curvature 2
+    filt = MPC(
+        spec, forms.OCBF("conservative", 1e3), 8, objective=FilterObjective(), backend="sqp-qrqp"
+    )
+    assert filt.objective_scale == pytest.approx(1 / 2)
     # other QP solvers get J unscaled (with qpOASES the scaled SQP found another minimum)
     assert MPC(spec, forms.DCBF(0.1), 8, backend="sqp-qpoases")._fast.objective_scale == 1.0
     # a cost whose curvature is below 1 is not scaled up
