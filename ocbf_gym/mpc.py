@@ -197,6 +197,9 @@ class MPC:
         backend_impl: how the backend runs: ``"interpreted"``, ``"generated"`` (compiled C),
             ``"interpreted (compile pending)"`` (a ``"-c"`` backend before its compile),
             ``"unsupported"`` (the backend cannot take this problem; IPOPT solves every step).
+        objective_scale: the factor s the qrqp backends' SQP multiplies the objective by
+            (1 / max(1, largest curvature of the task's own cost), see ``_objective_scale``);
+            costs and multipliers of every solution are in the unscaled objective's units.
     """
 
     def __init__(
