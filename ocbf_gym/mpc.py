@@ -31,6 +31,7 @@ same guess, which ``MPCSolution.fallback_backend`` and :attr:`MPC.n_backend_fall
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import re
@@ -488,8 +489,15 @@ class MPC:
             if isinstance(tol_du, (int, float)) and not isinstance(tol_du, bool):
                 options["tol_du"] = tol_du * scale
         self._fast_scale = scale
+        quiet = (
+            _backends.quiet_stdout()  # its licence banner, three times per MPC otherwise
+            if self.backend == "sqp-qpoases"
+            else contextlib.nullcontext()
+        )
         try:
-            interp = _backends.make_solver(self.backend, nlp, self._structure, options)
+            with quiet:
+                interp = _backends.make_solver(self.backend, nlp, self._structure, options)
+                buffer = _backends.NLPBuffer(interp, *bounds, objective_scale=scale)
         except RuntimeError as exc:
             name = _option_error(exc)
             if name is not None:  # a typo in solver_options, not a problem the backend rejects
@@ -506,7 +514,7 @@ class MPC:
             self._solver = None
             return
         self._solver = interp
-        self._fast = _backends.NLPBuffer(interp, *bounds, objective_scale=scale)
+        self._fast = buffer
         if self.backend.endswith("-c"):
             # the check function goes into the same library: compiled, it takes ~1 us
             # instead of ~8 us in CasADi's virtual machine

@@ -436,3 +436,18 @@ def test_scaled_backend_reports_cost_and_multipliers_in_the_units_of_j(backend):
     buf.lam_x0[:] = 1.0
     buf.run()
     assert np.all(buf.lam_x0 == 1.0)  # the inputs are not rescaled in place
+
+
+def test_qpoases_banner_does_not_reach_stdout(capfd):
+    """qpOASES prints its licence on fd 1 when built; the MPC keeps it off the user's output."""
+    spec = _env().unwrapped.control_spec()
+    print("before")
+    mpc = MPC(spec, forms.DCBF(0.1), 8, backend="sqp-qpoases")
+    pickle.loads(pickle.dumps(mpc))  # a rebuild too
+    print("after")
+    out = capfd.readouterr().out
+    assert "qpOASES" not in out and "Lesser General Public License" not in out
+    assert out.splitlines() == ["before", "after"]
+    obs, _ = _env().reset(seed=0)
+    inp = spec.decoder.decode(obs, 8)
+    assert mpc.solve(inp.x0, inp.x_ref, inp.barrier_params).success
