@@ -481,13 +481,15 @@ class MPC:
         if self.backend in _QRQP_BACKENDS and self.objective_scale != 1.0:
             # min s J instead of min J: the same solution, a better balanced KKT matrix for
             # qrqp (see _objective_scale); the dual tolerance scales with it, so the answer is
-            # as accurate in J's units as before.  (With qpOASES the scaled SQP found another
-            # local minimum on DCBF gamma = 0.9, so the other QP solvers get J as it is.)
+            # as accurate in J's units as before, down to TOL_DU_FLOOR in scaled units (a huge
+            # cost, s ~ 1e-10, would ask for 1e-18, which double precision cannot reach: the
+            # interpreted SQP then fell back on most steps).  (With qpOASES the scaled SQP found
+            # another local minimum on DCBF gamma = 0.9, so the other QP solvers get J as it is.)
             scale = self.objective_scale
             nlp = {**nlp, "f": scale * nlp["f"]}
             tol_du = options.get("tol_du", _backends.SQP_DEFAULTS["tol_du"])
             if isinstance(tol_du, (int, float)) and not isinstance(tol_du, bool):
-                options["tol_du"] = tol_du * scale
+                options["tol_du"] = max(tol_du * scale, min(tol_du, TOL_DU_FLOOR))
         self._fast_scale = scale
         quiet = (
             _backends.quiet_stdout()  # its licence banner, three times per MPC otherwise
@@ -959,6 +961,9 @@ class MPC:
             warnings.simplefilter("ignore")
             self._build()
 
+
+#: Smallest dual tolerance the scaled SQP is asked for (in the scaled objective's units).
+TOL_DU_FLOOR = 1e-12
 
 #: Backends whose SQP minimises objective_scale * J (qrqp decides with absolute thresholds).
 _QRQP_BACKENDS = ("sqp-qrqp", "sqp-qrqp-c")

@@ -451,3 +451,38 @@ def test_qpoases_banner_does_not_reach_stdout(capfd):
     obs, _ = _env().reset(seed=0)
     inp = spec.decoder.decode(obs, 8)
     assert mpc.solve(inp.x0, inp.x_ref, inp.barrier_params).success
+
+
+def test_scaled_sqp_takes_a_huge_cost(monkeypatch):
+    """Sec. 5.1's cost times 1e8 (s = 5e-11): the scaled dual tolerance stays reachable.
+
+    Unscaled, the interpreted SQP's absolute dual tolerance 1e-8 against gradients ~1e10 is
+    out of reach and it falls back on many steps; scaled it answers (nearly) every step itself,
+    with IPOPT's inputs.
+    """
+    import ocbf_gym.mpc as mpc_module
+
+    env = _env()
+    spec = env.unwrapped.control_spec()
+    c = spec.cost
+    big = dataclasses.replace(spec, cost=QuadraticCost(Q=c.Q * 1e8, R=c.R * 1e8, P=c.P * 1e8))
+    ref = MPC(big, forms.DCBF(0.1), 8, backend=REFERENCE_BACKEND)
+    obs, _ = env.reset(seed=0)
+    inp = big.decoder.decode(obs, 8)
+
+    def fallbacks(fast):
+        x, sol_f, sol_r = inp.x0, None, None
+        for _ in range(21):
+            sol_f = fast.solve(x, inp.x_ref, inp.barrier_params, warm_start=sol_f)
+            sol_r = ref.solve(x, inp.x_ref, inp.barrier_params, warm_start=sol_r)
+            assert sol_f.success and sol_r.success
+            np.testing.assert_allclose(sol_f.u[0], sol_r.u[0], atol=1e-5)
+            x = big.system.step(x, sol_r.u[0])
+        return fast.n_backend_fallbacks
+
+    scaled = MPC(big, forms.DCBF(0.1), 8, backend="sqp-qrqp", backoff_max=0)
+    assert scaled.objective_scale == pytest.approx(5e-11)
+    n_scaled = fallbacks(scaled)
+    monkeypatch.setattr(mpc_module, "_objective_scale", lambda *args: 1.0)
+    n_unscaled = fallbacks(MPC(big, forms.DCBF(0.1), 8, backend="sqp-qrqp", backoff_max=0))
+    assert n_scaled <= 2 < n_unscaled, (n_scaled, n_unscaled)
