@@ -136,7 +136,7 @@ class OCPStructure:
 def _flush_c_stdio() -> None:
     try:
         ctypes.CDLL(None).fflush(None)
-    except (OSError, AttributeError):  # no C library to call (unusual platforms)
+    except (OSError, AttributeError, TypeError):  # no C library to call (e.g. Windows)
         pass
 
 
