@@ -15,11 +15,11 @@ from __future__ import annotations
 
 import datetime
 import os
-import time
 import warnings
 
 import gymnasium as gym
 import numpy as np
+from _timing import timed_episode
 
 import ocbf_gym  # noqa: F401
 from ocbf_gym import MPCController, forms
@@ -66,17 +66,7 @@ def run(env_id, kwargs, horizon, form, steps, seeds, backend, backoff):
         env, horizon=horizon, form=form, backend=backend, backoff_max=backoff
     )
     ctrl.mpc.wait_for_codegen()  # time the compiled solver, not its one-off compile
-    times = []
-    for seed in seeds:
-        obs, _ = env.reset(seed=seed)
-        ctrl.reset()
-        for _ in range(steps):
-            t0 = time.perf_counter()
-            action, _ = ctrl.predict(obs)
-            times.append(time.perf_counter() - t0)
-            obs, _, terminated, truncated, _ = env.step(action)
-            if terminated or truncated:
-                break
+    times = [dt for seed in seeds for dt in timed_episode(env, ctrl, seed, steps)]
     t = np.asarray(times) * 1e3
     return t, ctrl.mpc.n_backend_fallbacks, ctrl.mpc.n_backend_skips
 

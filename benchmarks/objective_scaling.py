@@ -19,11 +19,11 @@ from __future__ import annotations
 import argparse
 import datetime
 import os
-import time
 import warnings
 
 import gymnasium as gym
 import numpy as np
+from _timing import timed_episode
 
 import ocbf_gym  # noqa: F401
 import ocbf_gym.mpc as mpc_module
@@ -55,27 +55,13 @@ def build(env_id: str, env_kwargs: dict, horizon: int, form, scaled: bool):
     return env, ctrl
 
 
-def loop(env, ctrl, seed: int, steps: int) -> list[float]:
-    obs, _ = env.reset(seed=seed)
-    ctrl.reset()
-    times = []
-    for _ in range(steps):
-        t0 = time.perf_counter()
-        action, _ = ctrl.predict(obs)
-        times.append(time.perf_counter() - t0)
-        obs, _, term, trunc, _ = env.step(action)
-        if term or trunc:
-            break
-    return times
-
-
 def compare(label: str, env_id: str, env_kwargs: dict, horizon: int, form, seeds, steps):
     """One table row per set-up."""
     setups = {s: build(env_id, env_kwargs, horizon, form, s) for s in (False, True)}
     times = {False: [], True: []}
     for seed in seeds:
         for scaled, (env, ctrl) in setups.items():
-            times[scaled] += loop(env, ctrl, seed, steps)
+            times[scaled] += timed_episode(env, ctrl, seed, steps)
     rows = []
     for scaled, (_, ctrl) in setups.items():
         t = np.asarray(times[scaled]) * 1e3

@@ -69,7 +69,7 @@ class Replica:
     def __init__(self, mpc, warm_start: str, scaled: bool = True) -> None:
         nlp = mpc._nlp
         # the objective scaling of the qrqp backends (ocbf_gym.mpc._objective_scale)
-        self.scale = mpc._fast_scale if scaled else 1.0
+        self.scale = mpc._fast.objective_scale if scaled else 1.0
         x, p, f, g = nlp["x"], nlp["p"], self.scale * nlp["f"], nlp["g"]
         self.nx, ng = x.shape[0], g.shape[0]
         lam_g = ca.SX.sym("lam_g", ng)

@@ -490,7 +490,6 @@ class MPC:
             tol_du = options.get("tol_du", _backends.SQP_DEFAULTS["tol_du"])
             if isinstance(tol_du, (int, float)) and not isinstance(tol_du, bool):
                 options["tol_du"] = max(tol_du * scale, min(tol_du, TOL_DU_FLOOR))
-        self._fast_scale = scale
         quiet = (
             _backends.quiet_stdout()  # its licence banner, three times per MPC otherwise
             if self.backend == "sqp-qpoases"
@@ -539,7 +538,7 @@ class MPC:
         bounds = (self._lbw, self._ubw, self._lbg, self._ubg)
         self._verify = self._fast  # the interpreted twins check the first solves
         self._fast = _backends.NLPBuffer(
-            ext, *bounds, has_stats=False, objective_scale=self._fast_scale
+            ext, *bounds, has_stats=False, objective_scale=self._fast.objective_scale
         )
         self._verify_post = self._post
         self._post = self._post_buffer(ca.external(self._post_fn.name(), str(src.lib)))
