@@ -51,6 +51,7 @@ import threading
 import time
 import warnings
 import weakref
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -271,11 +272,15 @@ class GeneratedSource:
     cc: str
 
 
-def generate_source(fn: ca.Function, *extra: ca.Function) -> GeneratedSource | None:
+def generate_source(
+    fn: ca.Function, *extra: ca.Function, transform: Callable[[str], str] | None = None
+) -> GeneratedSource | None:
     """Generate ``fn``'s C code (in memory, ~10-30 ms) and name its library in the cache.
 
     ``extra`` functions go into the same library (load them with
     ``casadi.external(f.name(), str(src.lib))``); their names must differ from ``fn``'s.
+    ``transform`` rewrites the generated text before it is hashed (the SQP changes of
+    :mod:`ocbf_gym.sqp_source`).
 
     Returns None (with a warning) when no C compiler is available.
     """
@@ -299,6 +304,8 @@ def generate_source(fn: ca.Function, *extra: ca.Function) -> GeneratedSource | N
         finally:
             os.chdir(cwd)
         text = (Path(tmp) / f"{name}.c").read_bytes()
+    if transform is not None:
+        text = transform(text.decode()).encode()
     digest = hashlib.sha256(text + " ".join((cc, *_CFLAGS)).encode()).hexdigest()[:24]
     return GeneratedSource(name, text, cache_dir() / f"{name}_{digest}.so", cc)
 

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import math
 import re
 import time
@@ -45,6 +46,7 @@ import numpy as np
 
 from . import backends as _backends
 from . import forms as _forms
+from . import sqp_source as _sqp_source
 from .checks import check_int
 from .forms import CBFForm
 from .objectives import Objective, StageTerm, TrackingObjective
@@ -519,7 +521,14 @@ class MPC:
         if self.backend.endswith("-c"):
             # the check function goes into the same library: compiled, it takes ~1 us
             # instead of ~8 us in CasADi's virtual machine
-            src = _backends.generate_source(interp, self._post_fn)
+            # CasADi's generated SQP with this project's changes (ocbf_gym.sqp_source)
+            changes = functools.partial(
+                _sqp_source.patch_sqp_source,
+                n_x=self._n_w,
+                n_g=self._n_g,
+                changes=_sqp_source.SQP_CHANGES,
+            )
+            src = _backends.generate_source(interp, self._post_fn, transform=changes)
             if src is None:
                 self.backend_impl = "interpreted (no C compiler)"
                 return

@@ -10,6 +10,7 @@ by ``benchmarks/solve_time.py``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import pickle
 import tempfile
 import warnings
@@ -486,3 +487,92 @@ def test_scaled_sqp_takes_a_huge_cost(monkeypatch):
     monkeypatch.setattr(mpc_module, "_objective_scale", lambda *args: 1.0)
     n_unscaled = fallbacks(MPC(big, forms.DCBF(0.1), 8, backend="sqp-qrqp", backoff_max=0))
     assert n_scaled <= 2 < n_unscaled, (n_scaled, n_unscaled)
+
+
+def _tiny_sqp(**opts):
+    """min (x0-1)^2 + (x1-2)^2  s.t.  x0^2 - x1 = 0 (curved equality), x0^2 + x1^2 >= 4."""
+    import casadi as ca
+
+    from ocbf_gym import backends
+
+    x = ca.SX.sym("x", 2)
+    f = (x[0] - 1) ** 2 + (x[1] - 2) ** 2
+    g = ca.vertcat(x[0] ** 2 - x[1], x[0] ** 2 + x[1] ** 2)
+    nlp = {"x": x, "p": ca.SX.sym("p", 0), "f": f, "g": g}
+    base = {k: v for k, v in backends.SQP_DEFAULTS.items() if k != "max_iter"}
+    qp = {"print_iter": False, "print_header": False, "error_on_fail": False}
+    options = {**backends._QUIET_SQP, **base, "qpsol": "qrqp", "qpsol_options": qp, **opts}
+    return nlp, ca.nlpsol("tiny_sqp", "sqpmethod", nlp, options)
+
+
+_TINY_ARGS = {"x0": [1.2, 1.5], "lbg": [0, 4], "ubg": [0, np.inf], "lam_g0": [0.7, -3.0]}
+
+
+def _compiled(solver, changes):
+    import casadi as ca
+
+    from ocbf_gym import backends, sqp_source
+
+    patch = functools.partial(sqp_source.patch_sqp_source, n_x=2, n_g=2, changes=changes)
+    src = backends.generate_source(solver, transform=patch)
+    if src is None:
+        pytest.skip("no C compiler")
+    assert backends.compile_source(src) is None
+    return ca.external(solver.name(), str(src.lib)), src.text.decode()
+
+
+def test_first_hessian_change_leaves_out_the_inequality_multipliers():
+    """The patched first SQP step uses the equality rows' multipliers only (sqp_source)."""
+    import casadi as ca
+
+    nlp, one_step = _tiny_sqp(max_iter=1)
+    patched, text = _compiled(one_step, ("first_hessian",))
+    assert "ocbf_gym: first QP" in text
+    # the same step from CasADi's interpreted SQP with that Hessian given explicitly
+    x, lf, lg = nlp["x"], ca.SX.sym("lam_f"), ca.SX.sym("lam_g", 2)
+    lag = lf * nlp["f"] + lg[0] * nlp["g"][0]  # the inequality row left out
+    hess = ca.Function(
+        "nlp_hess_l", [x, nlp["p"], lf, lg], [ca.triu(ca.hessian(lag, x)[0])],
+        ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"],
+    )  # fmt: skip
+    _, explicit = _tiny_sqp(max_iter=1, hess_lag=hess)
+    _, exact = _tiny_sqp(max_iter=1)
+    step = np.ravel(patched(**_TINY_ARGS)["x"])
+    np.testing.assert_allclose(step, np.ravel(explicit(**_TINY_ARGS)["x"]), atol=1e-12)
+    assert np.max(np.abs(step - np.ravel(exact(**_TINY_ARGS)["x"]))) > 1e-3
+    # and the full solve still reaches CasADi's answer
+    _, full = _tiny_sqp(max_iter=20)
+    patched_full, _ = _compiled(full, ("first_hessian", "qp_warm_start_last"))
+    np.testing.assert_allclose(
+        np.ravel(patched_full(**_TINY_ARGS)["x"]), np.ravel(full(**_TINY_ARGS)["x"]), atol=1e-8
+    )
+
+
+def test_sqp_changes_apply_to_the_installed_casadi(monkeypatch):
+    """Every change finds its anchor in this CasADi's generated SQP (else it would be skipped
+    with a warning, silently losing the speed); unknown names are refused."""
+    from ocbf_gym import backends, sqp_source
+
+    _, solver = _tiny_sqp(max_iter=20)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _, text = _compiled(solver, sqp_source.KNOWN_CHANGES)
+    assert "if (iter_count == 0) casadi_copy(d_nlp.lam" in text
+    assert sqp_source.SQP_CHANGES == ("first_hessian",)
+    with pytest.raises(ValueError, match="unknown SQP change"):
+        sqp_source.patch_sqp_source("", 2, 2, changes=("fast",))
+    with pytest.warns(RuntimeWarning, match="skipped"):
+        assert sqp_source.patch_sqp_source("int main;", 2, 2) == "int main;"
+    # the default backend's generated solver carries the default change
+    seen = []
+    real = backends.generate_source
+
+    def spy(fn, *extra, transform=None):
+        src = real(fn, *extra, transform=transform)
+        seen.append(src.text)
+        return src
+
+    monkeypatch.setattr(backends, "generate_source", spy)
+    MPC(_env().unwrapped.control_spec(), forms.DCBF(0.1), 8, backend="sqp-qrqp-c")
+    assert len(seen) == 1 and b"ocbf_gym: first QP" in seen[0]
+    assert b"if (iter_count == 0) casadi_copy" not in seen[0]  # the option stays off

@@ -1,0 +1,121 @@
+"""Changes to the generated C code of CasADi's ``sqpmethod`` (the ``"sqp-qrqp-c"`` backend).
+
+``"sqp-qrqp-c"`` compiles the C code that CasADi generates for its SQP method (exact Hessian,
+l1-merit line search) around the active-set QP solver qrqp.  Before compiling, the MPC applies
+the changes named in :data:`SQP_CHANGES` to that source.  Each one changes *how* the SQP gets
+to a KKT point, never which conditions it stops on, and every answer is still checked by the
+MPC (constraint violation, first-order optimality, and the interpreted twin on the first
+solves), so a change can cost speed but never correctness.
+
+``"first_hessian"`` (on by default)
+    The first QP of a solve is built with the Hessian of the Lagrangian evaluated with the
+    multipliers of the *equality* rows only (the dynamics gaps); the inequality multipliers
+    (CBF and stage-term rows) enter from the second SQP iteration on.  Why: a warm start
+    brings the previous solution's multipliers, shifted one stage; on a CBF row
+    ``h(x_{k+1}) - (1 - gamma) h(x_k) >= 0`` they put the barrier's curvature into the
+    Hessian with a negative sign (for the double integrator's circle: -2 lambda I on
+    p_{k+1}, lambda up to ~800 in J's units), so the first QP is nonconvex, and qrqp,
+    starting from the shifted active set, alternates "enforce / drop for regularity" for
+    15-25 iterations (``benchmarks/qp_iterations.py``).  With the equality multipliers only
+    (for linear dynamics: the cost's own Hessian, positive definite) the first QP is convex,
+    qrqp changes its active set in fewer iterations, and the exact Hessian takes over at once.
+    A cold start (zero multipliers) is unchanged.  A/B in ``benchmarks/sqp_changes.py``.
+``"qp_warm_start_last"`` (off)
+    Warm-start the QP of every SQP iteration after the first from the previous QP's
+    multipliers instead of CasADi's line-search blend ``(1 - t) lam + t lam_QP`` (whose
+    nonzero pattern is the union of two active sets, a singular start for qrqp).  Measured
+    in the same A/B; kept as an option.
+
+A change whose anchor is not found in the source (another CasADi version) is skipped with a
+warning: the solver is then CasADi's own.
+"""
+
+from __future__ import annotations
+
+import re
+import warnings
+
+__all__ = ["KNOWN_CHANGES", "SQP_CHANGES", "patch_sqp_source"]
+
+#: Every change :func:`patch_sqp_source` knows.
+KNOWN_CHANGES = ("first_hessian", "qp_warm_start_last")
+
+#: The changes applied to the generated SQP of new MPCs (read when the MPC is built; the
+#: benchmarks set it to compare variants).
+SQP_CHANGES: tuple[str, ...] = ("first_hessian",)
+
+
+def patch_sqp_source(text: str, n_x: int, n_g: int, changes=None) -> str:
+    """``text`` (a generated ``sqpmethod``) with ``changes`` applied.
+
+    Args:
+        text: C source from ``casadi.CodeGenerator`` holding one ``sqpmethod`` function.
+        n_x: number of decision variables of the NLP.
+        n_g: number of constraint rows of the NLP.
+        changes: names from :data:`KNOWN_CHANGES`; None means :data:`SQP_CHANGES`.
+
+    Returns:
+        The changed source (``text`` itself if nothing applies).
+
+    Raises:
+        ValueError: for an unknown change name.
+    """
+    changes = SQP_CHANGES if changes is None else tuple(changes)
+    unknown = [c for c in changes if c not in KNOWN_CHANGES]
+    if unknown:
+        raise ValueError(f"unknown SQP change(s) {unknown}; expected names from {KNOWN_CHANGES}")
+    for change in changes:
+        new = _APPLY[change](text, n_x, n_g)
+        if new is None:
+            warnings.warn(
+                f"the generated SQP does not have the expected form; change {change!r} skipped "
+                "(the solver is CasADi's own)",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+        else:
+            text = new
+    return text
+
+
+def _first_hessian(text: str, n_x: int, n_g: int) -> str | None:
+    if n_g == 0:
+        return text  # no constraint rows: nothing to leave out
+    head = "/* Update/reset exact Hessian */"
+    if text.count(head) != 1:
+        return None
+    start = text.index(head)
+    line = re.compile(rf"\n(\s*)d->arg\[3\] = d_nlp\.lam\+{n_x};\n")
+    m = line.search(text, start, start + 300)
+    fn_start = text.rfind("static int casadi_f", 0, start)
+    decl = text.find("  int ret;\n", fn_start, start)
+    if m is None or fn_start < 0 or decl < 0:
+        return None
+    ind = m.group(1)
+    body = (
+        f"\n{ind}if (iter_count == 0) {{\n"
+        f"{ind}  /* ocbf_gym: first QP of a solve without the inequality multipliers */\n"
+        f"{ind}  for (ocbf_i = 0; ocbf_i < {n_g}; ++ocbf_i) ocbf_lam_h[ocbf_i] =\n"
+        f"{ind}    d_nlp.lbz[{n_x}+ocbf_i] == d_nlp.ubz[{n_x}+ocbf_i]\n"
+        f"{ind}    ? d_nlp.lam[{n_x}+ocbf_i] : 0.;\n"
+        f"{ind}  d->arg[3] = ocbf_lam_h;\n"
+        f"{ind}}} else {{\n"
+        f"{ind}  d->arg[3] = d_nlp.lam+{n_x};\n"
+        f"{ind}}}\n"
+    )
+    text = text[: m.start()] + body + text[m.end() :]
+    locals_ = f"  casadi_int ocbf_i;\n  casadi_real ocbf_lam_h[{n_g}];\n"
+    end_decl = decl + len("  int ret;\n")
+    return text[:end_decl] + locals_ + text[end_decl:]
+
+
+def _qp_warm_start_last(text: str, n_x: int, n_g: int) -> str | None:
+    anchor = f"/* Initial guess */\n    casadi_copy(d_nlp.lam, {n_x + n_g}, d->dlam);"
+    if text.count(anchor) != 1:
+        return None
+    # d->dlam still holds the last QP's multipliers (the line search only reads it)
+    new = anchor.replace("casadi_copy(", "if (iter_count == 0) casadi_copy(")
+    return text.replace(anchor, new)
+
+
+_APPLY = {"first_hessian": _first_hessian, "qp_warm_start_last": _qp_warm_start_last}
