@@ -9,16 +9,19 @@ a Python copy of CasADi's ``sqpmethod`` as configured by ``ocbf_gym.backends.SQP
 count of every SQP iteration for the steps that need more than ``--min`` QP iterations in all.
 A step's solve time is close to proportional to that total (~20 us per qrqp iteration here).
 
-``--warm-start last`` starts every QP after the first from the previous QP's multipliers
-instead of the blended ones (the blend marks the union of two active sets as active, which
-makes qrqp start from a singular KKT matrix); ``--log STEP,ITER`` prints qrqp's own iteration
-log of one QP (its "Enforced ... / Dropped ... for regularity" notes show the cycling).
+``--first-hessian`` builds the first QP of each solve without the inequality multipliers, as
+the generated ``"sqp-qrqp-c"`` does (``ocbf_gym.sqp_source``).  ``--warm-start last`` starts
+every QP after the first from the previous QP's multipliers instead of the blended ones (the
+blend marks the union of two active sets as active, which makes qrqp start from a singular KKT
+matrix); ``--log STEP,ITER`` prints qrqp's own iteration log of one QP (its "Enforced ... /
+Dropped ... for regularity" notes show the cycling).
 
 Usage::
 
     python benchmarks/qp_iterations.py
     python benchmarks/qp_iterations.py --form ocbf --warm-start last
     python benchmarks/qp_iterations.py --log 7,0
+    python benchmarks/qp_iterations.py --first-hessian
 """
 
 from __future__ import annotations
@@ -66,7 +69,9 @@ def record(form, steps: int):
 class Replica:
     """CasADi's sqpmethod (exact Hessian, l1 line search) in Python around qrqp."""
 
-    def __init__(self, mpc, warm_start: str, scaled: bool = True) -> None:
+    def __init__(
+        self, mpc, warm_start: str, scaled: bool = True, first_hessian: bool = False
+    ) -> None:
         nlp = mpc._nlp
         # the objective scaling of the qrqp backends (ocbf_gym.mpc._objective_scale)
         self.scale = mpc._fast.objective_scale if scaled else 1.0
@@ -84,6 +89,10 @@ class Replica:
         self.lbz = np.concatenate([mpc._lbw, mpc._lbg])
         self.ubz = np.concatenate([mpc._ubw, mpc._ubg])
         self.warm_start = warm_start
+        # the first QP without the inequality multipliers (ocbf_gym.sqp_source)
+        self.hess_mask = np.ones(ng)
+        if first_hessian:
+            self.hess_mask = (mpc._lbg == mpc._ubg).astype(float)
         self.tol = (SQP_DEFAULTS["tol_pr"], SQP_DEFAULTS["tol_du"] * self.scale)
         self.max_iter = SQP_DEFAULTS["max_iter"]
 
@@ -110,8 +119,9 @@ class Replica:
                 return False, counts
             guess = last_qp_lam if (self.warm_start == "last" and it > 0) else lam
             qp = self.qp_log if log_iter == it else self.qp
+            lam_h = lam[nx:] * self.hess_mask if it == 0 else lam[nx:]
             r = qp(
-                h=self.hess(z, p, lam[nx:]),
+                h=self.hess(z, p, lam_h),
                 g=gf,
                 a=jac,
                 lbx=self.lbz[:nx] - z,
@@ -149,13 +159,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--unscaled", action="store_true", help="J as it is, without the objective scaling"
     )
+    ap.add_argument(
+        "--first-hessian",
+        action="store_true",
+        help="first QP without the inequality multipliers (the generated solver's change)",
+    )
     ap.add_argument("--min", type=int, default=15, help="print steps with more QP iterations")
     ap.add_argument("--log", default=None, help="STEP,ITER: print qrqp's log of that QP")
     args = ap.parse_args(argv)
     log = tuple(int(v) for v in args.log.split(",")) if args.log else None
     warnings.simplefilter("ignore")
     mpc, inputs = record(FORMS[args.form], args.steps)
-    replica = Replica(mpc, args.warm_start, scaled=not args.unscaled)
+    replica = Replica(
+        mpc, args.warm_start, scaled=not args.unscaled, first_hessian=args.first_hessian
+    )
     total, failed, solves = 0, 0, 0
     print(
         f"{args.form}, objective scale {replica.scale:g}, warm start of the QPs: {args.warm_start}"

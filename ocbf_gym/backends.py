@@ -15,10 +15,12 @@ backend            what it is
 ``"ipopt"``        reference: IPOPT (``nlpsol``), tol 1e-8; the fallback of every fast backend
 ``"sqp-qrqp"``     CasADi ``sqpmethod`` (exact Hessian, line search) with the active-set QP
                    solver ``qrqp``, interpreted, called through ``Function.buffer()``
-``"sqp-qrqp-c"``   the same solver as C code (``CodeGenerator``), compiled with ``cc -O2``
-                   in a background thread after the MPC's first ``COMPILE_AFTER`` solves
-                   (interpreted until then), cached on disk by the hash of the source, loaded
-                   with ``casadi.external``; each generated solver is checked against the
+``"sqp-qrqp-c"``   the same solver as C code (``CodeGenerator``) with the changes of
+                   :mod:`ocbf_gym.sqp_source` (the first QP of a solve leaves out the
+                   inequality multipliers), compiled with ``cc -O2`` in a background thread
+                   after the MPC's first ``COMPILE_AFTER`` solves (interpreted until then),
+                   cached on disk by the hash of the source, loaded with
+                   ``casadi.external``; each generated solver is checked against the
                    interpreted one on its first solves and replaced by it if they disagree
 ``"sqp-hpipm"``    ``sqpmethod`` with the structure-exploiting interior-point QP solver HPIPM
 ``"sqp-qpoases"``  ``sqpmethod`` with the dense active-set QP solver qpOASES
@@ -76,7 +78,7 @@ __all__ = [
 #: Backend names and one-line descriptions (the keys are ``ocbf_gym.mpc.BACKENDS``).
 BACKEND_INFO: dict[str, str] = {
     "ipopt": "IPOPT interior point (reference; fallback of every fast backend)",
-    "sqp-qrqp-c": "sqpmethod + qrqp, generated C code compiled with cc -O2",
+    "sqp-qrqp-c": "sqpmethod + qrqp, generated C code with the changes of sqp_source, cc -O2",
     "sqp-qrqp": "sqpmethod + qrqp active-set QP, interpreted",
     "sqp-hpipm": "sqpmethod + HPIPM structure-exploiting interior-point QP",
     "sqp-qpoases": "sqpmethod + qpOASES active-set QP",
