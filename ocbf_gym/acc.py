@@ -71,7 +71,8 @@ read from the objective's reference (the goal state [0, v_d, 0] the env's decode
 **Units and scaling.**  u is O(4000 N) while the other variables are O(1).  IPOPT solves this
 small QP reliably with :data:`SOLVER_OPTIONS` (tol 1e-8, constraint tolerance 1e-9, adaptive
 barrier parameter; IPOPT's default constraint tolerance 1e-4 reports success at points the
-MPC's own 1e-6 check rejects) and one cold-start retry when a warm-started solve fails.
+MPC's own 1e-6 check rejects) and one cold-start retry when a warm-started solve fails
+(``MPC(cold_retry=True)``).
 ``tests/test_acc.py`` compares the solutions with an independent solve of ref. [5]'s
 continuous-time QP written straight from the equations above (exact active-set enumeration).
 A safety filter's cost is in N^2 rather than (m/s^2)^2, so :func:`filter_form` multiplies the
@@ -86,7 +87,6 @@ u = -c_d m g (``ocbf_gym.envs.adaptive_cruise.FullBrake``), and the episode goes
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -95,7 +95,6 @@ import numpy as np
 from . import forms
 from .controllers import MPCController
 from .forms import CBFForm
-from .mpc import MPC
 from .objectives import Objective, StageTerm
 from .systems import AdaptiveCruise, System
 
@@ -265,19 +264,6 @@ def make_form(name: str, dt: float) -> CBFForm:
     return forms.GOCBF(s0=c["s0"], weight=c["weight"])
 
 
-class _MPC(MPC):
-    """:class:`~ocbf_gym.mpc.MPC` with one cold-start retry of a failed warm-started solve."""
-
-    def solve(self, x0, reference=None, barrier_params=None, *, warm_start=None):
-        """As :meth:`MPC.solve`, with one cold-start retry when a warm-started solve fails."""
-        sol = super().solve(x0, reference, barrier_params, warm_start=warm_start)
-        if sol.success or warm_start is None:
-            return sol
-        retry = super().solve(x0, reference, barrier_params, warm_start=None)
-        total = sol.solve_time + retry.solve_time
-        return dataclasses.replace(retry if retry.success else sol, solve_time=total)
-
-
 def filter_form(name: str, system: AdaptiveCruise) -> CBFForm:
     """The form of one of Fig. 8's controllers for a *safety filter* on ``AdaptiveCruise-v0``.
 
@@ -335,10 +321,9 @@ def make_controller(
         solver_options={**(SOLVER_OPTIONS if ipopt else {}), **(solver_options or {})},
         objective=ACCObjective(system),
         stage_terms=(CLFConstraint(system, rate=clf_rate, weight=clf_weight),),
+        cold_retry=True,
     )
-    ctrl = MPCController(spec, horizon=1, fallback="backup", **kwargs)
-    ctrl.mpc = _MPC(spec, horizon=1, **kwargs)  # with the cold-start retry
-    return ctrl
+    return MPCController(spec, horizon=1, fallback="backup", **kwargs)
 
 
 def qp_feasible(system: AdaptiveCruise, x, form: CBFForm, tol: float = 0.0) -> tuple[bool, float]:

@@ -189,6 +189,11 @@ class MPC:
             :data:`SKIPPED`, :attr:`n_backend_skips` counts them); a rejection right after a
             skip doubles the run, an accepted fast answer resets it.  0: always try the fast
             backend first.
+        cold_retry: when a warm-started solve fails, solve once more from the cold-start guess
+            (:meth:`initial_guess`) and return the better of the two (the retry if it
+            succeeds); its ``solve_time`` counts both.  The adaptive-cruise QPs use it
+            (:mod:`ocbf_gym.acc`): a warm start from a plan that became infeasible can leave
+            IPOPT in its restoration phase where a cold start solves.
 
     Raises:
         ValueError: for a horizon < 1, an unknown backend, or a form that does not fit N.
@@ -217,8 +222,11 @@ class MPC:
         check_tol: float = 1e-6,
         stage_terms: tuple[StageTerm, ...] | list[StageTerm] = (),
         backoff_max: int = BACKOFF_MAX,
+        cold_retry: bool = False,
     ) -> None:
         horizon = check_int("horizon", horizon, 1)
+        if not isinstance(cold_retry, (bool, np.bool_)):
+            raise TypeError(f"cold_retry must be a bool, got {cold_retry!r}")
         backoff_max = check_int("backoff_max", backoff_max, 0)
         if not isinstance(spec, ControlSpec):
             raise TypeError(f"spec must be a ControlSpec, got {type(spec).__name__}")
@@ -235,6 +243,7 @@ class MPC:
         ):
             raise ValueError(f"check_tol must be a finite number > 0, got {check_tol!r}")
         self.backoff_max = backoff_max
+        self.cold_retry = bool(cold_retry)
         self.spec = spec
         self.form = _forms.resolve(form)
         self.horizon = int(horizon)
@@ -730,7 +739,12 @@ class MPC:
                     f"warm_start must be a finite array of shape ({self._n_w},), got shape "
                     f"{w0.shape}" + ("" if w0.shape != (self._n_w,) else " with NaN/inf")
                 )
-        return self._solve_numeric(p, w0, lam)
+        sol = self._solve_numeric(p, w0, lam)
+        if sol.success or not self.cold_retry or warm_start is None:
+            return sol
+        retry = self._solve_numeric(p, self.initial_guess(p[: self._nx]))
+        best = retry if retry.success else sol
+        return dataclasses.replace(best, solve_time=sol.solve_time + retry.solve_time)
 
     def _shifted_duals(self, solution: MPCSolution) -> tuple[np.ndarray, np.ndarray] | None:
         """The multipliers of ``solution`` shifted by one stage (the tail repeats)."""
@@ -960,10 +974,12 @@ class MPC:
             "check_tol": self.check_tol,
             "stage_terms": self.stage_terms,
             "backoff_max": self.backoff_max,
+            "cold_retry": self.cold_retry,
         }
 
     def __setstate__(self, state: dict) -> None:
-        state.setdefault("backoff_max", BACKOFF_MAX)  # pickles from before the option
+        state.setdefault("backoff_max", BACKOFF_MAX)  # pickles from before the options
+        state.setdefault("cold_retry", False)
         self.__dict__.update(state)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

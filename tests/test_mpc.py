@@ -200,3 +200,37 @@ def test_mpc_pickles(spec):
     a = mpc.solve(x0, np.zeros(4), OBSTACLE)
     b = clone.solve(x0, np.zeros(4), OBSTACLE)
     np.testing.assert_allclose(a.u0, b.u0, atol=1e-9)
+
+
+def test_cold_retry_solves_a_failed_warm_start_again_from_the_cold_guess(spec):
+    """MPC(cold_retry=True): a failed warm-started solve is solved again from initial_guess."""
+    import dataclasses
+
+    x0 = np.array([-5.0, -5.0, 0.0, 0.0])
+    for cold_retry in (True, False):
+        mpc = MPC(spec, forms.DCBF(0.1), 4, backend="ipopt", cold_retry=cold_retry)
+        first = mpc.solve(x0, np.zeros(4), OBSTACLE)
+        assert first.success
+        calls, real = [], mpc._solve_numeric
+
+        def spy(p, w0, lam=None, real=real, calls=calls):
+            sol = real(p, w0, lam)
+            calls.append(w0.copy())
+            if len(calls) == 1:  # the warm-started attempt "fails"
+                return dataclasses.replace(sol, success=False, status="planted failure")
+            return sol
+
+        mpc._solve_numeric = spy
+        sol = mpc.solve(x0, np.zeros(4), OBSTACLE, warm_start=first)
+        if cold_retry:
+            assert len(calls) == 2 and sol.success
+            np.testing.assert_allclose(calls[1], mpc.initial_guess(x0))
+            np.testing.assert_allclose(sol.u0, first.u0, atol=1e-6)
+        else:
+            assert len(calls) == 1 and not sol.success and sol.status == "planted failure"
+        calls.clear()
+        cold = mpc.solve(x0, np.zeros(4), OBSTACLE)  # no warm start: nothing to retry
+        assert len(calls) == 1 and not cold.success
+    assert pickle.loads(pickle.dumps(MPC(spec, "dcbf", 2, cold_retry=True))).cold_retry
+    with pytest.raises(TypeError, match="cold_retry must be a bool"):
+        MPC(spec, "dcbf", 2, cold_retry="yes")
