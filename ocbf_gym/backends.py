@@ -33,8 +33,10 @@ MPC's own checks (constraint violation and first-order optimality, see
 :meth:`ocbf_gym.mpc.MPC.solve`); otherwise the MPC solves that step again with ``"ipopt"`` and
 counts the fallback.
 
-Generated code is cached in ``$OCBF_GYM_CACHE`` (default ``~/.cache/ocbf_gym/codegen``); with
-no C compiler on the ``PATH`` (or ``$CC``), ``"sqp-qrqp-c"`` warns and runs interpreted.
+Generated code is cached in ``$OCBF_GYM_CACHE`` (default ``~/.cache/ocbf_gym/codegen``), at
+most ``$OCBF_GYM_CACHE_MB`` megabytes (default :data:`CACHE_MB`; the least recently used
+libraries go first, see :func:`prune_cache`); ``ocbf-gym cache [--clear]`` shows or empties it.
+With no C compiler on the ``PATH`` (or ``$CC``), ``"sqp-qrqp-c"`` warns and runs interpreted.
 """
 
 from __future__ import annotations
@@ -68,11 +70,14 @@ __all__ = [
     "NLPBuffer",
     "OCPStructure",
     "cache_dir",
+    "cache_info",
+    "clear_cache",
     "compile_external",
     "compile_source",
     "generate_source",
     "load_external",
     "make_solver",
+    "prune_cache",
 ]
 
 #: Backend names and one-line descriptions (the keys are ``ocbf_gym.mpc.BACKENDS``).
@@ -241,6 +246,89 @@ def cache_dir() -> Path:
     return base / "codegen"
 
 
+#: Default size limit of the compiled-solver cache [MB] (``$OCBF_GYM_CACHE_MB`` overrides).
+CACHE_MB = 256.0
+
+
+def _cache_limit_bytes() -> float:
+    raw = os.environ.get("OCBF_GYM_CACHE_MB")
+    if raw is None:
+        return CACHE_MB * 1e6
+    try:
+        mb = float(raw)
+    except ValueError:
+        mb = float("nan")
+    if not mb > 0:  # also NaN
+        warnings.warn(
+            f"OCBF_GYM_CACHE_MB must be a number > 0, got {raw!r}; using {CACHE_MB:g}",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        return CACHE_MB * 1e6
+    return mb * 1e6
+
+
+def _libraries(folder: Path) -> list[Path]:
+    return [p for p in folder.glob("*.so") if not p.name.startswith(".")]
+
+
+def cache_info(folder: Path | None = None) -> tuple[Path, int, int]:
+    """(directory, number of compiled libraries, their total size [bytes])."""
+    folder = cache_dir() if folder is None else Path(folder)
+    libs = _libraries(folder) if folder.is_dir() else []
+    size = 0
+    for lib in libs:
+        with contextlib.suppress(OSError):
+            size += lib.stat().st_size
+    return folder, len(libs), size
+
+
+def prune_cache(folder: Path | None = None, max_bytes: float | None = None) -> int:
+    """Delete the least recently used libraries until the cache fits ``max_bytes``.
+
+    A library counts as used when it is compiled or loaded (its modification time is set
+    then); libraries this process has loaded are kept.  Deleting a library another process
+    has loaded is harmless on POSIX systems (the mapping stays valid), and a deleted one is
+    compiled again when needed.
+
+    Returns:
+        How many libraries were deleted.
+    """
+    folder = cache_dir() if folder is None else Path(folder)
+    limit = _cache_limit_bytes() if max_bytes is None else float(max_bytes)
+    entries = []
+    for lib in _libraries(folder) if folder.is_dir() else []:
+        with contextlib.suppress(OSError):
+            st = lib.stat()
+            entries.append((st.st_mtime, st.st_size, lib))
+    total = sum(e[1] for e in entries)
+    removed = 0
+    for _, size, lib in sorted(entries, key=lambda e: e[0]):
+        if total <= limit:
+            break
+        if _SHARERS.get(str(lib), 0) > 0:
+            continue
+        try:
+            lib.unlink()
+        except OSError:
+            continue
+        total -= size
+        removed += 1
+    return removed
+
+
+def clear_cache(folder: Path | None = None) -> int:
+    """Delete every compiled library of the cache not loaded by this process; their count.
+
+    Temporary files of compiles that never finished (older than an hour) go too.
+    """
+    folder = cache_dir() if folder is None else Path(folder)
+    removed = prune_cache(folder, max_bytes=0)
+    if folder.is_dir():
+        _remove_stale(folder)
+    return removed
+
+
 def _compiler() -> str | None:
     cc = os.environ.get("CC")
     for cand in ([cc] if cc else []) + ["cc", "gcc", "clang"]:
@@ -337,6 +425,7 @@ def compile_source(src: GeneratedSource) -> str | None:
         finally:
             c_file.unlink(missing_ok=True)
             part.unlink(missing_ok=True)
+        prune_cache(src.lib.parent)
     except (OSError, subprocess.SubprocessError) as exc:
         msg = getattr(exc, "stderr", b"") or b""
         return f"{exc}; {msg[:300]!r}"
@@ -373,6 +462,8 @@ def load_external(src: GeneratedSource, owner: object | None = None) -> ca.Funct
         return None
     ext = ca.external(src.name, key)
     _SHARERS[key] = _SHARERS.get(key, 0) + 1
+    with contextlib.suppress(OSError):
+        os.utime(key)  # recently used: the cache's pruning keeps it longest
     if owner is not None:
         weakref.finalize(owner, _release, key)
     return ext

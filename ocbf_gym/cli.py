@@ -2,6 +2,7 @@
 
 ocbf-gym reproduce [SECTION ...] [--out DIR] [--quick] [--jobs N]
 ocbf-gym list
+ocbf-gym cache [--clear]
 ocbf-gym train ENV --algo ppo --filter gocbf --steps N     (needs the ``rl`` extra)
 """
 
@@ -77,6 +78,18 @@ def _cmd_list(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_cache(args: argparse.Namespace) -> int:
+    from . import backends
+
+    if args.clear:
+        removed = backends.clear_cache()
+        print(f"removed {removed} compiled solver(s)")
+    folder, n, size = backends.cache_info()
+    limit = backends._cache_limit_bytes() / 1e6
+    print(f"{folder}: {n} compiled solver(s), {size / 1e6:.1f} MB (limit {limit:g} MB)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ocbf-gym",
@@ -102,6 +115,11 @@ def build_parser() -> argparse.ArgumentParser:
     rep.set_defaults(func=_cmd_reproduce)
     lst = sub.add_parser("list", help="list environments, forms and sections")
     lst.set_defaults(func=_cmd_list)
+    cache = sub.add_parser(
+        "cache", help="show (or --clear) the cache of compiled solvers (sqp-qrqp-c)"
+    )
+    cache.add_argument("--clear", action="store_true", help="delete the compiled solvers")
+    cache.set_defaults(func=_cmd_cache)
     for name, (module, helptext) in _EXTRA_COMMANDS.items():
         if importlib.util.find_spec(module) is None:
             continue

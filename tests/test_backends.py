@@ -576,3 +576,42 @@ def test_sqp_changes_apply_to_the_installed_casadi(monkeypatch):
     MPC(_env().unwrapped.control_spec(), forms.DCBF(0.1), 8, backend="sqp-qrqp-c")
     assert len(seen) == 1 and b"ocbf_gym: first QP" in seen[0]
     assert b"if (iter_count == 0) casadi_copy" not in seen[0]  # the option stays off
+
+
+def test_cache_keeps_the_recently_used_libraries_within_its_limit(tmp_path, monkeypatch):
+    """prune_cache deletes the least recently used libraries first, never a loaded one; loading
+    a library marks it used; a bad $OCBF_GYM_CACHE_MB warns and takes the default."""
+    import os
+
+    import casadi as ca
+
+    from ocbf_gym import backends
+
+    monkeypatch.setenv("OCBF_GYM_CACHE", str(tmp_path))
+    folder = backends.cache_dir()
+    folder.mkdir(parents=True)
+    for i in range(5):  # lib0 oldest ... lib4 newest, 1 kB each
+        lib = folder / f"lib{i}.so"
+        lib.write_bytes(b"x" * 1000)
+        os.utime(lib, (1e9 + i, 1e9 + i))
+    monkeypatch.setitem(backends._SHARERS, str(folder / "lib1.so"), 1)  # loaded here
+    assert backends.cache_info() == (folder, 5, 5000)
+    assert backends.prune_cache(max_bytes=2500) == 3  # lib0, lib2, lib3 go; lib1 is in use
+    assert sorted(p.name for p in folder.glob("*.so")) == ["lib1.so", "lib4.so"]
+    assert backends.clear_cache() == 1 and backends.cache_info()[1:] == (1, 1000)
+
+    x = ca.SX.sym("x")
+    src = backends.generate_source(ca.Function("cache_probe", [x], [2 * x]))
+    if src is None:
+        pytest.skip("no C compiler")
+    assert backends.compile_source(src) is None and src.lib.parent == folder
+    os.utime(src.lib, (1e9, 1e9))
+    fn = backends.load_external(src)
+    assert float(fn(3.0)) == 6.0
+    assert src.lib.stat().st_mtime > 1e9 + 10  # marked as used
+
+    monkeypatch.setenv("OCBF_GYM_CACHE_MB", "-1")
+    with pytest.warns(RuntimeWarning, match="OCBF_GYM_CACHE_MB"):
+        assert backends._cache_limit_bytes() == backends.CACHE_MB * 1e6
+    monkeypatch.setenv("OCBF_GYM_CACHE_MB", "0.5")
+    assert backends._cache_limit_bytes() == 5e5

@@ -61,3 +61,16 @@ def test_reproduce_passes_episodes_zero_through(tmp_path, monkeypatch):
     monkeypatch.setattr(cli, "get_section", lambda name: fake)
     cli.main(["reproduce", "multi-agent", "--episodes", "0", "--out", str(tmp_path)])
     assert seen["episodes"] == 0  # was dropped (falsy), so the default 100 ran
+
+
+def test_cache_command_shows_and_clears_the_compiled_solvers(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("OCBF_GYM_CACHE", str(tmp_path))
+    folder = tmp_path / "codegen"
+    folder.mkdir()
+    (folder / "mpc_sqp_0123.so").write_bytes(b"x" * 2000)
+    assert cli.main(["cache"]) == 0
+    assert "1 compiled solver(s), 0.0 MB (limit 256 MB)" in capsys.readouterr().out
+    assert cli.main(["cache", "--clear"]) == 0
+    out = capsys.readouterr().out
+    assert "removed 1 compiled solver(s)" in out and "0 compiled solver(s)" in out
+    assert not any(folder.glob("*.so"))
