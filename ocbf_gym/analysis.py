@@ -486,6 +486,12 @@ def _make_config(
     ref = np.zeros(n_ref) if reference is None else np.asarray(reference, dtype=float).ravel()
     if ref.shape != (n_ref,) or not np.all(np.isfinite(ref)):
         raise ValueError(f"reference must be {n_ref} finite numbers, got {reference!r}")
+    if barrier_params is None and nb and npar:
+        raise ValueError(
+            f"barrier_params is required: the spec's barrier has {npar} parameter(s) per "
+            f"barrier (e.g. an obstacle's centre and radius), give a ({nb}, {npar}) array such "
+            "as env.unwrapped.obstacles; zeros would map a different problem"
+        )
     bp = np.zeros((nb, npar)) if barrier_params is None else barrier_params
     bp = np.asarray(bp, dtype=float)
     if bp.ndim == 2:
@@ -665,7 +671,8 @@ def feasibility_map(
         reference: the objective's reference (goal state for tracking; default zeros, i.e.
             the origin as in Eq. 23).
         barrier_params: (n_barriers, n_params) or (n_barriers, N+1, n_params), the same for
-            every grid point (default zeros, which is right for barriers without parameters).
+            every grid point; required when the barrier has parameters (None is allowed only
+            for barriers without any).
         backend, solver_options, check_tol: passed to :class:`~ocbf_gym.mpc.MPC`
             (``solver_options`` does not affect the phase-1 cross-check).
         cross_check: confirm a reported infeasibility with the phase-1 problem.

@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib
 import json
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -20,8 +21,10 @@ from ocbf_gym.evaluation import (
     summarize_by,
     sweep,
 )
+from ocbf_gym.wrappers import SafetyFilter
 
 CROWD = "ocbf_gym/UnicycleCrowd-v0"
+ENV_ID = "ocbf_gym/DoubleIntegrator-v0"
 RANDOM = [Method("random-a", policy="random"), Method("random-b", policy="random")]
 
 
@@ -395,3 +398,40 @@ def test_anova_validation():
         one_way_anova({"a": [1.0, 2.0], "b": []})
     with pytest.raises(ValueError, match="more observations"):
         one_way_anova({"a": [1.0], "b": [2.0]})
+
+
+def test_resumed_sweep_with_other_settings_is_an_error(tmp_path):
+    """Found in review: records were reused by (label, env, seed) alone, so a sweep asked with
+    another max_steps or another form got the old episodes back silently."""
+    out = tmp_path / "r.jsonl"
+    kw = dict(seeds=[0, 1], out=out, executor="serial", progress=False)
+    first = sweep(ENV_ID, [Method("rand", policy="random")], max_steps=3, **kw)
+    assert first.n_run == 2
+    again = sweep(ENV_ID, [Method("rand", policy="random")], max_steps=3, **kw)
+    assert again.n_run == 0 and again.n_skipped == 2  # same settings: resumed
+    with pytest.raises(ValueError, match="made with other settings"):
+        sweep(ENV_ID, [Method("rand", policy="random")], max_steps=5, **kw)
+    with pytest.raises(ValueError, match="made with other settings"):
+        sweep(ENV_ID, [Method("rand", "dcbf", horizon=2)], max_steps=3, seeds=[0], out=out,
+              executor="serial", progress=False)  # fmt: skip
+    # a record without settings (files from before) is still reused
+    lines = [json.loads(line) for line in out.read_text().splitlines()]
+    out.write_text("".join(json.dumps({k: v for k, v in r.items() if k != "config"}) + "\n"
+                           for r in lines))  # fmt: skip
+    assert sweep(ENV_ID, [Method("rand", policy="random")], max_steps=5, **kw).n_run == 0
+
+
+def test_infeasible_steps_count_a_step_once_behind_a_filter():
+    """An MPC policy behind a safety filter: a step where both solves fail counts once."""
+    env = gym.make(ENV_ID)
+    opts = {"ipopt.max_iter": 1}
+    fenv = SafetyFilter(env, form="dcbf", horizon=4, backend="ipopt", solver_options=opts)
+    ctrl = MPCController.from_env(env, horizon=4, form="dcbf", backend="ipopt", solver_options=opts)
+    rec = evaluate(fenv, ctrl, seeds=[0], max_steps=10).records[0]
+    assert rec.time == 10 and 0 < rec.infeasible_steps <= 10
+
+
+def test_evaluate_refuses_a_vector_env():
+    venv = gym.make_vec(ENV_ID, num_envs=2, vectorization_mode="sync")
+    with pytest.raises(TypeError, match="single environment"):
+        evaluate(venv, "random", seeds=[0])

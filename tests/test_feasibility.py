@@ -300,3 +300,19 @@ def test_opti_baseline_nan_observation_raises(spec, entry):
     with pytest.raises(ValueError, match="finite"):
         base.predict(obs)
     assert np.all(np.isfinite(base.act(np.nan_to_num(obs))))
+
+
+def test_a_barrier_with_parameters_needs_them():
+    """Found in review: without barrier_params the DI map used a zero-radius obstacle at the
+    origin and called the obstacle's own centre feasible."""
+    from ocbf_gym.envs.double_integrator import DoubleIntegratorEnv
+
+    env = DoubleIntegratorEnv()
+    grid = np.array([[-2.0, -2.25, 0.0, 0.0]])  # the obstacle's centre
+    with pytest.raises(ValueError, match="barrier_params is required"):
+        feasibility_map(env.control_spec(), "dcbf", grid, 4, executor="serial", progress=False)
+    m = feasibility_map(
+        env.control_spec(), "dcbf", grid, 4, barrier_params=env.obstacles,
+        executor="serial", progress=False,
+    )  # fmt: skip
+    assert list(m.status) == ["unsafe"]

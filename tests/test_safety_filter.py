@@ -507,3 +507,27 @@ def test_parallel_filter_on_swarm_env_if_present():
             for info in infos.values():
                 assert "safety" in info
                 assert info["cost"] == 0.0
+
+
+def test_wrappers_that_change_observations_or_actions_must_sit_outside_the_filter():
+    """Underneath the filter they would make it decode a state that does not exist or change
+    its safe action afterwards (found: NormalizeObservation let the robot collide)."""
+    start = {"start": (-4.0, -4.0, 0.0, 0.0)}
+    same_shape = [
+        lambda e: gym.wrappers.NormalizeObservation(e),
+        lambda e: gym.wrappers.TransformAction(e, lambda a: -np.asarray(a), e.action_space),
+        lambda e: gym.wrappers.TimeAwareObservation(e),
+    ]
+    for wrap in same_shape:
+        with pytest.raises(ValueError, match="between the safety filter and the environment"):
+            SafetyFilter(wrap(gym.make(ENV_ID, **start)), form="dcbf")
+    # outside the filter they are fine, and so are plain wrappers underneath
+    env = gym.wrappers.NormalizeObservation(
+        SafetyFilter(gym.wrappers.RecordEpisodeStatistics(gym.make(ENV_ID, **start)), form="dcbf")
+    )
+    env.reset(seed=0)
+    for _ in range(60):
+        _, _, term, trunc, info = env.step(np.array([1.0, 1.0]))  # straight at the obstacle
+        assert not info["collision"]
+        if term or trunc:
+            break

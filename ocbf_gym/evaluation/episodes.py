@@ -156,9 +156,10 @@ def run_episode(
         action, _ = policy.predict(obs, episode_start=episode_start, deterministic=True)
         episode_start = np.zeros(1, dtype=bool)
         sol = getattr(policy, "last_solution", None)
+        failed = False  # a step counts once even when both the policy's and a filter's fail
         if sol is not None:
             solve_times.append(float(sol.solve_time))
-            infeasible += int(not sol.success)
+            failed = not sol.success
         obs, reward, terminated, truncated, info = env.step(action)
         steps += 1
         ret += float(reward)
@@ -166,8 +167,9 @@ def run_episode(
         if isinstance(safety, Mapping):
             if "solve_time" in safety:
                 solve_times.append(float(safety["solve_time"]))
-            infeasible += int(bool(safety.get("infeasible", False)))
+            failed = failed or bool(safety.get("infeasible", False))
             interventions += int(bool(safety.get("intervened", False)))
+        infeasible += int(failed)
         if has_pos and "position" in info:
             new = np.asarray(info["position"], dtype=float)
             path += float(np.linalg.norm(new - pos))
@@ -301,6 +303,11 @@ def evaluate(
         env = gym.make(env, **dict(env_kwargs or {}))
     elif env_kwargs:
         raise ValueError("env_kwargs are only used with an env id, not an env instance")
+    if isinstance(env, gym.vector.VectorEnv):
+        raise TypeError(
+            f"evaluate needs a single environment (an id or a gymnasium.Env), got the vector "
+            f"env {type(env).__name__}; run one evaluate per env or use sweep(..., jobs=...)"
+        )
     if isinstance(policy, str):
         if policy != "random":
             raise ValueError(f"unknown policy name {policy!r}; the only named policy is 'random'")

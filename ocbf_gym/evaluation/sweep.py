@@ -200,6 +200,14 @@ class Task:
             default=str,
         )
 
+    @property
+    def config(self) -> str:
+        """The method's settings and the step cap: a stored record of the same :attr:`key`
+        is reused only if they match (a resumed sweep with other settings is an error)."""
+        m = self.method
+        settings = {f.name: getattr(m, f.name) for f in fields(m) if f.name != "label"}
+        return json.dumps([settings, self.max_steps], sort_keys=True, default=str)
+
 
 #: Worker-side cache: canonical key of (env id, env kwargs, method) -> (env, policy).
 _CACHE: dict[str | bytes, tuple[gym.Env, Any]] = {}
@@ -238,6 +246,7 @@ def run_task(task: Task) -> dict[str, Any]:
 def _record(task: Task, fields: dict[str, Any], wall: float) -> dict[str, Any]:
     out = {
         "key": task.key,
+        "config": task.config,
         "method": task.method.label,
         "env_id": task.env_id,
         **{k: v for k, v in task.env_kwargs},
@@ -317,8 +326,10 @@ def sweep(
             into plain Python values first, so task keys are the same from run to run.
         seeds: reset seeds (non-empty, distinct integers >= 0), the same for every method and
             grid point.
-        out: JSON-lines results file; existing records of the same tasks are not run again.
-            Env kwargs and grid values must then be JSON-serialisable.
+        out: JSON-lines results file; existing records of the same tasks (method label, env
+            id and kwargs, seed) are not run again -- if they were made with the same method
+            settings and ``max_steps``, else ValueError.  Env kwargs and grid values must
+            then be JSON-serialisable.
         executor, jobs, chunksize, progress, ray_address: see
             :func:`ocbf_gym.executors.run_tasks` (``"process"`` by default).
         max_steps: per-episode step cap, an integer >= 1 (default: the env's own).
@@ -328,7 +339,8 @@ def sweep(
     Raises:
         ValueError: for an unknown method name, duplicate labels, an unknown env id, a bad
             grid, bad or repeated seeds, a bad ``max_steps``, or (with ``out``) env kwargs
-            that JSON cannot encode; all before any episode runs.
+            that JSON cannot encode or stored records made with other settings; all before
+            any episode runs.
     """
     t0 = time.perf_counter()
     if env_id not in gym.registry:
@@ -369,6 +381,14 @@ def sweep(
             if retry_errors and rec.get("error"):
                 continue
             done[rec["key"]] = rec
+    stale = [t for t in tasks if t.key in done and done[t.key].get("config", t.config) != t.config]
+    if stale:
+        t = stale[0]
+        raise ValueError(
+            f"{path} holds {len(stale)} record(s) of these tasks made with other settings, e.g. "
+            f"method {t.method.label!r}, seed {t.seed}: stored {done[t.key]['config']}, asked "
+            f"{t.config}; use another results file (out=) or a new method label"
+        )
     todo = [t for t in tasks if t.key not in done]
     n_skipped = len(tasks) - len(todo)
     fh = None

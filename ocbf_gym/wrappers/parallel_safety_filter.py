@@ -70,7 +70,8 @@ class ParallelSafetyFilter(BaseParallelWrapper):
         TypeError: if the env is not a ``ParallelEnv``, has no ``control_spec(agent)``, or an
             agent's action space is not a ``Box``.
         ValueError: if an agent's action space does not match its spec's input size or input
-            bounds (up to float32 rounding), or for bad options.
+            bounds (up to float32 rounding), if a wrapper underneath changes an agent's
+            observation or action space, or for bad options.
     """
 
     def __init__(
@@ -120,6 +121,14 @@ class ParallelSafetyFilter(BaseParallelWrapper):
                     f"spec's {spec.system.n_u} inputs"
                 )
             check_action_bounds(space, spec, agent)
+            for what in ("observation_space", "action_space"):
+                mine, base = getattr(env, what)(agent), getattr(env.unwrapped, what)(agent)
+                if mine != base:
+                    raise ValueError(
+                        f"agent {agent!r}: the wrapped env's {what} {mine} differs from the "
+                        f"base env's {base}; the filter needs the base env's own observations "
+                        "and actions (put such wrappers outside the filter)"
+                    )
             key = id(spec)
             if key not in self._mpcs:  # keep the spec alive so its id stays unique
                 mpc = MPC(

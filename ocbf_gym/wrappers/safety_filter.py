@@ -13,7 +13,7 @@ from ..forms import CBFForm
 from ..safety import FilterResult, SafetyFilterController
 from ..spec import ControlSpec
 
-__all__ = ["PENALTY_TYPES", "SafetyFilter"]
+__all__ = ["PENALTY_TYPES", "SafetyFilter", "check_unwrapped_io"]
 
 #: Accepted values of ``SafetyFilter(penalty_type=...)``.
 PENALTY_TYPES = ("correction", "indicator")
@@ -39,6 +39,33 @@ def check_action_bounds(space: spaces.Box, spec: ControlSpec, agent: Any = None)
             f"[{u_lb}, {u_ub}]; the filter needs actions in the spec's physical units (put "
             "RescaleAction outside the filter)"
         )
+
+
+def check_unwrapped_io(env: gym.Env) -> None:
+    """``ValueError`` if a wrapper between the filter and the base env changes its I/O.
+
+    The filter decodes x_0 from the observation it is handed and applies its action as is, so
+    both must be the base env's own: an observation wrapper underneath (even one that keeps the
+    shape, e.g. ``NormalizeObservation``) makes it solve for a state that does not exist, an
+    action wrapper (e.g. ``TransformAction``) changes the safe action afterwards.  Plain
+    wrappers (``TimeLimit``, ``OrderEnforcing``, ``RecordEpisodeStatistics``, ...) are fine.
+    """
+    e = env
+    while isinstance(e, gym.Wrapper):
+        if isinstance(e, (gym.ObservationWrapper, gym.ActionWrapper)):
+            raise ValueError(
+                f"{type(e).__name__} sits between the safety filter and the environment: the "
+                "filter needs the base env's own observations and actions; wrap the filter "
+                "instead (e.g. NormalizeObservation(SafetyFilter(env)))"
+            )
+        e = e.env
+    base = env.unwrapped
+    for what in ("observation_space", "action_space"):
+        if getattr(env, what) != getattr(base, what):
+            raise ValueError(
+                f"the wrapped env's {what} {getattr(env, what)} differs from the base env's "
+                f"{getattr(base, what)}; put wrappers that change it outside the safety filter"
+            )
 
 
 class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
@@ -93,7 +120,8 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
     Raises:
         TypeError: if the action space is not a ``Box`` or the env has no ``control_spec()``.
         ValueError: if the action space does not match the spec's input size or its input
-            bounds (up to float32 rounding), or for bad options.
+            bounds (up to float32 rounding), if an observation or action wrapper sits between
+            the filter and the base env (:func:`check_unwrapped_io`), or for bad options.
     """
 
     def __init__(
@@ -139,6 +167,7 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
                 f"{n_u} inputs"
             )
         check_action_bounds(env.action_space, spec)
+        check_unwrapped_io(env)
         if not (np.isfinite(intervention_penalty) and intervention_penalty >= 0):
             raise ValueError(
                 f"intervention_penalty must be finite and >= 0, got {intervention_penalty!r}"
