@@ -102,6 +102,21 @@ class SliceDecoder(ObservationDecoder):
     n_barriers: int
     n_params: int
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "n_x", check_int("n_x", self.n_x, 1))
+        object.__setattr__(self, "n_barriers", check_int("n_barriers", self.n_barriers, 0))
+        object.__setattr__(self, "n_params", check_int("n_params", self.n_params, 0))
+        try:
+            idx = tuple(check_int("reference index", i, 0) for i in self.reference_indices)
+        except (TypeError, ValueError):
+            idx = None
+        if idx is None or any(i >= self.n_x for i in idx) or len(set(idx)) != len(idx):
+            raise ValueError(
+                f"reference_indices must be distinct state indices in [0, {self.n_x}), got "
+                f"{self.reference_indices!r}"
+            )
+        object.__setattr__(self, "reference_indices", idx)
+
     @functools.cached_property
     def _ref_index(self) -> np.ndarray:
         return np.asarray(self.reference_indices, dtype=np.intp)
@@ -183,6 +198,21 @@ class ControlSpec:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "n_barriers", check_int("n_barriers", self.n_barriers, 0))
+        for name, kind in (("system", System), ("barrier", Barrier), ("cost", QuadraticCost)):
+            if not isinstance(getattr(self, name), kind):
+                raise TypeError(
+                    f"{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}"
+                )
+        if not callable(getattr(self.decoder, "decode", None)):
+            raise TypeError(
+                "decoder must have a decode(obs, horizon) method (e.g. a SliceDecoder), got "
+                f"{type(self.decoder).__name__}"
+            )
+        if self.backup is not None and not callable(self.backup):
+            raise TypeError(f"backup must be callable or None, got {type(self.backup).__name__}")
+        self._check_barrier()
+        if isinstance(self.decoder, SliceDecoder):
+            self._check_slice_decoder(self.decoder)
         if self.cost.Q.shape != (self.system.n_x, self.system.n_x):
             raise ValueError(
                 f"cost.Q has shape {self.cost.Q.shape}, expected "
@@ -192,4 +222,28 @@ class ControlSpec:
             raise ValueError(
                 f"cost.R has shape {self.cost.R.shape}, expected "
                 f"({self.system.n_u}, {self.system.n_u})"
+            )
+
+    def _check_barrier(self) -> None:
+        """The barrier must be a scalar expression of (x, p) of this system's sizes."""
+        import casadi as ca
+
+        n_x, n_p = self.system.n_x, self.barrier.n_params
+        try:
+            h = self.barrier.expr(ca.SX.sym("x", n_x), ca.SX.sym("p", n_p))
+        except Exception as exc:  # e.g. a state index beyond n_x
+            raise ValueError(
+                f"barrier {type(self.barrier).__name__} cannot be evaluated on the system's "
+                f"{n_x} states and its {n_p} parameters: {exc}"
+            ) from exc
+        if not hasattr(h, "shape") or tuple(h.shape) not in ((1, 1), (1,), ()):
+            name = type(self.barrier).__name__
+            raise ValueError(f"barrier {name} must give a scalar h, got {h!r}")
+
+    def _check_slice_decoder(self, d: SliceDecoder) -> None:
+        want = (self.system.n_x, self.n_barriers, self.barrier.n_params)
+        got = (d.n_x, d.n_barriers, d.n_params)
+        if got != want:
+            raise ValueError(
+                f"decoder (n_x, n_barriers, n_params) = {got} does not match the spec's {want}"
             )

@@ -148,3 +148,33 @@ def test_unicycle_bounds_kept():
     sys = Unicycle(v_bounds=[0.0, 0.5], omega_bounds=np.array([-2.0, 2.0]))
     np.testing.assert_array_equal(sys.u_lb, [0.0, -2.0])
     np.testing.assert_array_equal(sys.u_ub, [0.5, 2.0])
+
+
+def test_control_spec_checks_its_parts():
+    """Found in review: a wrong barrier, decoder or index gave AttributeErrors or CasADi
+    assertions at the first predict instead of a message at construction."""
+    import dataclasses
+
+    import gymnasium as gym
+    import pytest
+
+    import ocbf_gym  # noqa: F401
+    from ocbf_gym.barriers import CircleObstacle
+    from ocbf_gym.spec import SliceDecoder
+
+    spec = gym.make("ocbf_gym/DoubleIntegrator-v0").unwrapped.control_spec()
+    cases = [
+        ({"barrier": "circle"}, TypeError, "barrier must be a Barrier"),
+        ({"decoder": None}, TypeError, "decoder must have a decode"),
+        ({"barrier": CircleObstacle((0, 7))}, ValueError, "cannot be evaluated"),
+        ({"decoder": SliceDecoder(4, (0, 1), 2, 3)}, ValueError, "does not match the spec"),
+        ({"backup": 3}, TypeError, "backup must be callable"),
+    ]
+    for kw, exc, match in cases:
+        with pytest.raises(exc, match=match):
+            dataclasses.replace(spec, **kw)
+    for args in [(4, (0, 9), 1, 3), (4, (0, 0), 1, 3), (4, ("a",), 1, 3)]:
+        with pytest.raises(ValueError, match="reference_indices"):
+            SliceDecoder(*args)
+    with pytest.raises(ValueError, match="n_x"):
+        SliceDecoder(0, (), 1, 3)
