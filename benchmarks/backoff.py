@@ -19,7 +19,7 @@ import warnings
 
 import gymnasium as gym
 import numpy as np
-from _timing import timed_episode
+from _timing import timed_episode, warm_up
 
 import ocbf_gym  # noqa: F401
 from ocbf_gym import MPCController, forms
@@ -66,6 +66,7 @@ def run(env_id, kwargs, horizon, form, steps, seeds, backend, backoff):
         env, horizon=horizon, form=form, backend=backend, backoff_max=backoff
     )
     ctrl.mpc.wait_for_codegen()  # time the compiled solver, not its one-off compile
+    warm_up(env, ctrl, seeds[0])  # nor its twin check
     times = [dt for seed in seeds for dt in timed_episode(env, ctrl, seed, steps)]
     t = np.asarray(times) * 1e3
     return t, ctrl.mpc.n_backend_fallbacks, ctrl.mpc.n_backend_skips

@@ -33,6 +33,7 @@ import warnings
 
 import gymnasium as gym
 import numpy as np
+from _timing import warm_up
 
 import ocbf_gym  # noqa: F401
 from ocbf_gym import MPCController, forms
@@ -69,6 +70,7 @@ class _Run:
         if mpc is not None:
             # "-c" backends: time the compiled solver (its one-off compile is not a solve)
             mpc.wait_for_codegen()
+            warm_up(self.env, self.ctrl, seed)  # the generated solver's twin check, untimed
             if mpc.backend_impl != "interpreted":
                 self.name = f"{name} ({mpc.backend_impl})"
         self.seed = seed

@@ -244,6 +244,8 @@ class MPC:
             raise ValueError(f"check_tol must be a finite number > 0, got {check_tol!r}")
         self.backoff_max = backoff_max
         self.cold_retry = bool(cold_retry)
+        # the changes of the generated SQP (read once: a pickled MPC rebuilds with the same)
+        self._sqp_changes = tuple(dict.fromkeys(_sqp_source.SQP_CHANGES))
         self.spec = spec
         self.form = _forms.resolve(form)
         self.horizon = int(horizon)
@@ -531,11 +533,11 @@ class MPC:
             # the check function goes into the same library: compiled, it takes ~1 us
             # instead of ~8 us in CasADi's virtual machine
             # CasADi's generated SQP with this project's changes (ocbf_gym.sqp_source)
+            wanted = self._sqp_changes
+            if options.get("hessian_approximation", "exact") != "exact":
+                wanted = tuple(c for c in wanted if c != "first_hessian")  # no exact Hessian
             changes = functools.partial(
-                _sqp_source.patch_sqp_source,
-                n_x=self._n_w,
-                n_g=self._n_g,
-                changes=_sqp_source.SQP_CHANGES,
+                _sqp_source.patch_sqp_source, n_x=self._n_w, n_g=self._n_g, changes=wanted
             )
             src = _backends.generate_source(interp, self._post_fn, transform=changes)
             if src is None:
@@ -602,6 +604,12 @@ class MPC:
     @property
     def n_barriers(self) -> int:
         return self._nb
+
+    @property
+    def verifying(self) -> bool:
+        """Whether the generated solver is still compared with its interpreted twin (its
+        first :data:`VERIFY_SOLVES` solves take about twice as long; benchmarks warm up)."""
+        return self._verify_left > 0
 
     def reset(self) -> None:
         """Forget the recent solve history (the ``backoff_max`` run); call between episodes,
@@ -840,22 +848,39 @@ class MPC:
     def _check_generated(self, w0: np.ndarray, p: np.ndarray) -> tuple[bool, str, int] | None:
         """Compare the generated solver with its interpreted twin on the same inputs.
 
+        Both solve this step's problem from its primal guess with zero multipliers: from a
+        cold start the generated SQP's changes (:mod:`ocbf_gym.sqp_source`, ``first_hessian``)
+        do nothing, so the two run the same algorithm and must agree; from the warm start they
+        may take different paths.  The comparison counts only when the twin's own answer passes
+        the checks (a failed solve's last iterate says nothing).  The generated solver's
+        warm-started answer of this step stays in its buffer.
+
         Returns the twin's (ok, status, iterations) if the generated solver was rejected (the
         twin is then the fast solver and holds this solve's answer), else None.
         """
         self._verify_left -= 1
-        twin = self._verify
-        twin.x0[:] = w0
-        twin.p[:] = p
-        twin.lam_x0[:] = self._fast.lam_x0
-        twin.lam_g0[:] = self._fast.lam_g0
+        gen, twin = self._fast, self._verify
+        outputs = (gen.x, gen.f, gen.g, gen.lam_x, gen.lam_g, gen.lam_p)
+        answer = [a.copy() for a in outputs]
+        for buf in (gen, twin):
+            buf.x0[:] = w0
+            buf.p[:] = p
+            buf.lam_x0[:] = 0.0
+            buf.lam_g0[:] = 0.0
+        self._run_fast(gen, w0)
         twin_result = self._run_fast(twin, w0)
-        got = self._fast.x
-        err = float(np.max(np.abs(got - twin.x), initial=0.0))
+        err = float(np.max(np.abs(gen.x - twin.x), initial=0.0))
         scale = 1.0 + float(np.max(np.abs(twin.x), initial=0.0))
         post_err = self._post_disagreement(twin.x, p, twin.lam_x, twin.lam_g)
-        if not (err <= 1e-6 * scale and post_err <= 1e-9):
-            what = "solver" if not (err <= 1e-6 * scale) else "check function"
+        twin_ok = (
+            twin_result[0]
+            and float(self._verify_post.viol[0]) <= self.check_tol
+            and float(self._verify_post.kkt[0]) <= KKT_TOL
+        )
+        for arr, val in zip(outputs, answer, strict=True):
+            arr[:] = val
+        if post_err > 1e-9 or (twin_ok and not err <= 1e-6 * scale):
+            what = "check function" if post_err > 1e-9 else "solver"
             warnings.warn(
                 f"generated {what} of backend {self.backend!r} disagrees with the interpreted "
                 f"one (max difference {max(err, post_err):.3g}); using the interpreted code",
@@ -975,11 +1000,13 @@ class MPC:
             "stage_terms": self.stage_terms,
             "backoff_max": self.backoff_max,
             "cold_retry": self.cold_retry,
+            "_sqp_changes": self._sqp_changes,
         }
 
     def __setstate__(self, state: dict) -> None:
         state.setdefault("backoff_max", BACKOFF_MAX)  # pickles from before the options
         state.setdefault("cold_retry", False)
+        state.setdefault("_sqp_changes", tuple(_sqp_source.SQP_CHANGES))
         self.__dict__.update(state)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

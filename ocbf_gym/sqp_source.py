@@ -60,7 +60,7 @@ def patch_sqp_source(text: str, n_x: int, n_g: int, changes=None) -> str:
     Raises:
         ValueError: for an unknown change name.
     """
-    changes = SQP_CHANGES if changes is None else tuple(changes)
+    changes = tuple(dict.fromkeys(SQP_CHANGES if changes is None else changes))  # no repeats
     unknown = [c for c in changes if c not in KNOWN_CHANGES]
     if unknown:
         raise ValueError(f"unknown SQP change(s) {unknown}; expected names from {KNOWN_CHANGES}")

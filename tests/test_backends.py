@@ -615,3 +615,49 @@ def test_cache_keeps_the_recently_used_libraries_within_its_limit(tmp_path, monk
         assert backends._cache_limit_bytes() == backends.CACHE_MB * 1e6
     monkeypatch.setenv("OCBF_GYM_CACHE_MB", "0.5")
     assert backends._cache_limit_bytes() == 5e5
+
+
+def test_generated_solver_with_changes_is_not_rejected_for_taking_another_path():
+    """Found in review: compared from the warm start, the changed generated SQP (first QP
+    without inequality multipliers) and CasADi's interpreted twin took different paths, the
+    twin failed, and a correct generated solver was replaced for good (fresh MPC started at
+    step 3 of Sec. 5.1's loop).  The check now compares cold starts, where they coincide."""
+    env = _env()
+    spec = env.unwrapped.control_spec()
+    obs, _ = env.reset(seed=0)
+    inp = spec.decoder.decode(obs, 8)
+    ref = MPC(spec, forms.DCBF(0.1), 8, backend=REFERENCE_BACKEND)
+    x, sol = inp.x0.copy(), None
+    for _ in range(3):
+        sol = ref.solve(x, inp.x_ref, inp.barrier_params, warm_start=sol)
+        x = spec.system.step(x, sol.u0)
+    mpc = MPC(spec, forms.DCBF(0.1), 8, backend="sqp-qrqp-c")
+    if not mpc.wait_for_codegen():
+        pytest.skip(f"no generated solver: {mpc.backend_impl}")
+    sol = None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for _ in range(4):
+            sol = mpc.solve(x, inp.x_ref, inp.barrier_params, warm_start=sol)
+            assert sol.success and sol.fallback_backend is None
+            x = spec.system.step(x, sol.u0)
+    assert mpc.backend_impl == "generated"
+
+
+def test_mpc_keeps_its_sqp_changes_when_pickled_and_skips_first_hessian_without_one(monkeypatch):
+    from ocbf_gym import sqp_source
+
+    spec = _env().unwrapped.control_spec()
+    monkeypatch.setattr(sqp_source, "SQP_CHANGES", ())
+    plain = MPC(spec, forms.DCBF(0.1), 4, backend="sqp-qrqp")
+    monkeypatch.setattr(sqp_source, "SQP_CHANGES", ("first_hessian",))
+    assert pickle.loads(pickle.dumps(plain))._sqp_changes == ()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no "change skipped": there is no exact Hessian
+        MPC(
+            spec,
+            forms.DCBF(0.1),
+            4,
+            backend="sqp-qrqp-c",
+            solver_options={"hessian_approximation": "limited-memory"},
+        )
