@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["check_int"]
+__all__ = ["as_real", "check_int"]
 
 
 def check_int(name: str, value: Any, minimum: int = 1) -> int:
@@ -27,3 +27,13 @@ def check_int(name: str, value: Any, minimum: int = 1) -> int:
     if not ok:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
     return int(value)
+
+
+def as_real(name: str, value: Any) -> float:
+    """``value`` as a float, or ``ValueError`` naming ``name`` for a non-number (None, a
+    string, a bool, an array); NaN and inf pass through for the caller's range check."""
+    if isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "fiu":
+        return float(value)
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    return float(value)

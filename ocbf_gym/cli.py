@@ -26,6 +26,17 @@ _EXTRA_COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def _positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1 or str(value) != text.strip().lstrip("+"):
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
+
+
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     names = args.sections or available_sections()
     for name in names:
@@ -105,10 +116,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rep.add_argument("--out", default="results", help="output directory (default: results)")
     rep.add_argument("--quick", action="store_true", help="a small, fast version of each run")
-    rep.add_argument("--jobs", type=int, default=None, help="worker processes (default: cores)")
+    rep.add_argument(
+        "--jobs", type=_positive_int, default=None, help="worker processes (default: cores)"
+    )
     rep.add_argument(
         "--episodes",
-        type=int,
+        type=_positive_int,
         default=None,
         help="episodes per method and crowd size (multi-agent; default 100, 5 with --quick)",
     )

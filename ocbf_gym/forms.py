@@ -33,7 +33,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-from .checks import check_int
+from .checks import as_real, check_int
 
 __all__ = [
     "DC",
@@ -50,14 +50,14 @@ __all__ = [
 
 
 def _check_unit(name: str, value: float) -> float:
-    value = float(value)
+    value = as_real(name, value)
     if not (0.0 <= value <= 1.0):
         raise ValueError(f"{name} must lie in [0, 1], got {value!r}")
     return value
 
 
 def _check_nonneg(name: str, value: float) -> float:
-    value = float(value)
+    value = as_real(name, value)
     if not (math.isfinite(value) and value >= 0.0):
         raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
     return value

@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from .checks import as_real
 from .controllers import PlanMemory
 from .forms import CBFForm
 from .mpc import MPC, MPCSolution
@@ -134,6 +135,7 @@ class SafetyFilterController:
         mpc: MPC | None = None,
         **mpc_kwargs: Any,
     ) -> None:
+        intervention_tol = as_real("intervention_tol", intervention_tol)
         if not (np.isfinite(intervention_tol) and intervention_tol >= 0):
             raise ValueError(f"intervention_tol must be finite and >= 0, got {intervention_tol!r}")
         self.spec = spec

@@ -15,6 +15,8 @@ from functools import cached_property
 import casadi as ca
 import numpy as np
 
+from .checks import as_real
+
 __all__ = [
     "AdaptiveCruise",
     "DoubleIntegrator2D",
@@ -69,6 +71,7 @@ class System(ABC):
     input_names: tuple[str, ...] = ()
 
     def __init__(self, n_x: int, n_u: int, dt: float, x_lb, x_ub, u_lb, u_ub) -> None:
+        dt = as_real("dt", dt)
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
         self.n_x = int(n_x)
@@ -161,8 +164,10 @@ class DoubleIntegrator2D(LinearSystem):
     input_names = ("a_x", "a_y")
 
     def __init__(self, dt: float = 0.2, x_bound: float = 5.0, u_bound: float = 1.0):
+        dt = as_real("dt", dt)
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
+        x_bound, u_bound = as_real("x_bound", x_bound), as_real("u_bound", u_bound)
         if not (x_bound > 0 and u_bound > 0):
             raise ValueError(
                 f"bounds must be positive, got x_bound={x_bound!r}, u_bound={u_bound!r}"
@@ -184,8 +189,10 @@ class TripleIntegrator(LinearSystem):
     input_names = ("jerk",)
 
     def __init__(self, dt: float = 0.1, u_bound: float = 1.0):
+        dt = as_real("dt", dt)
         if not (np.isfinite(dt) and dt > 0):
             raise ValueError(f"dt must be a positive finite number of seconds, got {dt!r}")
+        u_bound = as_real("u_bound", u_bound)
         if not (np.isfinite(u_bound) and u_bound > 0):
             raise ValueError(f"u_bound must be positive and finite, got {u_bound!r}")
         A = np.array([[1.0, dt, 0.0], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
@@ -224,6 +231,7 @@ class AdaptiveCruise(System):
         c_d: float = 0.25,
     ):
         for name, val in dict(m=m, g=g, c_a=c_a, c_d=c_d).items():
+            val = as_real(name, val)
             if not (np.isfinite(val) and val > 0):
                 raise ValueError(f"{name} must be positive and finite, got {val!r}")
         for name, val in dict(f0=f0, f1=f1, f2=f2, v_lead=v_lead).items():

@@ -49,7 +49,7 @@ def test_a_failing_section_is_reported_and_the_others_still_run(tmp_path, monkey
     assert (tmp_path / "double-integrator" / "summary.md").exists()
 
 
-def test_reproduce_passes_episodes_zero_through(tmp_path, monkeypatch):
+def test_reproduce_passes_episodes_through(tmp_path, monkeypatch, capsys):
     seen = {}
 
     def fake(out_dir, **kwargs):
@@ -59,8 +59,14 @@ def test_reproduce_passes_episodes_zero_through(tmp_path, monkeypatch):
         return out_dir / "summary.md"
 
     monkeypatch.setattr(cli, "get_section", lambda name: fake)
-    cli.main(["reproduce", "multi-agent", "--episodes", "0", "--out", str(tmp_path)])
-    assert seen["episodes"] == 0  # was dropped (falsy), so the default 100 ran
+    cli.main(["reproduce", "multi-agent", "--episodes", "1", "--out", str(tmp_path)])
+    assert seen["episodes"] == 1
+    # 0 was once dropped (falsy) and the default 100 ran; a bad count is an argparse error now
+    for flag, bad in (("--episodes", "0"), ("--episodes", "-3"), ("--jobs", "0"), ("--jobs", "x")):
+        with pytest.raises(SystemExit):
+            cli.main(["reproduce", "multi-agent", flag, bad, "--out", str(tmp_path)])
+        err = capsys.readouterr().err
+        assert flag in err and "expected an integer >= 1" in err
 
 
 def test_cache_command_shows_and_clears_the_compiled_solvers(tmp_path, monkeypatch, capsys):

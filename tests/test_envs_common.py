@@ -10,7 +10,11 @@ import numpy as np
 import pytest
 
 import ocbf_gym  # noqa: F401
+from ocbf_gym import forms
 from ocbf_gym.envs import ENV_IDS, MAX_EPISODE_STEPS
+from ocbf_gym.envs.double_integrator import DoubleIntegratorEnv
+from ocbf_gym.envs.triple_integrator import TripleIntegratorEnv
+from ocbf_gym.wrappers import SafetyFilter
 
 
 def _length(env) -> int:
@@ -52,3 +56,28 @@ def test_bad_max_episode_steps_is_named(bad):
 
     with pytest.raises(ValueError, match="max_episode_steps must be an integer >= 1"):
         DoubleIntegratorEnv(max_episode_steps=bad)
+
+
+@pytest.mark.parametrize(
+    "build, match",
+    [
+        (lambda: DoubleIntegratorEnv(goal_tolerance="0.1"), "goal_tolerance must be a number"),
+        (lambda: DoubleIntegratorEnv(dt=None), "dt must be a number"),
+        (lambda: DoubleIntegratorEnv(terminate_on_goal="no"), "terminate_on_goal must be True"),
+        (lambda: TripleIntegratorEnv(random_start="no"), "random_start must be True or False"),
+        (lambda: forms.DCBF(gamma=None), "gamma must be a number"),
+        (lambda: forms.GOCBF(s0="1"), "must be a number"),
+        (
+            lambda: SafetyFilter(gym.make("ocbf_gym/DoubleIntegrator-v0"), intervention_tol=None),
+            "intervention_tol must be a number",
+        ),
+    ],
+)
+def test_non_numbers_are_named(build, match):
+    """Found in review: strings and None raised numpy TypeErrors that named nothing."""
+    with pytest.raises(ValueError, match=match):
+        build()
+
+
+def test_zero_dimensional_arrays_still_count_as_numbers():
+    assert forms.DCBF(np.array(0.25)).gamma == 0.25

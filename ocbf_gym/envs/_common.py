@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from gymnasium import spaces
 
-from ..checks import check_int
+from ..checks import as_real, check_int
 
 __all__ = ["as_finite_vector", "check_action"]
 
@@ -59,6 +59,7 @@ def limit_reached(steps: int, limit: int | None) -> bool:
 
 def check_nonnegative(name: str, value) -> float:
     """``value`` as a finite float >= 0, or ``ValueError`` naming it."""
+    value = as_real("value", value)
     if not (np.isfinite(value) and value >= 0):
         raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
     return float(value)

@@ -10,6 +10,7 @@ import numpy as np
 from gymnasium import spaces
 
 from ..barriers import CircleObstacle
+from ..checks import as_real
 from ..spec import Brake, ControlSpec, QuadraticCost, SliceDecoder
 from ..systems import DoubleIntegrator2D
 from ._common import (
@@ -124,11 +125,14 @@ class DoubleIntegratorEnv(PlanarRenderMixin, gym.Env):
         if np.any(self.barrier.values(self.start, obs_arr) < 0):
             raise ValueError(f"start {self.start[:2]} lies inside an obstacle")
         self.max_episode_steps = check_episode_limit(max_episode_steps)
+        goal_tolerance = as_real("goal_tolerance", goal_tolerance)
         if not (np.isfinite(goal_tolerance) and goal_tolerance > 0):
             raise ValueError(f"goal_tolerance must be > 0, got {goal_tolerance!r}")
         self.goal_tolerance = float(goal_tolerance)
         self.collision_tolerance = check_nonnegative("collision_tolerance", collision_tolerance)
         self.bounds_tolerance = 1e-6  # [m, m/s]: an MPC at an active state bound returns 5+1e-9
+        if not isinstance(terminate_on_goal, (bool, np.bool_)):
+            raise ValueError(f"terminate_on_goal must be True or False, got {terminate_on_goal!r}")
         self.terminate_on_goal = bool(terminate_on_goal)
         self.start_noise = check_nonnegative("start_noise", start_noise)
         self.render_mode = check_render_mode(render_mode, self.metadata)

@@ -140,6 +140,8 @@ class TripleIntegratorEnv(FigureMixin, gym.Env):
                 f"start {self.start} is not in the safe set of the {self.barrier_name!r} "
                 f"barrier: h = {self.barrier(self.start, ())}, expected h > 0"
             )
+        if not isinstance(random_start, (bool, np.bool_)):
+            raise ValueError(f"random_start must be True or False, got {random_start!r}")
         self.random_start = bool(random_start)
         self.start_margin = check_nonnegative("start_margin", start_margin)
         # both barriers are convex, so their largest value over the start box is at a corner

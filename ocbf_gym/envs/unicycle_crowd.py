@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from ..checks import as_real
 from ..spec import ControlSpec, QuadraticCost
 from ._common import (
     check_action,
@@ -152,6 +153,7 @@ class UnicycleCrowdEnv(PlanarRenderMixin, gym.Env):
             )
         self.other_input = oi
         self.max_episode_steps = check_episode_limit(max_episode_steps)
+        spawn_clearance = as_real("spawn_clearance", spawn_clearance)
         if not (np.isfinite(spawn_clearance) and spawn_clearance >= self.world.d_safe):
             raise ValueError(
                 f"spawn_clearance must be >= d_safe = {self.world.d_safe} m, "

@@ -20,6 +20,7 @@ from gymnasium import spaces
 from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
+from ..checks import as_real
 from ..spec import ControlSpec, QuadraticCost
 from ._common import (
     check_action,
@@ -112,8 +113,10 @@ class UnicycleSwarmEnv(PlanarRenderMixin, ParallelEnv):
         self.world = UnicycleWorld(arena_half_width, agent_radius, dt, v_max, omega_max, n_nearest)
         self.system = self.world.system
         a = self.world.arena_half_width
+        goal_size = as_real("goal_size", goal_size)
         if not (np.isfinite(goal_size) and 0 < goal_size <= 2 * a):
             raise ValueError(f"goal_size must lie in (0, {2 * a}] m, got {goal_size!r}")
+        min_goal_distance = as_real("min_goal_distance", min_goal_distance)
         if not (np.isfinite(min_goal_distance) and min_goal_distance >= 0):
             raise ValueError(f"min_goal_distance must be >= 0, got {min_goal_distance!r}")
         # a start at the arena's centre has its farthest goal centre at a corner of the box of
@@ -125,6 +128,7 @@ class UnicycleSwarmEnv(PlanarRenderMixin, ParallelEnv):
                 f"{reach:.4g} m so that every start has room for its goal, got "
                 f"{min_goal_distance!r}"
             )
+        start_separation = as_real("start_separation", start_separation)
         if not (np.isfinite(start_separation) and start_separation > self.world.d_safe):
             raise ValueError(
                 f"start_separation must exceed d_safe = {self.world.d_safe} m, got "

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..barriers import CircleObstacle
+from ..checks import as_real
 from ..spec import BackupPolicy, ControlSpec, MPCInputs, ObservationDecoder, QuadraticCost
 from ..systems import Unicycle
 from ._common import check_positive_int
@@ -214,6 +215,7 @@ class UnicycleWorld:
             v_max=v_max,
             omega_max=omega_max,
         ).items():
+            val = as_real(name, val)
             if not (np.isfinite(val) and val > 0):
                 raise ValueError(f"{name} must be a positive finite number, got {val!r}")
         n_nearest = check_positive_int("n_nearest", n_nearest)

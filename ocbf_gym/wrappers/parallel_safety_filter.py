@@ -9,6 +9,7 @@ from gymnasium import spaces
 from pettingzoo.utils.env import ParallelEnv
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
+from ..checks import as_real
 from ..forms import CBFForm
 from ..mpc import MPC
 from ..objectives import FilterObjective
@@ -96,6 +97,7 @@ class ParallelSafetyFilter(BaseParallelWrapper):
                 f"{type(env.unwrapped).__name__} has no control_spec(agent) method; a parallel "
                 "safety filter needs one returning each agent's ControlSpec"
             )
+        intervention_penalty = as_real("intervention_penalty", intervention_penalty)
         if not (np.isfinite(intervention_penalty) and intervention_penalty >= 0):
             raise ValueError(
                 f"intervention_penalty must be finite and >= 0, got {intervention_penalty!r}"

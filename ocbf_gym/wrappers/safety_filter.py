@@ -8,6 +8,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from ..checks import as_real
 from ..controllers import spec_of
 from ..forms import CBFForm
 from ..safety import FilterResult, SafetyFilterController
@@ -168,6 +169,7 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
             )
         check_action_bounds(env.action_space, spec)
         check_unwrapped_io(env)
+        intervention_penalty = as_real("intervention_penalty", intervention_penalty)
         if not (np.isfinite(intervention_penalty) and intervention_penalty >= 0):
             raise ValueError(
                 f"intervention_penalty must be finite and >= 0, got {intervention_penalty!r}"
