@@ -23,8 +23,11 @@ solves), so a change can cost speed but never correctness.
 ``"qp_warm_start_last"`` (off)
     Warm-start the QP of every SQP iteration after the first from the previous QP's
     multipliers instead of CasADi's line-search blend ``(1 - t) lam + t lam_QP`` (whose
-    nonzero pattern is the union of two active sets, a singular start for qrqp).  Measured
-    in the same A/B; kept as an option.
+    nonzero pattern is the union of two active sets, a singular start for qrqp).  Together
+    with ``"first_hessian"`` the fastest overall in the A/B (crowd -11..17 %), but it changes
+    the path of a cold start too, where the MPC verifies the generated solver against
+    CasADi's interpreted one, and that check then rejected it on 1-4 of 12 random starts; so
+    it is an option, not the default.
 
 A change whose anchor is not found in the source (another CasADi version) is skipped with a
 warning: the solver is then CasADi's own.
