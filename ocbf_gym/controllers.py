@@ -31,7 +31,15 @@ from .forms import CBFForm
 from .mpc import MPC, MPCSolution
 from .spec import ControlSpec
 
-__all__ = ["FALLBACKS", "MPCController", "MPCFailure", "PlanMemory", "spec_of"]
+__all__ = [
+    "FALLBACKS",
+    "MPCController",
+    "MPCFailure",
+    "PlanMemory",
+    "check_same_task",
+    "spec_of",
+    "spec_signature",
+]
 
 #: Accepted values of ``MPCController(fallback=...)``.
 FALLBACKS = ("previous_plan", "backup", "raise")
@@ -63,6 +71,57 @@ def spec_of(env: Any) -> ControlSpec:
     if not isinstance(spec, ControlSpec):
         raise TypeError(f"control_spec() returned {type(spec).__name__}, expected ControlSpec")
     return spec
+
+
+def _plain_fields(obj: Any) -> tuple:
+    """(name, value) of an object's plain numeric/string attributes (arrays as tuples)."""
+    out = []
+    for k, v in sorted(vars(obj).items()):
+        if isinstance(v, (bool, int, float, str, np.integer, np.floating)):
+            out.append((k, v if isinstance(v, str) else float(v)))
+        elif isinstance(v, (tuple, list, np.ndarray)):
+            arr = np.asarray(v)
+            if arr.dtype.kind in "biuf":
+                out.append((k, tuple(arr.ravel().tolist())))
+    return tuple(out)
+
+
+def spec_signature(spec: ControlSpec) -> tuple:
+    """What a controller's spec and an env's must share for the controller to be valid there:
+    the system (type and plain parameters: dt, bounds, ...), the barrier (type and plain
+    parameters), the number of barriers and the decoder (type and, for a dataclass decoder,
+    its fields, e.g. the crowd's d_safe).  The cost is left out (a controller may track with
+    its own)."""
+    dec = spec.decoder
+    dec_fields = dataclasses.astuple(dec) if dataclasses.is_dataclass(dec) else ()
+    return (
+        (type(spec.system).__name__, _plain_fields(spec.system)),
+        (type(spec.barrier).__name__, _plain_fields(spec.barrier)),
+        spec.n_barriers,
+        (type(dec).__name__, repr(dec_fields)),
+    )
+
+
+def check_same_task(policy: Any, env: Any) -> None:
+    """``ValueError`` if ``policy`` (anything with a ``spec``) was built for another task than
+    ``env``'s ``control_spec()``: its model, barrier or observation layout would not be the
+    env's, and nothing else would notice (two crowds of different agent radii share the
+    observation size)."""
+    spec = getattr(policy, "spec", None)
+    if not isinstance(spec, ControlSpec):
+        return
+    try:
+        env_spec = spec_of(env)
+    except TypeError:
+        return  # an env without control_spec(): nothing to compare
+    mine, theirs = spec_signature(spec), spec_signature(env_spec)
+    if mine != theirs:
+        parts = ("system", "barrier", "number of barriers", "decoder")
+        diff = [n for n, a, b in zip(parts, mine, theirs, strict=True) if a != b]
+        raise ValueError(
+            f"the policy's control spec does not match the env's ({', '.join(diff)} differ): "
+            "build the controller from this env (MPCController.from_env(env, ...))"
+        )
 
 
 @dataclasses.dataclass

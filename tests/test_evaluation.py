@@ -435,3 +435,16 @@ def test_evaluate_refuses_a_vector_env():
     venv = gym.make_vec(ENV_ID, num_envs=2, vectorization_mode="sync")
     with pytest.raises(TypeError, match="single environment"):
         evaluate(venv, "random", seeds=[0])
+
+
+def test_evaluate_refuses_a_controller_built_for_another_task():
+    """Found in review: a crowd controller built for radius-0.1 agents drove radius-0.15 agents
+    (same observation size) into a 100 % collision rate without an error."""
+    big = gym.make(CROWD, n_agents=30, agent_radius=0.15, spawn_clearance=0.6)
+    small = gym.make(CROWD, n_agents=30)
+    ctrl = MPCController.from_env(small, horizon=8, form=forms.GOCBF(0.05, 1e4))
+    with pytest.raises(ValueError, match="decoder differ"):
+        evaluate(big, ctrl, seeds=[0])
+    other = gym.make(ENV_ID, obstacles=[])
+    with pytest.raises(ValueError, match="number of barriers"):
+        evaluate(other, MPCController.from_env(gym.make(ENV_ID)), seeds=[0])

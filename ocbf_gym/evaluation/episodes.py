@@ -17,6 +17,7 @@ import gymnasium as gym
 import numpy as np
 
 from ..checks import check_int
+from ..controllers import check_same_task
 
 __all__ = [
     "EpisodeRecord",
@@ -318,6 +319,7 @@ def evaluate(
         raise TypeError(
             f"policy must have an SB3-style predict(obs) method, got {type(policy).__name__}"
         )
+    check_same_task(policy, env)
     records = []
     for seed in seeds:
         try:
