@@ -76,14 +76,18 @@ def table(results: list[TrainResult]) -> str:
             if raw
             else "(same)"
         )
+        ev = r.eval
+        eval_txt = (
+            f"{ev['success_rate']:.2f} | {ev['return']:.1f} | {ev['final_distance']:.2f} | "
+            f"{ev['collision_rate']:.2f} | {ev['interventions']:.1f}"
+            if ev
+            else "- | - | - | - | -"  # --eval-episodes 0: no evaluation
+        )
         lines.append(
             f"| {label(r)} | {r.steps} | {r.train_violations} | {r.train_episodes} | "
             f"{r.train_interventions} ({100 * r.intervention_rate:.0f}% of steps) | "
             f"{r.train_fallbacks} | {r.wall_time:.0f} / {r.cpu_time:.0f} | "
-            f"{r.eval['success_rate']:.2f} | "
-            f"{r.eval['return']:.1f} | {r.eval['final_distance']:.2f} | "
-            f"{r.eval['collision_rate']:.2f} | "
-            f"{r.eval['interventions']:.1f} | {raw_txt} |"
+            f"{eval_txt} | {raw_txt if ev else '-'} |"
         )
     return "\n".join(lines)
 
@@ -153,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
                 form=form,
                 form_kwargs=form_kwargs,
                 horizon=horizon,
-                backend=args.backend,
+                backend=args.backend if form is not None else None,  # no filter: no MPC
                 steps=args.steps,
                 seed=args.seed,
                 env_kwargs=env_kwargs,
@@ -163,9 +167,7 @@ def main(argv: list[str] | None = None) -> int:
             results.append(res)
             params = "".join(f"_{k}{v:g}" for k, v in form_kwargs.items())
             name = f"{algo}_{(form or 'none')}{params}_N{horizon}"
-            (out / f"{name}.json").write_text(
-                json.dumps({**res.summary(), "curve": res.curve}, indent=1)
-            )
+            (out / f"{name}.json").write_text(res.to_json())
     text = table(results)
     print(text)
     (out / "comparison.md").write_text(text + "\n")

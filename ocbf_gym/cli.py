@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
+import re
 import sys
 import time
 from pathlib import Path
@@ -37,8 +38,24 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _write_index(path: Path, names: list[str], entries: list[str]) -> None:
+    """``index.md`` with this run's entries, keeping those of sections run into the same folder
+    before (a re-run of one section must not drop the others' links); SECTIONS order."""
+    kept: dict[str, str] = {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            m = re.match(r"- \[?([\w-]+)\]?", line)
+            if m and m.group(1) in SECTIONS and m.group(1) not in names:
+                kept[m.group(1)] = line
+    kept.update(zip(names, entries, strict=True))
+    lines = [kept[n] for n in SECTIONS if n in kept]
+    path.write_text("# ocbf-gym reproduce\n\n" + "\n".join(lines) + "\n")
+
+
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     names = args.sections or available_sections()
+    if args.episodes is not None and "multi-agent" not in names:
+        print("warning: --episodes applies to the multi-agent section only", file=sys.stderr)
     for name in names:
         get_section(name)  # fail fast on a bad name, before any long run
     out = Path(args.out)
@@ -65,7 +82,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         index.append(
             f"- [{name}]({Path(summary).relative_to(out)}) ({SECTIONS[name][1]}), {dt:.1f} s"
         )
-    (out / "index.md").write_text("# ocbf-gym reproduce\n\n" + "\n".join(index) + "\n")
+    _write_index(out / "index.md", names, index)
     print(f"index: {out / 'index.md'}")
     if failed:
         print(f"failed sections: {', '.join(failed)}", file=sys.stderr)

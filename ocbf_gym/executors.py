@@ -30,6 +30,7 @@ import os
 import traceback
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any
 
@@ -142,23 +143,40 @@ def _chunks(indexed: Sequence[tuple[int, Any]], size: int) -> list[list[tuple[in
     return [list(indexed[i : i + size]) for i in range(0, len(indexed), size)]
 
 
+def _chunk_error(chunk, exc: BaseException) -> list[tuple[int, TaskError]]:
+    msg = f"{type(exc).__name__}: {exc}"
+    return [(i, TaskError(msg, traceback.format_exc())) for i, _ in chunk]
+
+
 def _run_pool(fn, indexed, jobs, chunksize) -> Iterator[tuple[int, Any]]:
     if not indexed:
         return
-    pool = ProcessPoolExecutor(max_workers=min(jobs, len(indexed)))
+    chunks = _chunks(indexed, chunksize)
+    pool = ProcessPoolExecutor(max_workers=min(jobs, len(chunks)))
+    broken = []  # chunks the pool failed because a worker died (not necessarily theirs)
     try:
-        chunks = _chunks(indexed, chunksize)
         futures = {pool.submit(_call_chunk, fn, c): c for c in chunks}
         for fut in as_completed(futures):
             try:
                 results = fut.result()
-            except Exception as exc:  # unpicklable result, dead worker: data, not a crash
-                msg = f"{type(exc).__name__}: {exc}"
-                results = [(i, TaskError(msg, traceback.format_exc())) for i, _ in futures[fut]]
+            except BrokenProcessPool:
+                broken.append(futures[fut])
+                continue
+            except Exception as exc:  # an unpicklable result: data, not a crash
+                results = _chunk_error(futures[fut], exc)
             yield from results
     finally:
         # an early exit (the caller stopped iterating) must not wait for the queued tasks
         pool.shutdown(wait=True, cancel_futures=True)
+    # A dead worker breaks the whole pool and fails every unfinished chunk: run those again,
+    # each in a process of its own, so that only the chunk that kills its worker fails.
+    for chunk in sorted(broken, key=lambda c: c[0][0]):
+        with ProcessPoolExecutor(max_workers=1) as solo:
+            try:
+                results = solo.submit(_call_chunk, fn, chunk).result()
+            except Exception as exc:
+                results = _chunk_error(chunk, exc)
+        yield from results
 
 
 def _run_ray(fn, indexed, jobs, chunksize, address) -> Iterator[tuple[int, Any]]:
@@ -175,13 +193,22 @@ def _run_ray(fn, indexed, jobs, chunksize, address) -> Iterator[tuple[int, Any]]
     remote = ray.remote(_call_chunk)
     waiting = _chunks(indexed, chunksize)
     pending: list = []
+    chunk_of: dict = {}
     try:
         while waiting or pending:
             while waiting and len(pending) < jobs:  # at most ``jobs`` chunks in flight
-                pending.append(remote.remote(fn, waiting.pop(0)))
+                chunk = waiting.pop(0)
+                ref = remote.remote(fn, chunk)
+                chunk_of[ref] = chunk
+                pending.append(ref)
             done, pending = ray.wait(pending, num_returns=1)
             for ref in done:
-                yield from ray.get(ref)
+                chunk = chunk_of.pop(ref)
+                try:
+                    results = ray.get(ref)
+                except Exception as exc:  # unpicklable result, dead worker: data, not a crash
+                    results = _chunk_error(chunk, exc)
+                yield from results
     finally:
         for ref in pending:  # an early exit cancels what is still running
             ray.cancel(ref)

@@ -46,7 +46,9 @@ class TrainResult:
             (``success_rate``, ``return``, ``violations`` (per episode), ``collision_rate``,
             ``interventions``, ``length``, ``final_distance`` (to the goal at the episode's end
             [m], from ``info["distance_to_goal"]``; NaN if the env does not report it)).
-        eval_unfiltered: the same for the policy without the filter (None without one).
+        eval_unfiltered: the same for the policy without the filter (None without one, and
+            when the filter adds to the observation, ``observe_intervention=True``: the policy
+            cannot run without it).
         curve: per training episode: ``timestep``, ``r``, ``l``, ``violations``,
             ``interventions``, ``is_success``.
         backend: the filter's MPC backend (None: the default).
@@ -80,6 +82,10 @@ class TrainResult:
         out = asdict(self)
         out.pop("curve")
         return out
+
+    def to_json(self) -> str:
+        """Summary and curve as standard JSON (NaN/inf written as null)."""
+        return json.dumps(_json_safe({**self.summary(), "curve": self.curve}), indent=1)
 
 
 def _json_safe(value: Any) -> Any:
@@ -260,9 +266,11 @@ def train(
         if eval_episodes
         else {}
     )
+    # without the filter the policy would see another observation if the filter adds to it
+    observes = bool(dict(filter_kwargs or {}).get("observe_intervention", False))
     ev_raw = (
         evaluate_agent(model, env_id, form=None, horizon=horizon, **ev_kw)
-        if eval_episodes and form is not None
+        if eval_episodes and form is not None and not observes
         else None
     )
     return TrainResult(
@@ -362,8 +370,6 @@ def run_cli(args: argparse.Namespace) -> int:
     for key, value in res.summary().items():
         print(f"  {key}: {value}")
     if out is not None:
-        (out / "result.json").write_text(
-            json.dumps(_json_safe({**res.summary(), "curve": res.curve}), indent=1)
-        )
+        (out / "result.json").write_text(res.to_json())
         print(f"wrote {out / 'result.json'}")
     return 0

@@ -80,3 +80,22 @@ def test_cache_command_shows_and_clears_the_compiled_solvers(tmp_path, monkeypat
     out = capsys.readouterr().out
     assert "removed 1 compiled solver(s)" in out and "0 compiled solver(s)" in out
     assert not any(folder.glob("*.so"))
+
+
+def test_rerunning_one_section_keeps_the_others_in_the_index(tmp_path, monkeypatch, capsys):
+    """Found in review: index.md was rewritten with the current call's sections only."""
+
+    def fake(out_dir, **kwargs):
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "summary.md").write_text("x")
+        return out_dir / "summary.md"
+
+    monkeypatch.setattr(cli, "get_section", lambda name: fake)
+    first, second = list(experiments.SECTIONS)[:2]
+    assert cli.main(["reproduce", first, "--out", str(tmp_path)]) == 0
+    assert cli.main(["reproduce", second, "--out", str(tmp_path), "--episodes", "2"]) == 0
+    index = (tmp_path / "index.md").read_text()
+    assert f"[{first}]" in index and f"[{second}]" in index
+    assert index.index(f"[{first}]") < index.index(f"[{second}]")  # sections' order
+    if second != "multi-agent":
+        assert "--episodes applies to the multi-agent section only" in capsys.readouterr().err

@@ -219,3 +219,21 @@ def test_cli_train_names_bad_json_and_writes_standard_json(tmp_path):
     assert main([*args, "--out", str(tmp_path / "b")]) == 0
     text = (tmp_path / "b" / "result.json").read_text()
     json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard JSON token {c}"))
+
+
+def test_train_with_an_observing_filter_skips_the_unfiltered_evaluation():
+    """Found in review: with observe_intervention the unfiltered evaluation fed the policy a
+    shorter observation and crashed after training, losing the result."""
+    from ocbf_gym.training import train
+
+    res = train(
+        algo="ppo",
+        form="dcbf",
+        horizon=1,
+        steps=64,
+        eval_episodes=1,
+        algo_kwargs={"n_steps": 64, "batch_size": 64},
+        filter_kwargs={"observe_intervention": True},
+    )
+    assert res.eval and res.eval_unfiltered is None
+    assert '"curve"' in res.to_json() and "NaN" not in res.to_json()
