@@ -105,7 +105,9 @@ def run_tasks(
         ray_address: address for ``ray.init`` (executor ``"ray"`` only).
 
     A task that raises, returns what cannot be sent back, or whose worker process dies comes
-    back as a :class:`TaskError`; the other tasks go on.  Leaving the iteration early cancels
+    back as a :class:`TaskError`; the other tasks go on (with ``"process"``, a dead worker
+    breaks the pool: the chunks unfinished at that moment run again, each in a process of its
+    own, so only the chunk that kills its worker fails).  Leaving the iteration early cancels
     the tasks not started yet.
 
     Raises:
