@@ -98,7 +98,7 @@ def run_tasks(
         executor: one of :data:`EXECUTORS`.
         jobs: worker processes (default :func:`default_jobs`); ``jobs=1`` with ``"process"``
             runs serially in this process (no pool start-up cost).  With ``"ray"`` it bounds
-            the tasks in flight.
+            the chunks in flight (default: the CPUs of the Ray cluster joined).
         chunksize: items per inter-process message.
         progress: show a tqdm bar (tasks done, rate, time left) when tqdm is installed.
         desc: label of the bar.
@@ -117,7 +117,10 @@ def run_tasks(
     """
     if executor not in EXECUTORS:
         raise ValueError(f"unknown executor {executor!r}; expected one of {EXECUTORS}")
-    jobs = default_jobs() if jobs is None else check_int("jobs", jobs, 1)
+    if jobs is not None:
+        jobs = check_int("jobs", jobs, 1)
+    elif executor != "ray":  # Ray: the cluster's CPUs, known once it is joined
+        jobs = default_jobs()
     chunksize = check_int("chunksize", chunksize, 1)
     indexed: Sequence[tuple[int, Any]] = list(enumerate(items))
     return _iterate(fn, indexed, executor, jobs, chunksize, progress, desc, ray_address)
@@ -192,6 +195,8 @@ def _run_ray(fn, indexed, jobs, chunksize, address) -> Iterator[tuple[int, Any]]
         ray.init(
             address=address, ignore_reinit_error=True, log_to_driver=False, include_dashboard=False
         )
+    if jobs is None:  # every CPU of the cluster (``ray_address``), not just this machine's
+        jobs = max(1, int(ray.cluster_resources().get("CPU", default_jobs())))
     remote = ray.remote(_call_chunk)
     waiting = _chunks(indexed, chunksize)
     pending: list = []

@@ -92,7 +92,7 @@ def test_ray_unpicklable_result_is_a_task_error():
         include_dashboard=False,
     )
     try:
-        out = dict(run_tasks(_lock_on_2, [0, 1, 2, 3], executor="ray", jobs=2, progress=False))
+        out = dict(run_tasks(_lock_on_2, [0, 1, 2, 3], executor="ray", progress=False))
     finally:
         ray.shutdown()
     assert sorted(out) == [0, 1, 2, 3] and isinstance(out[2], TaskError)
