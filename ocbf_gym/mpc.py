@@ -806,9 +806,11 @@ class MPC:
         viol, kkt = float(post.viol[0]), float(post.kkt[0])
         ok = solver_ok and viol <= self.check_tol and kkt <= KKT_TOL  # False for NaN
         if not ok and lam is not None:
-            # The shifted multipliers can make the first QP's Hessian indefinite (the
-            # curvature of h >= 0 enters with a negative sign), which stalls the QP solver:
-            # retry once from zero multipliers (the cost's own, positive, Hessian).
+            # The shifted multipliers can mislead the SQP (in CasADi's own SQP they also make
+            # the first QP's Hessian indefinite: the curvature of h >= 0 enters with a
+            # negative sign; "sqp-qrqp-c" leaves them out of its first Hessian, see
+            # ocbf_gym.sqp_source, but still starts its QPs from their active set): retry once
+            # from zero multipliers, i.e. from the cost's own Hessian and no active set.
             buf.x0[:] = w0
             buf.lam_x0[:] = 0.0
             buf.lam_g0[:] = 0.0
