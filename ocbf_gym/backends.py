@@ -283,11 +283,19 @@ def cache_info(folder: Path | None = None) -> tuple[Path, int, int]:
     return folder, len(libs), size
 
 
-def prune_cache(folder: Path | None = None, max_bytes: float | None = None) -> int:
+#: Libraries compiled or loaded less than this long ago [s] are never pruned (a compiled one
+#: may be waiting for its MPC's next solve to be loaded, in this or another process).
+PRUNE_GRACE = 600.0
+
+
+def prune_cache(
+    folder: Path | None = None, max_bytes: float | None = None, grace: float = PRUNE_GRACE
+) -> int:
     """Delete the least recently used libraries until the cache fits ``max_bytes``.
 
     A library counts as used when it is compiled or loaded (its modification time is set
-    then); libraries this process has loaded are kept.  Deleting a library another process
+    then); libraries this process has loaded, and any used less than ``grace`` seconds ago,
+    are kept.  Deleting a library another process
     has loaded is harmless on POSIX systems (the mapping stays valid), and a deleted one is
     compiled again when needed.
 
@@ -303,10 +311,11 @@ def prune_cache(folder: Path | None = None, max_bytes: float | None = None) -> i
             entries.append((st.st_mtime, st.st_size, lib))
     total = sum(e[1] for e in entries)
     removed = 0
-    for _, size, lib in sorted(entries, key=lambda e: e[0]):
+    recent = time.time() - grace
+    for mtime, size, lib in sorted(entries, key=lambda e: e[0]):
         if total <= limit:
             break
-        if _SHARERS.get(str(lib), 0) > 0:
+        if _SHARERS.get(str(lib), 0) > 0 or mtime > recent:
             continue
         try:
             lib.unlink()
@@ -323,7 +332,7 @@ def clear_cache(folder: Path | None = None) -> int:
     Temporary files of compiles that never finished (older than an hour) go too.
     """
     folder = cache_dir() if folder is None else Path(folder)
-    removed = prune_cache(folder, max_bytes=0)
+    removed = prune_cache(folder, max_bytes=0, grace=0.0)
     if folder.is_dir():
         _remove_stale(folder)
     return removed
@@ -460,7 +469,15 @@ def load_external(src: GeneratedSource, owner: object | None = None) -> ca.Funct
             stacklevel=3,
         )
         return None
-    ext = ca.external(src.name, key)
+    try:
+        ext = ca.external(src.name, key)
+    except RuntimeError as exc:  # e.g. deleted by `ocbf-gym cache --clear` since its compile
+        warnings.warn(
+            f"cannot load the generated solver {key} ({str(exc)[-200:]}); running interpreted",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        return None
     _SHARERS[key] = _SHARERS.get(key, 0) + 1
     with contextlib.suppress(OSError):
         os.utime(key)  # recently used: the cache's pruning keeps it longest

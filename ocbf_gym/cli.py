@@ -75,7 +75,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
             dt = time.perf_counter() - t0
             print(f"   FAILED after {dt:.1f} s: {type(exc).__name__}: {exc}", flush=True)
             failed.append(name)
-            index.append(f"- {name} ({SECTIONS[name][1]}): **failed**: {exc}")
+            one_line = " ".join(str(exc).split())
+            index.append(f"- {name} ({SECTIONS[name][1]}): **failed**: {one_line}")
             continue
         dt = time.perf_counter() - t0
         print(f"   done in {dt:.1f} s -> {summary}", flush=True)

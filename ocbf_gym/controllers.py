@@ -80,7 +80,10 @@ def _plain_fields(obj: Any) -> tuple:
         if isinstance(v, (bool, int, float, str, np.integer, np.floating)):
             out.append((k, v if isinstance(v, str) else float(v)))
         elif isinstance(v, (tuple, list, np.ndarray)):
-            arr = np.asarray(v)
+            try:
+                arr = np.asarray(v)
+            except ValueError:  # ragged nesting: not a plain numeric parameter
+                continue
             if arr.dtype.kind in "biuf":
                 out.append((k, tuple(arr.ravel().tolist())))
     return tuple(out)

@@ -26,6 +26,7 @@ Executors:
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import traceback
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -69,6 +70,20 @@ def _call_chunk(fn: Callable[[Any], Any], chunk: list[tuple[int, Any]]) -> list[
     return [(i, _call(fn, item)) for i, item in chunk]
 
 
+_STARTED = None  # in a pool worker: shared flags, one per chunk, set when it starts
+
+
+def _init_worker(started) -> None:
+    global _STARTED
+    _STARTED = started
+
+
+def _call_chunk_reported(fn, cid: int, chunk: list[tuple[int, Any]]) -> list[tuple[int, Any]]:
+    if _STARTED is not None:
+        _STARTED[cid] = 1  # before running it (lock-free: a dying worker cannot block others)
+    return _call_chunk(fn, chunk)
+
+
 def _progress(total: int, desc: str, enabled: bool):
     if not enabled:
         return None
@@ -106,8 +121,9 @@ def run_tasks(
 
     A task that raises, returns what cannot be sent back, or whose worker process dies comes
     back as a :class:`TaskError`; the other tasks go on (with ``"process"``, a dead worker
-    breaks the pool: the chunks unfinished at that moment run again, each in a process of its
-    own, so only the chunk that kills its worker fails).  Leaving the iteration early cancels
+    breaks the pool: of the chunks unfinished at that moment, those that had started run
+    again each in a process of its own, the others on a new pool, so only the chunk that
+    kills its worker fails).  Leaving the iteration early cancels
     the tasks not started yet.
 
     Raises:
@@ -154,18 +170,48 @@ def _chunk_error(chunk, exc: BaseException) -> list[tuple[int, TaskError]]:
 
 
 def _run_pool(fn, indexed, jobs, chunksize) -> Iterator[tuple[int, Any]]:
-    if not indexed:
-        return
-    chunks = _chunks(indexed, chunksize)
-    pool = ProcessPoolExecutor(max_workers=min(jobs, len(chunks)))
-    broken = []  # chunks the pool failed because a worker died (not necessarily theirs)
+    """Chunks on a process pool; after a worker died, the chunks it left unfinished run again:
+    those that had started (the killer among them) each in a process of its own, the others
+    on a new pool of ``jobs`` workers (which can break again, and is handled the same way)."""
+    todo = _chunks(indexed, chunksize)
+    while todo:
+        broken = yield from _pool_round(fn, todo, jobs)
+        if not broken:
+            return
+        todo, suspects = broken
+        for chunk in suspects:
+            with ProcessPoolExecutor(max_workers=1) as solo:
+                try:
+                    results = solo.submit(_call_chunk, fn, chunk).result()
+                except Exception as exc:
+                    results = _chunk_error(chunk, exc)
+            yield from results
+
+
+def _pool_round(fn, chunks, jobs):
+    """One pool over ``chunks``; returns None, or (not started, started but unfinished)
+    chunks when a worker died and broke the pool."""
+    ctx = multiprocessing.get_context()
+    started = ctx.Array("b", len(chunks), lock=False)
+    pool = ProcessPoolExecutor(
+        max_workers=min(jobs, len(chunks)),
+        mp_context=ctx,
+        initializer=_init_worker,
+        initargs=(started,),
+    )
+    unfinished = []  # chunks the pool failed because a worker died (not necessarily theirs)
     try:
-        futures = {pool.submit(_call_chunk, fn, c): c for c in chunks}
+        futures = {}
+        for cid, c in enumerate(chunks):
+            try:
+                futures[pool.submit(_call_chunk_reported, fn, cid, c)] = c
+            except BrokenProcessPool:  # a worker died while the chunks were being queued
+                unfinished.append(c)
         for fut in as_completed(futures):
             try:
                 results = fut.result()
             except BrokenProcessPool:
-                broken.append(futures[fut])
+                unfinished.append(futures[fut])
                 continue
             except Exception as exc:  # an unpicklable result: data, not a crash
                 results = _chunk_error(futures[fut], exc)
@@ -173,15 +219,13 @@ def _run_pool(fn, indexed, jobs, chunksize) -> Iterator[tuple[int, Any]]:
     finally:
         # an early exit (the caller stopped iterating) must not wait for the queued tasks
         pool.shutdown(wait=True, cancel_futures=True)
-    # A dead worker breaks the whole pool and fails every unfinished chunk: run those again,
-    # each in a process of its own, so that only the chunk that kills its worker fails.
-    for chunk in sorted(broken, key=lambda c: c[0][0]):
-        with ProcessPoolExecutor(max_workers=1) as solo:
-            try:
-                results = solo.submit(_call_chunk, fn, chunk).result()
-            except Exception as exc:
-                results = _chunk_error(chunk, exc)
-        yield from results
+    if not unfinished:
+        return None
+    began = {chunks[cid][0][0] for cid in range(len(chunks)) if started[cid]}
+    unfinished.sort(key=lambda c: c[0][0])
+    suspects = [c for c in unfinished if c[0][0] in began]
+    rest = [c for c in unfinished if c[0][0] not in began]
+    return rest, suspects
 
 
 def _run_ray(fn, indexed, jobs, chunksize, address) -> Iterator[tuple[int, Any]]:

@@ -556,12 +556,23 @@ class MPC:
             self.backend_impl = "interpreted"
             return
         bounds = (self._lbw, self._ubw, self._lbg, self._ubg)
+        try:
+            post = ca.external(self._post_fn.name(), str(src.lib))
+            fast = _backends.NLPBuffer(
+                ext, *bounds, has_stats=False, objective_scale=self._fast.objective_scale
+            )
+        except RuntimeError as exc:  # the library vanished (cache cleared meanwhile), ...
+            warnings.warn(
+                f"loading the generated solver failed ({str(exc)[-200:]}); running interpreted",
+                RuntimeWarning,
+                stacklevel=4,
+            )
+            self.backend_impl = "interpreted (load failed)"
+            return
         self._verify = self._fast  # the interpreted twins check the first solves
-        self._fast = _backends.NLPBuffer(
-            ext, *bounds, has_stats=False, objective_scale=self._fast.objective_scale
-        )
+        self._fast = fast
         self._verify_post = self._post
-        self._post = self._post_buffer(ca.external(self._post_fn.name(), str(src.lib)))
+        self._post = self._post_buffer(post)
         self._verify_left = VERIFY_SOLVES
         self.backend_impl = "generated"
 

@@ -661,3 +661,26 @@ def test_mpc_keeps_its_sqp_changes_when_pickled_and_skips_first_hessian_without_
             backend="sqp-qrqp-c",
             solver_options={"hessian_approximation": "limited-memory"},
         )
+
+
+def test_a_library_deleted_before_it_is_loaded_leaves_the_mpc_interpreted(tmp_path, monkeypatch):
+    """Found in review: a library pruned (or `ocbf-gym cache --clear`ed) between its compile
+    and its MPC's next solve made MPC.solve raise."""
+    import ocbf_gym.mpc as mpc_module
+
+    monkeypatch.setenv("OCBF_GYM_CACHE", str(tmp_path))
+    env = _env()
+    spec = env.unwrapped.control_spec()
+    obs, _ = env.reset(seed=0)
+    inp = spec.decoder.decode(obs, 3)
+    mpc = MPC(spec, forms.DCBF(0.1), 3, backend="sqp-qrqp-c")
+    if mpc._codegen_src is None:
+        pytest.skip(f"no generated solver: {mpc.backend_impl}")
+    for _ in range(mpc_module.COMPILE_AFTER):
+        assert mpc.solve(inp.x0, inp.x_ref, inp.barrier_params).success
+    job = mpc._compile_job
+    assert job is not None and job.done.wait(120) and job.error is None
+    job.src.lib.unlink()  # e.g. another shell ran `ocbf-gym cache --clear`
+    with pytest.warns(RuntimeWarning, match="cannot load the generated solver"):
+        sol = mpc.solve(inp.x0, inp.x_ref, inp.barrier_params)
+    assert sol.success and mpc.backend_impl.startswith("interpreted")

@@ -414,6 +414,10 @@ def test_resumed_sweep_with_other_settings_is_an_error(tmp_path):
     with pytest.raises(ValueError, match="made with other settings"):
         sweep(ENV_ID, [Method("rand", "dcbf", horizon=2)], max_steps=3, seeds=[0], out=out,
               executor="serial", progress=False)  # fmt: skip
+    # settings a random policy does not use, the backend and NumPy/int-vs-float forms of the
+    # same numbers do not count
+    assert sweep(ENV_ID, [Method("rand", policy="random", horizon=4, backend="ipopt")],
+                 max_steps=np.int64(3), **kw).n_run == 0  # fmt: skip
     # a record without settings (files from before) is still reused
     lines = [json.loads(line) for line in out.read_text().splitlines()]
     out.write_text("".join(json.dumps({k: v for k, v in r.items() if k != "config"}) + "\n"
@@ -448,3 +452,6 @@ def test_evaluate_refuses_a_controller_built_for_another_task():
     other = gym.make(ENV_ID, obstacles=[])
     with pytest.raises(ValueError, match="number of barriers"):
         evaluate(other, MPCController.from_env(gym.make(ENV_ID)), seeds=[0])
+    # a deliberate mismatch (an inflated safety radius) is allowed on request
+    res = evaluate(big, ctrl, seeds=[0], max_steps=2, check_task=False)
+    assert res.records[0].error is None

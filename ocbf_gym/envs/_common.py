@@ -59,7 +59,7 @@ def limit_reached(steps: int, limit: int | None) -> bool:
 
 def check_nonnegative(name: str, value) -> float:
     """``value`` as a finite float >= 0, or ``ValueError`` naming it."""
-    value = as_real("value", value)
+    value = as_real(name, value)
     if not (np.isfinite(value) and value >= 0):
         raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
     return float(value)

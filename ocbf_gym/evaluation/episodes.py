@@ -273,6 +273,7 @@ def evaluate(
     env_kwargs: Mapping[str, Any] | None = None,
     max_steps: int | None = None,
     catch_errors: bool = True,
+    check_task: bool = True,
 ) -> EvaluationResult:
     """Run ``policy`` over seeded episodes of an environment and summarise them.
 
@@ -287,6 +288,9 @@ def evaluate(
         max_steps: per-episode step cap, an integer >= 1 (default: the env's own limit).
         catch_errors: record an episode that raises as an error (message in
             ``EpisodeRecord.error``) and go on; False re-raises.
+        check_task: refuse a controller whose ``spec`` was built for another task than the
+            env's (:func:`~ocbf_gym.controllers.check_same_task`); False for deliberate
+            model or margin mismatch (robustness studies, an inflated safety radius).
 
     Returns:
         :class:`EvaluationResult` with one :class:`EpisodeRecord` per seed and
@@ -319,7 +323,8 @@ def evaluate(
         raise TypeError(
             f"policy must have an SB3-style predict(obs) method, got {type(policy).__name__}"
         )
-    check_same_task(policy, env)
+    if check_task:
+        check_same_task(policy, env)
     records = []
     for seed in seeds:
         try:

@@ -79,6 +79,21 @@ def _plain(value: Any) -> Any:
     return value
 
 
+def _canonical(value: Any) -> Any:
+    """``value`` for comparisons of settings: plain Python, numbers (not bools) as floats,
+    tuples as lists."""
+    value = _plain(value)
+    if isinstance(value, bool) or value is None or isinstance(value, str):
+        return value
+    if isinstance(value, (int, float)):
+        return float(value)
+    if isinstance(value, Mapping):
+        return {str(k): _canonical(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_canonical(v) for v in value]
+    return value
+
+
 def _freeze(mapping: Mapping[str, Any] | None) -> tuple[tuple[str, Any], ...]:
     return tuple(sorted((str(k), _plain(v)) for k, v in dict(mapping or {}).items()))
 
@@ -203,10 +218,23 @@ class Task:
     @property
     def config(self) -> str:
         """The method's settings and the step cap: a stored record of the same :attr:`key`
-        is reused only if they match (a resumed sweep with other settings is an error)."""
+        is reused only if they match (a resumed sweep with other settings is an error).
+
+        Left out: the label (it is in the key), the backend (records are reused whatever
+        their backend; each stores the one it used) and, for a policy that is not an MPC,
+        the MPC's own settings (form, its parameters, horizon, fallback, solver options).
+        Numbers are compared as floats, NumPy values as Python values.
+        """
         m = self.method
-        settings = {f.name: getattr(m, f.name) for f in fields(m) if f.name != "label"}
-        return json.dumps([settings, self.max_steps], sort_keys=True, default=str)
+        skip = {"label", "backend"}
+        if m.policy != "mpc":
+            skip |= {"form", "form_kwargs", "horizon", "fallback"}
+            if m.filter_form is None:
+                skip.add("solver_options")
+        if m.filter_form is None:
+            skip |= {"filter_kwargs", "filter_horizon"}
+        settings = {f.name: _canonical(getattr(m, f.name)) for f in fields(m) if f.name not in skip}
+        return json.dumps([settings, _canonical(self.max_steps)], sort_keys=True, default=str)
 
 
 #: Worker-side cache: canonical key of (env id, env kwargs, method) -> (env, policy).
