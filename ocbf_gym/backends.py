@@ -295,9 +295,9 @@ def prune_cache(
 
     A library counts as used when it is compiled or loaded (its modification time is set
     then); libraries this process has loaded, and any used less than ``grace`` seconds ago,
-    are kept.  Deleting a library another process
-    has loaded is harmless on POSIX systems (the mapping stays valid), and a deleted one is
-    compiled again when needed.
+    are kept.  Deleting a library another process has loaded is harmless on POSIX systems
+    (the mapping stays valid); a new MPC of that problem compiles it again, and an MPC whose
+    library vanished before it was loaded runs interpreted (with a warning).
 
     Returns:
         How many libraries were deleted.

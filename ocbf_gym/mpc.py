@@ -814,8 +814,7 @@ class MPC:
                 solver_ok, status, iterations = redo
         post = self._post
         post.eval(buf.x, p, buf.lam_x, buf.lam_g)
-        viol, kkt = float(post.viol[0]), float(post.kkt[0])
-        ok = solver_ok and viol <= self.check_tol and kkt <= KKT_TOL  # False for NaN
+        ok = self._accepts(solver_ok, post)
         if not ok and lam is not None:
             # The shifted multipliers can mislead the SQP (in CasADi's own SQP they also make
             # the first QP's Hessian indefinite: the curvature of h >= 0 enters with a
@@ -827,8 +826,7 @@ class MPC:
             buf.lam_g0[:] = 0.0
             solver_ok, status, iterations = self._run_fast(buf, w0)
             post.eval(buf.x, p, buf.lam_x, buf.lam_g)
-            viol, kkt = float(post.viol[0]), float(post.kkt[0])
-            ok = solver_ok and viol <= self.check_tol and kkt <= KKT_TOL
+            ok = self._accepts(solver_ok, post)
         if not ok:
             primary = status
             ref = self._get_reference()
@@ -845,6 +843,7 @@ class MPC:
         self._backoff = 0
         w = buf.x.copy()
         elapsed = time.perf_counter() - t0
+        kkt = float(post.kkt[0])
         sol = self._solution(w, p, status, True, iterations, elapsed, post, self.backend, kkt)
         object.__setattr__(sol, "lam_x", buf.lam_x.copy())
         object.__setattr__(sol, "lam_g", buf.lam_g.copy())
@@ -885,11 +884,7 @@ class MPC:
         err = float(np.max(np.abs(gen.x - twin.x), initial=0.0))
         scale = 1.0 + float(np.max(np.abs(twin.x), initial=0.0))
         post_err = self._post_disagreement(twin.x, p, twin.lam_x, twin.lam_g)
-        twin_ok = (
-            twin_result[0]
-            and float(self._verify_post.viol[0]) <= self.check_tol
-            and float(self._verify_post.kkt[0]) <= KKT_TOL
-        )
+        twin_ok = self._accepts(twin_result[0], self._verify_post)  # at the twin's answer
         for arr, val in zip(outputs, answer, strict=True):
             arr[:] = val
         if post_err > 1e-9 or (twin_ok and not err <= 1e-6 * scale):
@@ -908,6 +903,13 @@ class MPC:
         if self._verify_left == 0:
             self._verify = self._verify_post = None
         return None
+
+    def _accepts(self, solver_ok: bool, post: _PostBuffer) -> bool:
+        """The fast backends' acceptance test of the point ``post`` was last evaluated at:
+        the solver's flag, violation <= ``check_tol`` and relative KKT error <= KKT_TOL
+        (False for NaN)."""
+        viol, kkt = float(post.viol[0]), float(post.kkt[0])
+        return bool(solver_ok) and viol <= self.check_tol and kkt <= KKT_TOL
 
     def _post_disagreement(self, w, p, lam_x, lam_g) -> float:
         """Largest relative difference of the generated and interpreted check functions."""

@@ -13,6 +13,7 @@ from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import casadi as ca
 import numpy as np
 
 from .barriers import Barrier
@@ -226,8 +227,6 @@ class ControlSpec:
 
     def _check_barrier(self) -> None:
         """The barrier must be a scalar expression of (x, p) of this system's sizes."""
-        import casadi as ca
-
         n_x, n_p = self.system.n_x, self.barrier.n_params
         try:
             h = self.barrier.expr(ca.SX.sym("x", n_x), ca.SX.sym("p", n_p))
