@@ -97,8 +97,9 @@ def classify_failures(episodes: int, backend: str | None) -> dict[str, dict[str,
     |x_i| <= 5 (Eq. 7c), not because of the CBF constraint.  Proposed actions: Gaussian with
     mean 0.3 and std 1 per input (a drifting random policy that reaches the walls).
     """
-    from ocbf_gym.controllers import spec_of
     from ocbf_gym.safety import SafetyFilterController
+
+    from ocbf_gym.controllers import spec_of
 
     env = gym.make(ENV_ID, start_noise=0.5)
     spec = spec_of(env)

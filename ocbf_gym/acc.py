@@ -72,7 +72,7 @@ read from the objective's reference (the goal state [0, v_d, 0] the env's decode
 small QP reliably with :data:`SOLVER_OPTIONS` (tol 1e-8, constraint tolerance 1e-9, adaptive
 barrier parameter; IPOPT's default constraint tolerance 1e-4 reports success at points the
 MPC's own 1e-6 check rejects) and one cold-start retry when a warm-started solve fails
-(``MPC(cold_retry=True)``).
+(``MPCSettings(cold_retry=True)``).
 ``tests/test_acc.py`` compares the solutions with an independent solve of ref. [5]'s
 continuous-time QP written straight from the equations above (exact active-set enumeration).
 A safety filter's cost is in N^2 rather than (m/s^2)^2, so :func:`filter_form` multiplies the
@@ -309,21 +309,27 @@ def make_controller(
         An :class:`~ocbf_gym.controllers.MPCController` with ``fallback="backup"`` (full
         braking when a QP is infeasible).
     """
-    from .controllers import spec_of
+    from .mpc import MPCSettings
+    from .spec import spec_of
 
     spec = spec_of(env)
     system = spec.system
     _require_acc("make_controller's env (its control_spec().system)", system)
     ipopt = backend in (None, "ipopt")
-    kwargs = dict(
-        form=make_form(name, system.dt),
+    settings = MPCSettings(
         backend=backend,
         solver_options={**(SOLVER_OPTIONS if ipopt else {}), **(solver_options or {})},
-        objective=ACCObjective(system),
-        stage_terms=(CLFConstraint(system, rate=clf_rate, weight=clf_weight),),
         cold_retry=True,
     )
-    return MPCController(spec, horizon=1, fallback="backup", **kwargs)
+    return MPCController(
+        spec,
+        horizon=1,
+        form=make_form(name, system.dt),
+        settings=settings,
+        fallback="backup",
+        objective=ACCObjective(system),
+        stage_terms=(CLFConstraint(system, rate=clf_rate, weight=clf_weight),),
+    )
 
 
 def qp_feasible(system: AdaptiveCruise, x, form: CBFForm, tol: float = 0.0) -> tuple[bool, float]:

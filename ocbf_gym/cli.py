@@ -114,7 +114,7 @@ def _cmd_cache(args: argparse.Namespace) -> int:
         removed = backends.clear_cache()
         print(f"removed {removed} compiled solver(s)")
     folder, n, size = backends.cache_info()
-    limit = backends._cache_limit_bytes() / 1e6
+    limit = backends.cache_limit_bytes() / 1e6
     print(f"{folder}: {n} compiled solver(s), {size / 1e6:.1f} MB (limit {limit:g} MB)")
     return 0
 

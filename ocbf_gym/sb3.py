@@ -67,7 +67,9 @@ def make_safe_env(
     else:
         env = env_id
     if form is not None:
-        env = SafetyFilter(env, form=form, horizon=horizon, **(filter_kwargs or {}))
+        # per-step solve times for SafetyCallback's log (off by default in the filter's info)
+        kwargs = {"report_timing": True, **(filter_kwargs or {})}
+        env = SafetyFilter(env, form=form, horizon=horizon, **kwargs)
     env = SafetyMetrics(env)
     if rescale:
         env = gym.wrappers.RescaleAction(env, np.float32(-1.0), np.float32(1.0))

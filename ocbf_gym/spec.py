@@ -8,10 +8,12 @@ it, never from constants copied out of an environment.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -28,6 +30,9 @@ __all__ = [
     "ObservationDecoder",
     "QuadraticCost",
     "SliceDecoder",
+    "check_same_task",
+    "spec_of",
+    "spec_signature",
 ]
 
 
@@ -246,3 +251,78 @@ class ControlSpec:
             raise ValueError(
                 f"decoder (n_x, n_barriers, n_params) = {got} does not match the spec's {want}"
             )
+
+
+# ---------------------------------------------------------------------- looking specs up
+def spec_of(env: Any) -> ControlSpec:
+    """The ``ControlSpec`` of an environment (looked up through wrappers).
+
+    Raises:
+        TypeError: if the environment does not provide ``control_spec()``.
+    """
+    base = getattr(env, "unwrapped", env)
+    fn = getattr(base, "control_spec", None)
+    if not callable(fn):
+        raise TypeError(
+            f"{type(base).__name__} has no control_spec() method; an MPC controller or "
+            "safety filter needs one (see ocbf_gym.spec.ControlSpec and the README's "
+            "'Your own environment' docs page)"
+        )
+    spec = fn()
+    if not isinstance(spec, ControlSpec):
+        raise TypeError(f"control_spec() returned {type(spec).__name__}, expected ControlSpec")
+    return spec
+
+
+def _plain_fields(obj: Any) -> tuple:
+    """(name, value) of an object's plain numeric/string attributes (arrays as tuples)."""
+    out = []
+    for k, v in sorted(vars(obj).items()):
+        if isinstance(v, (bool, int, float, str, np.integer, np.floating)):
+            out.append((k, v if isinstance(v, str) else float(v)))
+        elif isinstance(v, (tuple, list, np.ndarray)):
+            try:
+                arr = np.asarray(v)
+            except ValueError:  # ragged nesting: not a plain numeric parameter
+                continue
+            if arr.dtype.kind in "biuf":
+                out.append((k, tuple(arr.ravel().tolist())))
+    return tuple(out)
+
+
+def spec_signature(spec: ControlSpec) -> tuple:
+    """What a controller's spec and an env's must share for the controller to be valid there:
+    the system (type and plain parameters: dt, bounds, ...), the barrier (type and plain
+    parameters), the number of barriers and the decoder (type and, for a dataclass decoder,
+    its fields, e.g. the crowd's d_safe).  The cost is left out (a controller may track with
+    its own)."""
+    dec = spec.decoder
+    dec_fields = dataclasses.astuple(dec) if dataclasses.is_dataclass(dec) else ()
+    return (
+        (type(spec.system).__name__, _plain_fields(spec.system)),
+        (type(spec.barrier).__name__, _plain_fields(spec.barrier)),
+        spec.n_barriers,
+        (type(dec).__name__, repr(dec_fields)),
+    )
+
+
+def check_same_task(policy: Any, env: Any) -> None:
+    """``ValueError`` if ``policy`` (anything with a ``spec``) was built for another task than
+    ``env``'s ``control_spec()``: its model, barrier or observation layout would not be the
+    env's, and nothing else would notice (two crowds of different agent radii share the
+    observation size)."""
+    spec = getattr(policy, "spec", None)
+    if not isinstance(spec, ControlSpec):
+        return
+    try:
+        env_spec = spec_of(env)
+    except TypeError:
+        return  # an env without control_spec(): nothing to compare
+    mine, theirs = spec_signature(spec), spec_signature(env_spec)
+    if mine != theirs:
+        parts = ("system", "barrier", "number of barriers", "decoder")
+        diff = [n for n, a, b in zip(parts, mine, theirs, strict=True) if a != b]
+        raise ValueError(
+            f"the policy's control spec does not match the env's ({', '.join(diff)} differ): "
+            "build the controller from this env (MPCController.from_env(env, ...))"
+        )

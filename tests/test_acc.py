@@ -311,11 +311,13 @@ FILTER_STEPS = 500  # 5 s: the closing phase (h falls from 42-53 m to a few m)
 
 
 def _filtered(name, policy, v0, steps=FILTER_STEPS, stop_after_failure=None):
+    from ocbf_gym.mpc import MPCSettings
     from ocbf_gym.wrappers import SafetyFilter
 
     env = gym.make("ocbf_gym/AdaptiveCruise-v0", v0=v0)
     form = acc.filter_form(name, env.unwrapped.system)
-    senv = SafetyFilter(env, form=form, horizon=1, solver_options=acc.SOLVER_OPTIONS)
+    settings = MPCSettings(solver_options=acc.SOLVER_OPTIONS)
+    senv = SafetyFilter(env, form=form, horizon=1, settings=settings)
     obs, _ = senv.reset(seed=int(v0))
     senv.action_space.seed(int(v0))
     rec = {"h": [], "success": [], "fallback": [], "applied": [], "status": [], "feasible": []}

@@ -1,4 +1,4 @@
-"""Every solver backend against the IPOPT reference (issue 3), and the automatic fallback.
+"""Every solver backend against the IPOPT reference, and the automatic fallback.
 
 Closed loops are those of Sec. 5.1: ``DoubleIntegrator-v0`` (no goal termination), the paper's
 start, ``MPCController.from_env`` with the backend under test, warm-started.  A fast backend
@@ -12,9 +12,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import pickle
-import tempfile
 import warnings
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -23,8 +21,8 @@ import pytest
 import ocbf_gym  # noqa: F401  (registers the envs)
 from ocbf_gym import MPCController, forms
 from ocbf_gym.barriers import CircleObstacle
-from ocbf_gym.mpc import BACKENDS, DEFAULT_BACKEND, MPC, REFERENCE_BACKEND
-from ocbf_gym.objectives import FilterObjective, StageTerm
+from ocbf_gym.mpc import BACKENDS, DEFAULT_BACKEND, MPC, REFERENCE_BACKEND, MPCSettings
+from ocbf_gym.objectives import StageTerm
 from ocbf_gym.spec import ControlSpec, QuadraticCost, SliceDecoder
 from ocbf_gym.systems import Unicycle
 
@@ -67,8 +65,8 @@ def _env():
 def closed_loop(backend: str, form, horizon: int, steps: int, **kw):
     """States (steps+1, 4), per-step success flags and fallbacks of one closed loop."""
     env = _env()
-    ctrl = MPCController.from_env(env, horizon=horizon, form=form, backend=backend, **kw)
-    ctrl.mpc.wait_for_codegen()  # a "-c" backend: the compiled solver from the first step
+    settings = MPCSettings(backend=backend, **kw)
+    ctrl = MPCController.from_env(env, horizon=horizon, form=form, settings=settings)
     obs, _ = env.reset(seed=0)
     xs, ok, fb = [obs[:4].copy()], [], []
     for _ in range(steps):
@@ -92,10 +90,9 @@ def reference(label, form, horizon, steps):
     return _REF[key]
 
 
-# The generated backend compiles one C solver per case (1-5 s each with gcc -O2), so it runs a
-# representative subset: every form family, the concave aggressive cost, N = 2.  It is the
-# same algorithm as "sqp-qrqp", which runs every case, and each generated solver is also
-# compared with its interpreted twin on its first solves at run time.
+# The generated backend compiles one C solver per case (seconds each with gcc -O2), so it runs
+# a representative subset: every form family, the concave aggressive cost, N = 2.  "sqp-qrqp",
+# the same SQP interpreted (without the source changes), runs every case.
 GENERATED_SUBSET = (
     "dcbf-0.1",
     "ocbf-cons-1e3",
@@ -148,8 +145,7 @@ def test_forced_failure_falls_back_to_reference(backend):
     env = _env()
     spec = env.unwrapped.control_spec()
     form = forms.OCBF("conservative", 1e3)
-    fast = MPC(spec, form, 8, backend=backend, solver_options={"max_iter": 1})
-    fast.wait_for_codegen()
+    fast = MPC(spec, form, 8, settings=MPCSettings(backend=backend, solver_options={"max_iter": 1}))
     ref = MPC(spec, form, 8, backend=REFERENCE_BACKEND)
     obs, _ = env.reset(seed=0)
     inputs = spec.decoder.decode(obs, 8)
@@ -165,55 +161,6 @@ def test_forced_failure_falls_back_to_reference(backend):
     xs, ok, fb, _ = closed_loop(backend, form, 8, 20, solver_options={"max_iter": 1})
     assert ok.all() and fb.any()
     assert np.max(np.abs(xs - xs_ref[:21])) <= TOL
-
-
-def test_generated_solver_is_checked_against_interpreted():
-    """A generated solver that disagrees with its interpreted twin is replaced by it."""
-    from ocbf_gym import backends
-
-    env = _env()
-    spec = env.unwrapped.control_spec()
-    mpc = MPC(spec, forms.DCBF(0.1), 8, backend="sqp-qrqp-c")
-    if not mpc.wait_for_codegen():
-        pytest.skip(f"no generated solver: {mpc.backend_impl}")
-    # make the 'generated' solver a wrong one (one SQP iteration): the check must catch it
-    wrong = backends.make_solver("sqp-qrqp", mpc._nlp, mpc._structure, {"max_iter": 1})
-    mpc._fast = backends.NLPBuffer(wrong, mpc._lbw, mpc._ubw, mpc._lbg, mpc._ubg, has_stats=False)
-    obs, _ = env.reset(seed=0)
-    inputs = spec.decoder.decode(obs, 8)
-    with pytest.warns(RuntimeWarning, match="disagrees"):
-        sol = mpc.solve(inputs.x0, inputs.x_ref, inputs.barrier_params)
-    assert mpc.backend_impl.startswith("interpreted")
-    assert sol.fallback_backend is None  # the interpreted twin's own answer, not IPOPT's
-    assert sol.backend == "sqp-qrqp-c"
-    ref = MPC(spec, forms.DCBF(0.1), 8).solve(inputs.x0, inputs.x_ref, inputs.barrier_params)
-    assert sol.success and np.max(np.abs(sol.x - ref.x)) <= 1e-6
-
-
-def test_generated_check_function_is_checked_against_interpreted():
-    """The compiled check (cost, violation, KKT, h) is verified too; a wrong one is dropped."""
-    import casadi as ca
-
-    env = _env()
-    spec = env.unwrapped.control_spec()
-    mpc = MPC(spec, forms.DCBF(0.1), 8, backend="sqp-qrqp-c")
-    if not mpc.wait_for_codegen():
-        pytest.skip(f"no generated solver: {mpc.backend_impl}")
-    assert mpc._post.fn.class_name() == "External"  # the check runs compiled
-    # a 'compiled' check whose barrier values are off by 1e-3 must be caught
-    w, p = ca.SX.sym("w", mpc._n_w), ca.SX.sym("p", mpc._n_p)
-    lx, lg = ca.SX.sym("lx", mpc._n_w), ca.SX.sym("lg", mpc._n_g)
-    J, viol, kkt, h = mpc._post_fn(w, p, lx, lg)
-    lying = ca.Function("lying", [w, p, lx, lg], [J, viol, kkt, h + 1e-3])
-    mpc._post = mpc._post_buffer(lying)
-    obs, _ = env.reset(seed=0)
-    inputs = spec.decoder.decode(obs, 8)
-    with pytest.warns(RuntimeWarning, match="check function .* disagrees"):
-        sol = mpc.solve(inputs.x0, inputs.x_ref, inputs.barrier_params)
-    assert mpc._post.fn.name() == "mpc_post" and mpc._post.fn.class_name() != "External"
-    assert mpc.backend_impl.startswith("interpreted")
-    assert sol.success and np.isfinite(sol.kkt_error) and sol.kkt_error <= 1e-6
-    np.testing.assert_allclose(sol.h, mpc._h_fn(sol.w, mpc._post.p).full(), atol=1e-12)
 
 
 class _SoftSpeedCap(StageTerm):
@@ -261,6 +208,7 @@ def test_stage_terms_gcbf_and_nonlinear_dynamics(backend):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             fast = MPC(sp, form, 8, backend=backend, stage_terms=terms)
+            assert fast.backend_impl in ("interpreted", "generated")
             a = fast.solve(x0, ref, bp)
             a2 = fast.solve(x0, ref, bp, warm_start=a)
         b = MPC(sp, form, 8, backend=REFERENCE_BACKEND, stage_terms=terms).solve(x0, ref, bp)
@@ -276,48 +224,14 @@ def test_fast_mpc_pickles(backend):
     env = _env()
     spec = env.unwrapped.control_spec()
     mpc = MPC(spec, forms.GOCBF(1.0, 1e2), 8, backend=backend)
-    mpc.wait_for_codegen()
     clone = pickle.loads(pickle.dumps(mpc))
-    clone.wait_for_codegen()
     assert clone.backend_impl == mpc.backend_impl
     obs, _ = env.reset(seed=0)
     inputs = spec.decoder.decode(obs, 8)
     a = mpc.solve(inputs.x0, inputs.x_ref, inputs.barrier_params)
     b = clone.solve(inputs.x0, inputs.x_ref, inputs.barrier_params)
     assert clone.backend == backend and a.success and b.success
-    np.testing.assert_allclose(a.w, b.w, atol=1e-9)
-
-
-def test_generated_backend_compiles_in_the_background():
-    """ "sqp-qrqp-c" solves interpreted at first and queues its compile after COMPILE_AFTER."""
-    from ocbf_gym import backends
-    from ocbf_gym import mpc as mpc_mod
-
-    env = _env()
-    spec = env.unwrapped.control_spec()
-    form = forms.GOCBF(0.5, 1e2)
-    with tempfile.TemporaryDirectory() as tmp, pytest.MonkeyPatch.context() as mp:
-        mp.setenv("OCBF_GYM_CACHE", tmp)  # an empty cache: nothing compiled yet
-        mpc = MPC(spec, form, 8, backend="sqp-qrqp-c")
-        if mpc.backend_impl.startswith("interpreted (no"):
-            pytest.skip("no C compiler")
-        assert mpc.backend_impl == "interpreted (compile pending)"
-        obs, _ = env.reset(seed=0)
-        inputs = spec.decoder.decode(obs, 8)
-        sol = None
-        for _ in range(mpc_mod.COMPILE_AFTER):
-            sol = mpc.solve(inputs.x0, inputs.x_ref, inputs.barrier_params, warm_start=sol)
-            assert sol.success and sol.backend == "sqp-qrqp-c"
-        assert mpc._compile_job is not None  # queued, not waited for
-        assert mpc.wait_for_codegen(timeout=600)
-        assert mpc.backend_impl == "generated"
-        again = mpc.solve(inputs.x0, inputs.x_ref, inputs.barrier_params, warm_start=sol)
-        assert again.success
-        np.testing.assert_allclose(again.w, sol.w, atol=1e-8)
-        # a second MPC of the same problem now loads the cached library at once
-        other = MPC(spec, form, 8, backend="sqp-qrqp-c")
-        assert other.backend_impl == "generated"
-        assert backends.cache_dir().parent == Path(tmp)
+    np.testing.assert_array_equal(a.w, b.w)  # the same implementation: the same bits
 
 
 def test_unknown_backend_rejected():
@@ -334,10 +248,10 @@ def test_backoff_sends_runs_of_solves_straight_to_the_reference():
     spec = env.unwrapped.control_spec()
     form = forms.DCBF(0.1)
     with pytest.raises(ValueError, match="backoff_max"):
-        MPC(spec, form, 8, backend="sqp-qrqp", backoff_max=-1)
+        MPCSettings(backend="sqp-qrqp", backoff_max=-1)
     # a planted fast backend that always fails: every fast attempt is rejected
     ctrl = MPCController(spec, 8, form, backend="sqp-qrqp")
-    ctrl.mpc._run_fast = lambda buf, w0: (False, "planted failure", -1)
+    ctrl.mpc._fast.run = lambda w0: (False, "planted failure", -1)
     ref = MPCController(spec, 8, form, backend=REFERENCE_BACKEND)
     obs, _ = env.reset(seed=0)
     kinds, xs, xs_ref = [], [], []
@@ -362,8 +276,8 @@ def test_backoff_sends_runs_of_solves_straight_to_the_reference():
     ctrl.predict(env.reset(seed=0)[0])
     assert ctrl.last_solution.primary_status != SKIPPED
     # backoff_max = 0: every solve tries the fast backend first
-    off = MPCController(spec, 8, form, backend="sqp-qrqp", backoff_max=0)
-    off.mpc._run_fast = lambda buf, w0: (False, "planted failure", -1)
+    off = MPCController(spec, 8, form, settings=MPCSettings(backend="sqp-qrqp", backoff_max=0))
+    off.mpc._fast.run = lambda w0: (False, "planted failure", -1)
     obs, _ = env.reset(seed=0)
     for _ in range(3):
         obs, *_ = env.step(off.predict(obs)[0])
@@ -396,14 +310,14 @@ def test_objective_scale_rule():
     # the form's own cost does not count (W (gamma - gamma0)^2, W = 1e3: curvature 2e3)
     ocbf = MPC(spec, forms.OCBF("conservative", 1e3), 8, backend="sqp-qrqp")
     assert ocbf.objective_scale == pytest.approx(1 / 200)
-    assert ocbf._fast.objective_scale == ocbf.objective_scale
+    assert ocbf._fast.buffer.objective_scale == ocbf.objective_scale
     # a safety filter's cost |u - u_ref|^2 has curvature 2
-    filt = MPC(
-        spec, forms.OCBF("conservative", 1e3), 8, objective=FilterObjective(), backend="sqp-qrqp"
+    filt = MPC.filter(
+        spec, forms.OCBF("conservative", 1e3), 8, settings=MPCSettings(backend="sqp-qrqp")
     )
     assert filt.objective_scale == pytest.approx(1 / 2)
     # other QP solvers get J unscaled (with qpOASES the scaled SQP found another minimum)
-    assert MPC(spec, forms.DCBF(0.1), 8, backend="sqp-qpoases")._fast.objective_scale == 1.0
+    assert MPC(spec, forms.DCBF(0.1), 8, backend="sqp-qpoases").objective_scale == 1.0
     # a cost whose curvature is below 1 is not scaled up
     small = dataclasses.replace(
         spec, cost=QuadraticCost(Q=0.1 * np.eye(4), R=0.1 * np.eye(2), P=0.1 * np.eye(4))
@@ -418,7 +332,6 @@ def test_scaled_backend_reports_cost_and_multipliers_in_the_units_of_j(backend):
     spec = env.unwrapped.control_spec()
     form = forms.DCBF(0.1)
     fast = MPC(spec, form, 8, backend=backend)
-    fast.wait_for_codegen()
     assert fast.objective_scale < 1
     ref = MPC(spec, form, 8, backend=REFERENCE_BACKEND)
     obs, _ = env.reset(seed=0)
@@ -433,7 +346,7 @@ def test_scaled_backend_reports_cost_and_multipliers_in_the_units_of_j(backend):
         assert s.cost == pytest.approx(r.cost, rel=1e-8)
         np.testing.assert_allclose(s.lam_g, r.lam_g, rtol=1e-4, atol=1e-4 * np.abs(r.lam_g).max())
         np.testing.assert_allclose(s.lam_x, r.lam_x, rtol=1e-4, atol=1e-4 * np.abs(r.lam_g).max())
-    buf = fast._fast
+    buf = fast._fast.buffer
     buf.lam_x0[:] = 1.0
     buf.run()
     assert np.all(buf.lam_x0 == 1.0)  # the inputs are not rescaled in place
@@ -455,53 +368,54 @@ def test_qpoases_banner_does_not_reach_stdout(capfd):
 
 
 def test_scaled_sqp_takes_a_huge_cost(monkeypatch):
-    """Sec. 5.1's cost times 1e8 (s = 5e-11): the scaled dual tolerance stays reachable.
-
-    Unscaled, the interpreted SQP's absolute dual tolerance 1e-8 against gradients ~1e10 is
-    out of reach and it falls back on many steps; scaled it answers (nearly) every step itself,
-    with IPOPT's inputs.
-    """
-    import ocbf_gym.mpc as mpc_module
+    """Sec. 5.1's cost times 1e8: scaled, the SQP solves the very problem it solves at the
+    normal size (s J_big = s_normal J), so it must answer the same; unscaled, its absolute dual
+    tolerance 1e-8 is out of reach of double precision against gradients ~1e10, so it can only
+    fall back more."""
+    from ocbf_gym.mpc.transcription import Transcription
 
     env = _env()
     spec = env.unwrapped.control_spec()
     c = spec.cost
     big = dataclasses.replace(spec, cost=QuadraticCost(Q=c.Q * 1e8, R=c.R * 1e8, P=c.P * 1e8))
-    ref = MPC(big, forms.DCBF(0.1), 8, backend=REFERENCE_BACKEND)
     obs, _ = env.reset(seed=0)
     inp = big.decoder.decode(obs, 8)
+    settings = MPCSettings(backend="sqp-qrqp", backoff_max=0)
 
-    def fallbacks(fast):
-        x, sol_f, sol_r = inp.x0, None, None
+    def loop(sp):
+        fast = MPC(sp, forms.DCBF(0.1), 8, settings=settings)
+        x, sol, us = inp.x0, None, []
         for _ in range(21):
-            sol_f = fast.solve(x, inp.x_ref, inp.barrier_params, warm_start=sol_f)
-            sol_r = ref.solve(x, inp.x_ref, inp.barrier_params, warm_start=sol_r)
-            assert sol_f.success and sol_r.success
-            np.testing.assert_allclose(sol_f.u[0], sol_r.u[0], atol=1e-5)
-            x = big.system.step(x, sol_r.u[0])
-        return fast.n_backend_fallbacks
+            sol = fast.solve(x, inp.x_ref, inp.barrier_params, warm_start=sol)
+            assert sol.success
+            us.append(sol.u0)
+            x = sp.system.step(x, sol.u0)
+        return fast, np.array(us)
 
-    scaled = MPC(big, forms.DCBF(0.1), 8, backend="sqp-qrqp", backoff_max=0)
+    scaled, u_big = loop(big)
+    normal, u_normal = loop(spec)
     assert scaled.objective_scale == pytest.approx(5e-11)
-    n_scaled = fallbacks(scaled)
-    monkeypatch.setattr(mpc_module, "_objective_scale", lambda *args: 1.0)
-    n_unscaled = fallbacks(MPC(big, forms.DCBF(0.1), 8, backend="sqp-qrqp", backoff_max=0))
-    assert n_scaled <= 2 < n_unscaled, (n_scaled, n_unscaled)
+    assert scaled.n_backend_fallbacks == normal.n_backend_fallbacks
+    np.testing.assert_allclose(u_big, u_normal, atol=1e-6)
+    monkeypatch.setattr(Transcription, "objective_scale", lambda self: 1.0)
+    unscaled, u_unscaled = loop(big)
+    np.testing.assert_allclose(u_unscaled, u_normal, atol=1e-5)  # IPOPT answered instead
+    assert unscaled.n_backend_fallbacks > scaled.n_backend_fallbacks
 
 
 def _tiny_sqp(**opts):
     """min (x0-1)^2 + (x1-2)^2  s.t.  x0^2 - x1 = 0 (curved equality), x0^2 + x1^2 >= 4."""
     import casadi as ca
 
-    from ocbf_gym import backends
+    from ocbf_gym.backends import sqp
 
     x = ca.SX.sym("x", 2)
     f = (x[0] - 1) ** 2 + (x[1] - 2) ** 2
     g = ca.vertcat(x[0] ** 2 - x[1], x[0] ** 2 + x[1] ** 2)
     nlp = {"x": x, "p": ca.SX.sym("p", 0), "f": f, "g": g}
-    base = {k: v for k, v in backends.SQP_DEFAULTS.items() if k != "max_iter"}
+    base = {k: v for k, v in sqp.SQP_DEFAULTS.items() if k != "max_iter"}
     qp = {"print_iter": False, "print_header": False, "error_on_fail": False}
-    options = {**backends._QUIET_SQP, **base, "qpsol": "qrqp", "qpsol_options": qp, **opts}
+    options = {**sqp._QUIET_SQP, **base, "qpsol": "qrqp", "qpsol_options": qp, **opts}
     return nlp, ca.nlpsol("tiny_sqp", "sqpmethod", nlp, options)
 
 
@@ -511,7 +425,8 @@ _TINY_ARGS = {"x0": [1.2, 1.5], "lbg": [0, 4], "ubg": [0, np.inf], "lam_g0": [0.
 def _compiled(solver, changes):
     import casadi as ca
 
-    from ocbf_gym import backends, sqp_source
+    from ocbf_gym import backends
+    from ocbf_gym.backends import sqp_source
 
     patch = functools.partial(sqp_source.patch_sqp_source, n_x=2, n_g=2, changes=changes)
     src = backends.generate_source(solver, transform=patch)
@@ -522,7 +437,7 @@ def _compiled(solver, changes):
 
 
 def test_first_hessian_change_leaves_out_the_inequality_multipliers():
-    """The patched first SQP step uses the equality rows' multipliers only (sqp_source)."""
+    """The changed first SQP step uses the equality rows' multipliers only (sqp_source)."""
     import casadi as ca
 
     nlp, one_step = _tiny_sqp(max_iter=1)
@@ -551,136 +466,41 @@ def test_first_hessian_change_leaves_out_the_inequality_multipliers():
 def test_sqp_changes_apply_to_the_installed_casadi(monkeypatch):
     """Every change finds its anchor in this CasADi's generated SQP (else it would be skipped
     with a warning, silently losing the speed); unknown names are refused."""
-    from ocbf_gym import backends, sqp_source
+    from ocbf_gym.backends import codegen, sqp_source
 
     _, solver = _tiny_sqp(max_iter=20)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         _, text = _compiled(solver, sqp_source.KNOWN_CHANGES)
     assert "if (iter_count == 0) casadi_copy(d_nlp.lam" in text
-    assert sqp_source.SQP_CHANGES == ("first_hessian",)
+    assert sqp_source.DEFAULT_CHANGES == ("first_hessian",)
     with pytest.raises(ValueError, match="unknown SQP change"):
         sqp_source.patch_sqp_source("", 2, 2, changes=("fast",))
     with pytest.warns(RuntimeWarning, match="skipped"):
         assert sqp_source.patch_sqp_source("int main;", 2, 2) == "int main;"
-    # the default backend's generated solver carries the default change
+    # the default backend's generated solver carries the default change, and only that
     seen = []
-    real = backends.generate_source
+    real = codegen.generate_source
 
     def spy(fn, *extra, transform=None):
         src = real(fn, *extra, transform=transform)
         seen.append(src.text)
         return src
 
-    monkeypatch.setattr(backends, "generate_source", spy)
+    monkeypatch.setattr(codegen, "generate_source", spy)
     MPC(_env().unwrapped.control_spec(), forms.DCBF(0.1), 8, backend="sqp-qrqp-c")
     assert len(seen) == 1 and b"ocbf_gym: first QP" in seen[0]
     assert b"if (iter_count == 0) casadi_copy" not in seen[0]  # the option stays off
-
-
-def test_cache_keeps_the_recently_used_libraries_within_its_limit(tmp_path, monkeypatch):
-    """prune_cache deletes the least recently used libraries first, never a loaded one; loading
-    a library marks it used; a bad $OCBF_GYM_CACHE_MB warns and takes the default."""
-    import os
-
-    import casadi as ca
-
-    from ocbf_gym import backends
-
-    monkeypatch.setenv("OCBF_GYM_CACHE", str(tmp_path))
-    folder = backends.cache_dir()
-    folder.mkdir(parents=True)
-    for i in range(5):  # lib0 oldest ... lib4 newest, 1 kB each
-        lib = folder / f"lib{i}.so"
-        lib.write_bytes(b"x" * 1000)
-        os.utime(lib, (1e9 + i, 1e9 + i))
-    monkeypatch.setitem(backends._SHARERS, str(folder / "lib1.so"), 1)  # loaded here
-    assert backends.cache_info() == (folder, 5, 5000)
-    assert backends.prune_cache(max_bytes=2500) == 3  # lib0, lib2, lib3 go; lib1 is in use
-    assert sorted(p.name for p in folder.glob("*.so")) == ["lib1.so", "lib4.so"]
-    assert backends.clear_cache() == 1 and backends.cache_info()[1:] == (1, 1000)
-
-    x = ca.SX.sym("x")
-    src = backends.generate_source(ca.Function("cache_probe", [x], [2 * x]))
-    if src is None:
-        pytest.skip("no C compiler")
-    assert backends.compile_source(src) is None and src.lib.parent == folder
-    os.utime(src.lib, (1e9, 1e9))
-    fn = backends.load_external(src)
-    assert float(fn(3.0)) == 6.0
-    assert src.lib.stat().st_mtime > 1e9 + 10  # marked as used
-
-    monkeypatch.setenv("OCBF_GYM_CACHE_MB", "-1")
-    with pytest.warns(RuntimeWarning, match="OCBF_GYM_CACHE_MB"):
-        assert backends._cache_limit_bytes() == backends.CACHE_MB * 1e6
-    monkeypatch.setenv("OCBF_GYM_CACHE_MB", "0.5")
-    assert backends._cache_limit_bytes() == 5e5
-
-
-def test_generated_solver_with_changes_is_not_rejected_for_taking_another_path():
-    """Found in review: compared from the warm start, the changed generated SQP (first QP
-    without inequality multipliers) and CasADi's interpreted twin took different paths, the
-    twin failed, and a correct generated solver was replaced for good (fresh MPC started at
-    step 3 of Sec. 5.1's loop).  The check now compares cold starts, where they coincide."""
-    env = _env()
-    spec = env.unwrapped.control_spec()
-    obs, _ = env.reset(seed=0)
-    inp = spec.decoder.decode(obs, 8)
-    ref = MPC(spec, forms.DCBF(0.1), 8, backend=REFERENCE_BACKEND)
-    x, sol = inp.x0.copy(), None
-    for _ in range(3):
-        sol = ref.solve(x, inp.x_ref, inp.barrier_params, warm_start=sol)
-        x = spec.system.step(x, sol.u0)
-    mpc = MPC(spec, forms.DCBF(0.1), 8, backend="sqp-qrqp-c")
-    if not mpc.wait_for_codegen():
-        pytest.skip(f"no generated solver: {mpc.backend_impl}")
-    sol = None
+    # without an exact Hessian there is nothing for first_hessian to change: no warning
+    seen.clear()
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        for _ in range(4):
-            sol = mpc.solve(x, inp.x_ref, inp.barrier_params, warm_start=sol)
-            assert sol.success and sol.fallback_backend is None
-            x = spec.system.step(x, sol.u0)
-    assert mpc.backend_impl == "generated"
-
-
-def test_mpc_keeps_its_sqp_changes_when_pickled_and_skips_first_hessian_without_one(monkeypatch):
-    from ocbf_gym import sqp_source
-
-    spec = _env().unwrapped.control_spec()
-    monkeypatch.setattr(sqp_source, "SQP_CHANGES", ())
-    plain = MPC(spec, forms.DCBF(0.1), 4, backend="sqp-qrqp")
-    monkeypatch.setattr(sqp_source, "SQP_CHANGES", ("first_hessian",))
-    assert pickle.loads(pickle.dumps(plain))._sqp_changes == ()
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # no "change skipped": there is no exact Hessian
         MPC(
-            spec,
+            _env().unwrapped.control_spec(),
             forms.DCBF(0.1),
             4,
-            backend="sqp-qrqp-c",
-            solver_options={"hessian_approximation": "limited-memory"},
+            settings=MPCSettings(
+                backend="sqp-qrqp-c", solver_options={"hessian_approximation": "limited-memory"}
+            ),
         )
-
-
-def test_a_library_deleted_before_it_is_loaded_leaves_the_mpc_interpreted(tmp_path, monkeypatch):
-    """Found in review: a library pruned (or `ocbf-gym cache --clear`ed) between its compile
-    and its MPC's next solve made MPC.solve raise."""
-    import ocbf_gym.mpc as mpc_module
-
-    monkeypatch.setenv("OCBF_GYM_CACHE", str(tmp_path))
-    env = _env()
-    spec = env.unwrapped.control_spec()
-    obs, _ = env.reset(seed=0)
-    inp = spec.decoder.decode(obs, 3)
-    mpc = MPC(spec, forms.DCBF(0.1), 3, backend="sqp-qrqp-c")
-    if mpc._codegen_src is None:
-        pytest.skip(f"no generated solver: {mpc.backend_impl}")
-    for _ in range(mpc_module.COMPILE_AFTER):
-        assert mpc.solve(inp.x0, inp.x_ref, inp.barrier_params).success
-    job = mpc._compile_job
-    assert job is not None and job.done.wait(120) and job.error is None
-    job.src.lib.unlink()  # e.g. another shell ran `ocbf-gym cache --clear`
-    with pytest.warns(RuntimeWarning, match="cannot load the generated solver"):
-        sol = mpc.solve(inp.x0, inp.x_ref, inp.barrier_params)
-    assert sol.success and mpc.backend_impl.startswith("interpreted")
+    assert seen and b"ocbf_gym: first QP" not in seen[0]

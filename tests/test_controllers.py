@@ -96,21 +96,19 @@ def test_predict_validates_episode_start_and_resets_the_backoff():
         ctrl.predict(np.stack([obs, obs]), episode_start=[True])
     with pytest.raises(ValueError, match="observation must be"):
         ctrl.predict(np.float64(1.0))
-    ctrl.mpc._run_fast = lambda buf, w0: (False, "planted failure", -1)  # always rejected
+    ctrl.mpc._fast.run = lambda w0: (False, "planted failure", -1)  # always rejected
     ctrl.predict(obs[None], episode_start=[True])  # rejected: the next solve would be skipped
     ctrl.predict(obs[None], episode_start=[True])  # a new episode: tries the fast path again
     assert ctrl.last_solution.primary_status != SKIPPED
 
 
-def test_shared_mpc_takes_no_conflicting_arguments():
+def test_a_filter_around_an_existing_mpc_takes_that_mpc_whole():
+    from ocbf_gym.controllers import SafetyFilterController
     from ocbf_gym.mpc import MPC
-    from ocbf_gym.objectives import FilterObjective
-    from ocbf_gym.safety import SafetyFilterController
 
     spec = DoubleIntegratorEnv().control_spec()
-    mpc = MPC(spec, "dcbf", 1, objective=FilterObjective())
-    SafetyFilterController(spec, mpc=mpc, intervention_tol=1e-2)  # fine
-    with pytest.raises(ValueError, match="form, horizon, backend"):
-        SafetyFilterController(spec, "gocbf", 8, backend="fatrop", mpc=mpc)
+    mpc = MPC.filter(spec, "gocbf", 4)
+    ctrl = SafetyFilterController.from_mpc(spec, mpc, intervention_tol=1e-2)
+    assert ctrl.mpc is mpc and ctrl.form == mpc.form and ctrl.horizon == 4
     with pytest.raises(TypeError, match="FilterObjective"):
-        SafetyFilterController(spec, mpc=MPC(spec, "dcbf", 1))
+        SafetyFilterController.from_mpc(spec, MPC(spec, "dcbf", 1))

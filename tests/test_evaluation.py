@@ -428,9 +428,11 @@ def test_resumed_sweep_with_other_settings_is_an_error(tmp_path):
 def test_infeasible_steps_count_a_step_once_behind_a_filter():
     """An MPC policy behind a safety filter: a step where both solves fail counts once."""
     env = gym.make(ENV_ID)
-    opts = {"ipopt.max_iter": 1}
-    fenv = SafetyFilter(env, form="dcbf", horizon=4, backend="ipopt", solver_options=opts)
-    ctrl = MPCController.from_env(env, horizon=4, form="dcbf", backend="ipopt", solver_options=opts)
+    from ocbf_gym.mpc import MPCSettings
+
+    settings = MPCSettings(backend="ipopt", solver_options={"ipopt.max_iter": 1})
+    fenv = SafetyFilter(env, form="dcbf", horizon=4, settings=settings)
+    ctrl = MPCController.from_env(env, horizon=4, form="dcbf", settings=settings)
     rec = evaluate(fenv, ctrl, seeds=[0], max_steps=10).records[0]
     assert rec.time == 10 and 0 < rec.infeasible_steps <= 10
 

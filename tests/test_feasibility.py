@@ -1,4 +1,4 @@
-"""Feasibility maps (ocbf_gym.analysis) and the Fig. 7 claims on a coarse grid.
+"""Feasibility maps (ocbf_gym.feasibility) and the Fig. 7 claims on a coarse grid.
 
 The claims of Sec. 5.2 (1) / Fig. 7 tested here on the 5 x 5 x 5 version of the Fig. 7 grid
 (the full 11 x 11 x 11 one is in ``ocbf-gym reproduce feasibility`` and
@@ -18,7 +18,10 @@ import numpy as np
 import pytest
 
 from ocbf_gym import forms
-from ocbf_gym.analysis import (
+from ocbf_gym.envs.double_integrator import DoubleIntegratorEnv
+from ocbf_gym.envs.triple_integrator import TripleIntegratorEnv
+from ocbf_gym.experiments import feasibility as fig7
+from ocbf_gym.feasibility import (
     FAILED,
     FEASIBLE,
     INFEASIBLE,
@@ -28,9 +31,7 @@ from ocbf_gym.analysis import (
     feasibility_maps,
     grid_points,
 )
-from ocbf_gym.envs.double_integrator import DoubleIntegratorEnv
-from ocbf_gym.envs.triple_integrator import TripleIntegratorEnv
-from ocbf_gym.experiments import feasibility as fig7
+from ocbf_gym.mpc import MPCSettings
 
 GAMMAS = fig7.GAMMAS
 
@@ -97,8 +98,8 @@ def test_iteration_limit_is_a_failure_not_infeasibility(spec):
         forms.DCBF(0.05),
         fig7.fig7_grid(3),
         8,
-        backend="ipopt",  # the iteration limit of the reference solver, whatever the default
-        solver_options={"ipopt.max_iter": 1},
+        # the iteration limit of the reference solver, whatever the default
+        settings=MPCSettings(backend="ipopt", solver_options={"ipopt.max_iter": 1}),
         executor="serial",
         progress=False,
     )

@@ -7,6 +7,7 @@ import pytest
 
 from ocbf_gym import MPC, forms
 from ocbf_gym.envs.double_integrator import DoubleIntegratorEnv
+from ocbf_gym.mpc import DEFAULT_BACKEND, MPCSettings
 
 OBSTACLE = np.array([[-2.0, -2.25, 1.5]])
 
@@ -112,7 +113,7 @@ def test_infeasible_problem_is_data_not_an_exception(spec):
 
 
 def test_iteration_limit_is_reported(spec):
-    mpc = MPC(spec, forms.DCBF(0.1), 8, solver_options={"ipopt.max_iter": 1})
+    mpc = MPC(spec, forms.DCBF(0.1), 8, settings=MPCSettings(solver_options={"ipopt.max_iter": 1}))
     sol = mpc.solve([-5.0, -5.0, 0.0, 0.0], np.zeros(4), OBSTACLE)
     assert not sol.success
     assert sol.status == "Maximum_Iterations_Exceeded"
@@ -141,10 +142,14 @@ def test_warm_start_gives_the_same_answer(spec):
         ({"horizon": float("nan")}, "horizon"),
         ({"horizon": None}, "horizon"),
         ({"horizon": True}, "horizon"),
+        ({"horizon": 10_000}, "horizon must be an integer <= 1000"),  # not a dense Hessian
         ({"backoff_max": -1}, "backoff_max"),
         ({"backoff_max": float("inf")}, "backoff_max"),
         ({"check_tol": float("inf")}, "check_tol"),  # would switch the check off
         ({"check_tol": "1e-6"}, "check_tol"),
+        ({"kkt_tol": 0.0}, "kkt_tol"),
+        ({"tail_weight": -1.0}, "tail_weight"),
+        ({"codegen_changes": ("fast",)}, "codegen_changes"),
         # option typos are named at construction, not discovered inside a step
         ({"backend": "sqp-qrqp", "solver_options": {"max_itr": 5}}, "unknown option 'max_itr'"),
         (
@@ -152,12 +157,34 @@ def test_warm_start_gives_the_same_answer(spec):
             "unknown IPOPT option 'max_itr'",
         ),
         ({"backend": "ipopt", "solver_options": {"ipopt.max_itr": 5}}, "unknown IPOPT option"),
+        # an iteration cap CasADi accepts but that makes every fast solve fall back
+        ({"backend": "sqp-qrqp", "solver_options": {"max_iter": -5}}, r"max_iter'\] must be"),
+        ({"solver_options": {"qpsol_options": {"max_iter": 0}}}, "max_iter"),
+        ({"solver_options": {"ipopt.tol": -1e-8}}, "ipopt.tol"),
+        ({"solver_options": {"max_iter": 2.5}}, "max_iter"),
     ],
 )
 def test_bad_construction_raises(spec, kwargs, match):
     kwargs = {"form": "dcbf", "horizon": 8, **kwargs}
+    form, horizon = kwargs.pop("form"), kwargs.pop("horizon")
+    backend = kwargs.pop("backend", None)
     with pytest.raises(ValueError, match=match):
-        MPC(spec, kwargs.pop("form"), kwargs.pop("horizon"), **kwargs)
+        MPC(spec, form, horizon, backend=backend, settings=MPCSettings(**kwargs))
+
+
+def test_settings_pass_whole_and_backend_shorthand_does_not_contradict(spec):
+    s = MPCSettings(backend="sqp-qrqp", check_tol=1e-7, solver_options={"max_iter": 7})
+    mpc = MPC(spec, "dcbf", 2, settings=s)
+    assert mpc.settings == s and mpc.backend == "sqp-qrqp"
+    assert MPC(spec, "dcbf", 2, backend="ipopt").settings.backend == "ipopt"
+    with pytest.raises(ValueError, match="contradicts settings"):
+        MPC(spec, "dcbf", 2, settings=s, backend="ipopt")
+    assert MPCSettings.from_dict(s.to_dict()) == s
+    with pytest.raises(TypeError, match="settings must be an MPCSettings"):
+        MPC(spec, "dcbf", 2, settings="fast")
+    # IPOPT's own options without a backend ask for IPOPT
+    assert MPCSettings(solver_options={"ipopt.tol": 1e-9}).resolved_backend == "ipopt"
+    assert MPCSettings().resolved_backend == DEFAULT_BACKEND
 
 
 def test_bad_solve_inputs_raise(spec):
@@ -169,7 +196,7 @@ def test_bad_solve_inputs_raise(spec):
     with pytest.raises(ValueError, match="barrier_params"):
         mpc.solve([0.0, 0, 0, 0], None, [[1.0, 2.0]])
     with pytest.raises(ValueError, match="warm_start must be a finite array"):
-        mpc.solve([0.0, 0, 0, 0], None, OBSTACLE, warm_start=np.full(mpc._n_w, np.nan))
+        mpc.solve([0.0, 0, 0, 0], None, OBSTACLE, warm_start=np.full(mpc.transcription.n_w, np.nan))
     sol = mpc.solve([-1.0, 0, 0, 0], None, OBSTACLE)
     for steps in (-1, 1.5, True):  # a negative shift would wrap around to the plan's end
         with pytest.raises(ValueError, match="steps must be an integer >= 0"):
@@ -203,12 +230,13 @@ def test_mpc_pickles(spec):
 
 
 def test_cold_retry_solves_a_failed_warm_start_again_from_the_cold_guess(spec):
-    """MPC(cold_retry=True): a failed warm-started solve is solved again from initial_guess."""
+    """cold_retry: a failed warm-started solve is solved again from initial_guess."""
     import dataclasses
 
     x0 = np.array([-5.0, -5.0, 0.0, 0.0])
     for cold_retry in (True, False):
-        mpc = MPC(spec, forms.DCBF(0.1), 4, backend="ipopt", cold_retry=cold_retry)
+        settings = MPCSettings(backend="ipopt", cold_retry=cold_retry)
+        mpc = MPC(spec, forms.DCBF(0.1), 4, settings=settings)
         first = mpc.solve(x0, np.zeros(4), OBSTACLE)
         assert first.success
         calls, real = [], mpc._solve_numeric
@@ -231,6 +259,7 @@ def test_cold_retry_solves_a_failed_warm_start_again_from_the_cold_guess(spec):
         calls.clear()
         cold = mpc.solve(x0, np.zeros(4), OBSTACLE)  # no warm start: nothing to retry
         assert len(calls) == 1 and not cold.success
-    assert pickle.loads(pickle.dumps(MPC(spec, "dcbf", 2, cold_retry=True))).cold_retry
-    with pytest.raises(TypeError, match="cold_retry must be a bool"):
-        MPC(spec, "dcbf", 2, cold_retry="yes")
+    retry = MPC(spec, "dcbf", 2, settings=MPCSettings(cold_retry=True))
+    assert pickle.loads(pickle.dumps(retry)).settings.cold_retry
+    with pytest.raises(TypeError, match="cold_retry must be True or False"):
+        MPCSettings(cold_retry="yes")

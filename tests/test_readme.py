@@ -16,7 +16,7 @@ README = Path(__file__).resolve().parents[1] / "README.md"
 
 #: first line of a block -> replacements (old, new) that make it fast; each ``old`` must occur
 CUTS: dict[str, list[tuple[str, str]]] = {
-    "from ocbf_gym.analysis": [
+    "from ocbf_gym.feasibility": [
         (
             "np.linspace(-2, 0, 11), np.linspace(0, 2, 11), np.linspace(0, 2, 11)",
             "np.linspace(-2, 0, 3), np.linspace(0, 2, 3), np.linspace(0, 2, 2)",

@@ -15,8 +15,7 @@ from pettingzoo import ParallelEnv
 import ocbf_gym  # noqa: F401  (registers the environments)
 from ocbf_gym import forms
 from ocbf_gym.barriers import CircleObstacle
-from ocbf_gym.controllers import spec_of
-from ocbf_gym.safety import SafetyFilterController
+from ocbf_gym.controllers import SafetyFilterController, spec_of
 from ocbf_gym.spec import Brake, ControlSpec, MPCInputs, ObservationDecoder, QuadraticCost
 from ocbf_gym.systems import DoubleIntegrator2D
 from ocbf_gym.wrappers import METRIC_KEYS, ParallelSafetyFilter, SafetyFilter, SafetyMetrics
@@ -101,7 +100,9 @@ def test_conservative_ocbf_filter_trades_correction_for_low_gamma():
 
 
 def test_filter_corrects_and_reports():
-    env = SafetyFilter(gym.make(ENV_ID), form=forms.GOCBF(s0=1.0, weight=1e2), horizon=8)
+    env = SafetyFilter(
+        gym.make(ENV_ID), form=forms.GOCBF(s0=1.0, weight=1e2), horizon=8, report_timing=True
+    )
     obs, _ = env.reset(seed=0)
     interventions = 0
     for _ in range(40):
@@ -124,6 +125,7 @@ def test_filter_corrects_and_reports():
         assert s["S"].shape == (1, 8) and s["gamma"] is None and s["omega"] is None
         assert s["h"].shape == (1, 9)
         assert s["solve_time"] > 0
+        assert s["solve_time"] == env.last_result.solution.solve_time
         assert s["correction"] == pytest.approx(
             np.linalg.norm(s["applied"] - np.clip(s["proposed"], -1, 1))
         )
@@ -257,9 +259,10 @@ def test_check_env_and_pickle():
     env = SafetyFilter(gym.make(ENV_ID, **EPISODE_KW), form="gocbf", horizon=4)
     sb3_check_env(env, warn=False)
     sb3_check_env(SafetyFilter(gym.make(ENV_ID), observe_intervention=True), warn=False)
-    # Gymnasium's checker compares the infos of two same-seed runs exactly: no wall times
+    # Gymnasium's checker compares the infos of two same-seed runs exactly: by default there
+    # is no wall time in them
     for kw in ({}, {"observe_intervention": True}):
-        quiet = SafetyFilter(gym.make(ENV_ID).unwrapped, "gocbf", 4, report_timing=False, **kw)
+        quiet = SafetyFilter(gym.make(ENV_ID).unwrapped, "gocbf", 4, **kw)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # its notes on the unbounded observation box
             check_env(quiet, skip_render_check=True)

@@ -147,6 +147,9 @@ def run_episode(
     path = 0.0 if has_pos else float("nan")
     min_h = _min_h(info)
     collision = bool(info.get("cost", 0.0) > 0)
+    from ..wrappers.safety_filter import filter_below
+
+    flt = filter_below(env)
     solve_times: list[float] = []
     infeasible = interventions = 0
     ret = 0.0
@@ -166,7 +169,9 @@ def run_episode(
         ret += float(reward)
         safety = info.get("safety")
         if isinstance(safety, Mapping):
-            if "solve_time" in safety:
+            if flt is not None and flt.last_result is not None:
+                solve_times.append(float(flt.last_result.solution.solve_time))
+            elif "solve_time" in safety:
                 solve_times.append(float(safety["solve_time"]))
             failed = failed or bool(safety.get("infeasible", False))
             interventions += int(bool(safety.get("intervened", False)))

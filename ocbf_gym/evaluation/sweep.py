@@ -167,13 +167,14 @@ class Method:
         if self.policy == "random":
             return env, RandomPolicy(env.action_space)
         from ..controllers import MPCController
+        from ..mpc import MPCSettings
 
         ctrl = MPCController.from_env(
             env,
             horizon=self.horizon,
             form=_forms.make(self.form, **dict(self.form_kwargs)),
             fallback=self.fallback,
-            solver_options=dict(self.solver_options) or None,
+            settings=MPCSettings(solver_options=dict(self.solver_options)),
             backend=self.backend,
         )
         return env, ctrl

@@ -2,7 +2,7 @@
 
 For every initial state of the grid -2 <= x <= 0, 0 <= v <= 2, 0 <= a <= 2 (11 points per
 axis, 1,331 states; ``quick=True``: 5 per axis) the first MPC step is solved once (cold start)
-and classified feasible / infeasible / failed / unsafe by :func:`ocbf_gym.analysis.
+and classified feasible / infeasible / failed / unsafe by :func:`ocbf_gym.feasibility.
 feasibility_maps`.  Set-up (``TripleIntegrator-v0``'s ``control_spec()``, i.e. ref. [4]'s
 numbers): dt = 0.1 s, |u| <= 1, Q = 10 I3, R = 1, P = 10 I3, N = 8, goal the origin (Eq. 23),
 h = x^2 + v^2 + a^2 - 1 (the paper's barrier).
@@ -51,7 +51,9 @@ from pathlib import Path
 import numpy as np
 
 from .. import forms
-from ..analysis import (
+from ..envs.triple_integrator import START_BOX, TripleIntegratorEnv
+from ..executors import default_jobs
+from ..feasibility import (
     FAILED,
     FEASIBLE,
     INFEASIBLE,
@@ -61,8 +63,6 @@ from ..analysis import (
     feasibility_maps,
     grid_points,
 )
-from ..envs.triple_integrator import START_BOX, TripleIntegratorEnv
-from ..executors import default_jobs
 
 __all__ = ["GAMMAS", "HORIZON", "OCBF_WEIGHT", "OMEGA_WEIGHT", "methods", "run"]
 
@@ -112,7 +112,7 @@ def compute(
         n: grid points per axis.
         barrier: ``"ball"`` (the paper's h, Fig. 7) or ``"half-space"`` (ref. [4]'s h = -x).
         backend: MPC backend (None: the default of :mod:`ocbf_gym.mpc`).
-        jobs, executor, progress: see :func:`ocbf_gym.analysis.feasibility_maps`.
+        jobs, executor, progress: see :func:`ocbf_gym.feasibility.feasibility_maps`.
     """
     spec = TripleIntegratorEnv(barrier=barrier).control_spec()
     t0 = time.perf_counter()

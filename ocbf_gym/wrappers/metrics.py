@@ -33,6 +33,7 @@ def episode_summary(
     safety: list[dict[str, Any]],
     h_min: list[float],
     success: bool,
+    solve_times: list[float] | None = None,
 ) -> dict[str, float]:
     """Aggregate one episode's per-step records into the :data:`METRIC_KEYS` values.
 
@@ -41,18 +42,22 @@ def episode_summary(
         safety: ``info["safety"]`` of every step (empty without a filter).
         h_min: smallest barrier value of every step (``info["h_min"]`` or ``min(info["h"])``).
         success: whether the episode ended at the goal.
+        solve_times: the filter's solve time [s] of every step (None: read ``solve_time``
+            from ``safety``, where a filter with ``report_timing=True`` puts it).
 
     Returns:
         ``violations`` (steps with cost > 0), ``interventions`` (corrected steps),
         ``intervention_rate`` (their fraction of the steps), ``mean_correction`` (mean
         ``||u_applied - u_proposed||`` over all steps), ``fallbacks`` (steps with a fallback
         action), ``infeasible`` (failed solves), ``solve_time_mean``/``_p95``/``_max`` [s]
-        (NaN without a filter or with ``report_timing=False``), ``min_h`` (smallest barrier
+        (NaN without a filter), ``min_h`` (smallest barrier
         value, +inf if none),
         ``is_success`` (SB3's name for success, read by its ``EvalCallback``).
     """
     n = max(len(costs), 1)
-    times = np.array([s["solve_time"] for s in safety if "solve_time" in s], dtype=float)
+    if solve_times is None:
+        solve_times = [s["solve_time"] for s in safety if "solve_time" in s]
+    times = np.asarray(solve_times, dtype=float)
     return {
         "violations": int(sum(c > 0 for c in costs)),
         "interventions": int(sum(bool(s["intervened"]) for s in safety)),
@@ -88,6 +93,9 @@ class SafetyMetrics(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def __init__(self, env: gym.Env) -> None:
         gym.utils.RecordConstructorArgs.__init__(self)
         gym.Wrapper.__init__(self, env)
+        from .safety_filter import filter_below
+
+        self._filter = filter_below(env)
         self.episodes: list[dict[str, float]] = []
         self._clear()
 
@@ -95,6 +103,7 @@ class SafetyMetrics(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._costs: list[float] = []
         self._safety: list[dict[str, Any]] = []
         self._hmin: list[float] = []
+        self._times: list[float] = []
         self._return = 0.0
         self._t0 = time.perf_counter()
 
@@ -108,13 +117,17 @@ class SafetyMetrics(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._costs.append(float(info.get("cost", 0.0)))
         if "safety" in info:
             self._safety.append(info["safety"])
+            result = getattr(self._filter, "last_result", None)
+            if result is not None:
+                self._times.append(float(result.solution.solve_time))
         if "h_min" in info:
             self._hmin.append(float(info["h_min"]))
         elif "h" in info and np.size(info["h"]):
             self._hmin.append(float(np.min(info["h"])))
         if terminated or truncated:
             success = bool(info.get("is_success", info.get("goal_reached", False)))
-            summary = episode_summary(self._costs, self._safety, self._hmin, success)
+            times = self._times if self._filter is not None else None
+            summary = episode_summary(self._costs, self._safety, self._hmin, success, times)
             episode = {
                 "r": self._return,
                 "l": len(self._costs),

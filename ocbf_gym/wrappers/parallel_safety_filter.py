@@ -10,10 +10,9 @@ from pettingzoo.utils.env import ParallelEnv
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 from ..checks import as_real
+from ..controllers import FilterResult, SafetyFilterController
 from ..forms import CBFForm
-from ..mpc import MPC
-from ..objectives import FilterObjective
-from ..safety import FilterResult, SafetyFilterController
+from ..mpc import MPC, MPCSettings
 from ..spec import ControlSpec
 from .safety_filter import check_action_bounds
 
@@ -29,7 +28,7 @@ class ParallelSafetyFilter(BaseParallelWrapper):
     radius) whose parameters at every step of the horizon are their *predicted* positions.
 
     **Decentralized**: each agent solves its own filter problem
-    (:class:`~ocbf_gym.safety.SafetyFilterController`) from its own observation only, treating
+    (:class:`~ocbf_gym.controllers.SafetyFilterController`) from its own observation only, treating
     the others as moving obstacles that follow the prediction its decoder returns; it does not
     know the others' proposed or filtered actions.  The prediction is the environment's choice
     (the decoder's): ``unicycle_swarm_v0`` holds each neighbour's last applied input
@@ -46,7 +45,7 @@ class ParallelSafetyFilter(BaseParallelWrapper):
     own warm start and fallback plan.
 
     ``infos[agent]["safety"]`` holds what :class:`~ocbf_gym.wrappers.SafetyFilter` reports
-    (:meth:`~ocbf_gym.safety.FilterResult.as_info`).  Fallbacks are those of the single-agent
+    (:meth:`~ocbf_gym.controllers.FilterResult.as_info`).  Fallbacks are those of the single-agent
     filter; ``step`` never raises on a solver failure.  An action for an agent not in
     ``possible_agents`` raises ``ValueError``, as ``unicycle_swarm_v0`` does.
 
@@ -61,11 +60,11 @@ class ParallelSafetyFilter(BaseParallelWrapper):
             spaces in physical units, with the spec's input bounds.
         form: CBF form or its name (default ``"dcbf"``).
         horizon: N >= 1.
-        backend: MPC backend (None: the default).
+        backend: MPC backend (None: the default), shorthand for ``settings.backend``.
+        settings: how the MPC is solved (:class:`~ocbf_gym.mpc.MPCSettings`).
         intervention_penalty: c >= 0; ``c * correction`` is subtracted from the agent's reward
             on a corrected step (off by default).
-        intervention_tol, tail_weight, solver_options, mpc_kwargs: as in
-            :class:`~ocbf_gym.wrappers.SafetyFilter`.
+        intervention_tol, report_timing: as in :class:`~ocbf_gym.wrappers.SafetyFilter`.
 
     Raises:
         TypeError: if the env is not a ``ParallelEnv``, has no ``control_spec(agent)``, or an
@@ -82,11 +81,10 @@ class ParallelSafetyFilter(BaseParallelWrapper):
         horizon: int = 1,
         *,
         backend: str | None = None,
+        settings: MPCSettings | None = None,
         intervention_penalty: float = 0.0,
         intervention_tol: float = 1e-3,
-        tail_weight: float = 1e-3,
-        solver_options: dict[str, Any] | None = None,
-        **mpc_kwargs: Any,
+        report_timing: bool = False,
     ) -> None:
         if not isinstance(env, ParallelEnv):
             raise TypeError(f"ParallelSafetyFilter needs a PettingZoo ParallelEnv, got {env!r}")
@@ -103,6 +101,10 @@ class ParallelSafetyFilter(BaseParallelWrapper):
                 f"intervention_penalty must be finite and >= 0, got {intervention_penalty!r}"
             )
         self.intervention_penalty = float(intervention_penalty)
+        if not isinstance(report_timing, (bool, np.bool_)):
+            raise TypeError(f"report_timing must be True or False, got {report_timing!r}")
+        self.report_timing = bool(report_timing)
+        settings = MPCSettings.coerce(settings).with_backend(backend)
         self._mpcs: dict[int, tuple[ControlSpec, MPC]] = {}
         self._controllers: dict[Any, SafetyFilterController] = {}
         for agent in env.possible_agents:
@@ -133,18 +135,9 @@ class ParallelSafetyFilter(BaseParallelWrapper):
                     )
             key = id(spec)
             if key not in self._mpcs:  # keep the spec alive so its id stays unique
-                mpc = MPC(
-                    spec,
-                    form,
-                    horizon,
-                    objective=FilterObjective(tail_weight=tail_weight),
-                    backend=backend,
-                    solver_options=solver_options,
-                    **mpc_kwargs,
-                )
-                self._mpcs[key] = (spec, mpc)
-            self._controllers[agent] = SafetyFilterController(
-                spec, mpc=self._mpcs[key][1], intervention_tol=intervention_tol
+                self._mpcs[key] = (spec, MPC.filter(spec, form, horizon, settings=settings))
+            self._controllers[agent] = SafetyFilterController.from_mpc(
+                spec, self._mpcs[key][1], intervention_tol=intervention_tol
             )
         self._obs: dict[Any, np.ndarray] = {}
         self.last_results: dict[Any, FilterResult] = {}
@@ -199,7 +192,7 @@ class ParallelSafetyFilter(BaseParallelWrapper):
         infos = {agent: dict(info) for agent, info in infos.items()}
         for agent, result in self.last_results.items():
             if agent in infos:
-                infos[agent]["safety"] = result.as_info()
+                infos[agent]["safety"] = result.as_info(timing=self.report_timing)
             if self.intervention_penalty > 0 and result.intervened and agent in rewards:
                 rewards[agent] = float(rewards[agent]) - self.intervention_penalty * (
                     result.correction

@@ -9,12 +9,12 @@ import numpy as np
 from gymnasium import spaces
 
 from ..checks import as_real
-from ..controllers import spec_of
+from ..controllers import FilterResult, SafetyFilterController
 from ..forms import CBFForm
-from ..safety import FilterResult, SafetyFilterController
-from ..spec import ControlSpec
+from ..mpc import MPCSettings
+from ..spec import ControlSpec, spec_of
 
-__all__ = ["PENALTY_TYPES", "SafetyFilter", "check_unwrapped_io"]
+__all__ = ["PENALTY_TYPES", "SafetyFilter", "check_unwrapped_io", "filter_below"]
 
 #: Accepted values of ``SafetyFilter(penalty_type=...)``.
 PENALTY_TYPES = ("correction", "indicator")
@@ -78,13 +78,13 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
 
         min ||u_0 - u_ref||^2 + rho sum_{k>=1} ||u_k||^2   s.t. dynamics, bounds, CBF form rows
 
-    (:class:`~ocbf_gym.safety.SafetyFilterController`; horizon 1 with ``DCBF`` is the CBF-QP of
-    Eq. 6) and applies u_0.
+    (:class:`~ocbf_gym.controllers.SafetyFilterController`; horizon 1 with ``DCBF`` is the
+    CBF-QP of Eq. 6) and applies u_0.
 
     ``info["safety"]`` of every step holds the proposed and applied action, ``intervened``,
-    ``correction``, the solver ``status``/``success``/``solve_time``, the form's variables
+    ``correction``, the solver ``status``/``success``, the form's variables
     (``gamma``/``S``/``omega``, (n_barriers, N) or None), ``h`` along the plan, and ``fallback``
-    (see :meth:`~ocbf_gym.safety.FilterResult.as_info`).
+    (see :meth:`~ocbf_gym.controllers.FilterResult.as_info`).
 
     **Fallback**: on a failed solve, the next input of the last successful plan while it lasts,
     then the spec's backup action (braking for the double integrator); reported in
@@ -96,7 +96,9 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
             spec, with the spec's input bounds (put ``RescaleAction`` *outside* the filter).
         form: CBF form or its name (default ``"dcbf"``, gamma = 0.1).
         horizon: filter horizon N >= 1.
-        backend: MPC backend (None: the default).
+        backend: MPC backend (None: the default), shorthand for ``settings.backend``.
+        settings: how the MPC is solved (:class:`~ocbf_gym.mpc.MPCSettings`: backend, solver
+            options, tolerances, the filter cost's ``tail_weight``).
         intervention_penalty: coefficient c >= 0 of a penalty subtracted from the reward,
             ``c * correction`` (``penalty_type="correction"``) or ``c`` per corrected step
             (``"indicator"``).  0 (off) by default.
@@ -105,18 +107,17 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
             previous step to the observation (zeros after reset).  The observation is then no
             longer what ``control_spec().decoder`` reads; the filter keeps the base one.
         intervention_tol: a step counts as an intervention when some input moved by more than
-            this fraction of its range (default 1e-3; see :mod:`ocbf_gym.safety`).
-        report_timing: put ``solve_time`` [s] into ``info["safety"]`` (default).  Wall time is
-            not reproducible, so Gymnasium's ``check_env`` (which compares the infos of two
-            runs with the same seed) needs ``report_timing=False``; everything else in the
-            info is deterministic.
-        tail_weight: rho of the filter objective.
-        solver_options, mpc_kwargs: passed to :class:`~ocbf_gym.mpc.MPC`.
+            this fraction of its range (default 1e-3; see
+            :mod:`ocbf_gym.controllers.safety_filter`).
+        report_timing: also put the solver's wall time ``solve_time`` [s] into
+            ``info["safety"]`` (off by default: wall time differs between two runs with the
+            same seed, and everything else in the info is deterministic, as Gymnasium's
+            ``check_env`` requires; ``last_result.solution.solve_time`` always has it).
 
     Attributes:
-        controller: the :class:`~ocbf_gym.safety.SafetyFilterController` (its ``spec`` is the
-            env's ControlSpec, its ``mpc`` the compiled problem).
-        last_result: the :class:`~ocbf_gym.safety.FilterResult` of the latest step.
+        controller: the :class:`~ocbf_gym.controllers.SafetyFilterController` (its ``spec`` is
+            the env's ControlSpec, its ``mpc`` the compiled problem).
+        last_result: the :class:`~ocbf_gym.controllers.FilterResult` of the latest step.
 
     Raises:
         TypeError: if the action space is not a ``Box`` or the env has no ``control_spec()``.
@@ -132,28 +133,24 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         horizon: int = 1,
         *,
         backend: str | None = None,
+        settings: MPCSettings | None = None,
         intervention_penalty: float = 0.0,
         penalty_type: str = "correction",
         observe_intervention: bool = False,
         intervention_tol: float = 1e-3,
-        report_timing: bool = True,
-        tail_weight: float = 1e-3,
-        solver_options: dict[str, Any] | None = None,
-        **mpc_kwargs: Any,
+        report_timing: bool = False,
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(
             self,
             form=form,
             horizon=horizon,
             backend=backend,
+            settings=settings,
             intervention_penalty=intervention_penalty,
             penalty_type=penalty_type,
             observe_intervention=observe_intervention,
             intervention_tol=intervention_tol,
             report_timing=report_timing,
-            tail_weight=tail_weight,
-            solver_options=solver_options,
-            **mpc_kwargs,
         )
         gym.ActionWrapper.__init__(self, env)
         if not isinstance(env.action_space, spaces.Box):
@@ -176,15 +173,19 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
             )
         if penalty_type not in PENALTY_TYPES:
             raise ValueError(f"penalty_type {penalty_type!r} not in {PENALTY_TYPES}")
+        for flag, value in (
+            ("observe_intervention", observe_intervention),
+            ("report_timing", report_timing),
+        ):
+            if not isinstance(value, (bool, np.bool_)):
+                raise TypeError(f"{flag} must be True or False, got {value!r}")
         self.controller = SafetyFilterController(
             spec,
             form,
             horizon,
             backend=backend,
-            tail_weight=tail_weight,
+            settings=settings,
             intervention_tol=intervention_tol,
-            solver_options=solver_options,
-            **mpc_kwargs,
         )
         self.intervention_penalty = float(intervention_penalty)
         self.penalty_type = penalty_type
@@ -237,10 +238,22 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         result = self.last_result
         self._obs = obs
         info = dict(info)
-        info["safety"] = result.as_info()
-        if not self.report_timing:
-            del info["safety"]["solve_time"]
+        info["safety"] = result.as_info(timing=self.report_timing)
         if self.intervention_penalty > 0 and result.intervened:
             amount = result.correction if self.penalty_type == "correction" else 1.0
             reward = float(reward) - self.intervention_penalty * amount
         return self._augment(obs, result), reward, terminated, truncated, info
+
+
+def filter_below(env: Any) -> SafetyFilter | None:
+    """The outermost :class:`SafetyFilter` in ``env``'s wrapper chain, or None.
+
+    Wrappers outside a filter read its :attr:`SafetyFilter.last_result` through this (e.g. the
+    solver's wall time, which ``info`` leaves out by default).
+    """
+    e = env
+    while isinstance(e, gym.Wrapper):
+        if isinstance(e, SafetyFilter):
+            return e
+        e = e.env
+    return None

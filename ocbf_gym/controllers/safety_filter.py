@@ -36,14 +36,33 @@ from typing import Any
 
 import numpy as np
 
-from .checks import as_real
-from .controllers import PlanMemory
-from .forms import CBFForm
-from .mpc import MPC, MPCSolution
-from .objectives import FilterObjective
-from .spec import ControlSpec
+from ..checks import as_real
+from ..forms import CBFForm
+from ..mpc import MPC, MPCSettings, MPCSolution
+from ..objectives import FilterObjective, StageTerm
+from ..spec import ControlSpec
+from .plan import PlanMemory
 
-__all__ = ["FilterResult", "SafetyFilterController"]
+__all__ = ["FilterResult", "SafetyFilterController", "as_proposed_action"]
+
+
+def as_proposed_action(proposed: Any, n_u: int) -> np.ndarray:
+    """A proposed action as a float64 vector of n_u finite real numbers.
+
+    Raises:
+        ValueError: for anything else (a dict, an object or complex array, a wrong size, NaN),
+            naming the value: a malformed proposal is a caller's bug, not a solver failure.
+    """
+    arr = np.asarray(proposed) if not isinstance(proposed, (dict, str, bytes)) else None
+    if arr is None or arr.dtype.kind not in "biuf":
+        raise ValueError(
+            f"proposed action must be {n_u} real numbers (an array of shape ({n_u},)), "
+            f"got {proposed!r}"
+        )
+    u = arr.astype(float).ravel()
+    if u.shape != (n_u,) or not np.all(np.isfinite(u)):
+        raise ValueError(f"proposed action must be {n_u} finite numbers, got {proposed!r}")
+    return u
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,18 +87,20 @@ class FilterResult:
     fallback: str | None
     solution: MPCSolution
 
-    def as_info(self) -> dict[str, Any]:
+    def as_info(self, timing: bool = False) -> dict[str, Any]:
         """The ``info["safety"]`` dictionary of the wrappers.
 
         Keys: ``proposed``, ``applied`` (n_u,); ``intervened`` (bool); ``correction`` (float);
         ``status`` (solver status), ``success`` (bool), ``infeasible`` (not success),
-        ``solve_time`` [s], ``iterations``; ``variable`` (the form's variable name or None)
+        ``iterations``; ``solve_time`` [s] only with ``timing`` (wall time differs from run to
+        run, and an info that does is not reproducible: Gymnasium's ``check_env`` compares
+        two runs with the same seed); ``variable`` (the form's variable name or None)
         and ``gamma`` / ``S`` / ``omega`` (n_barriers, N) for the form that has it, else None;
         ``h`` (n_barriers, N+1) barrier values along the filter's plan; ``h0`` (n_barriers,)
         at the current state; ``fallback`` (None or which fallback); ``fallback_used`` (bool).
         """
         sol = self.solution
-        return {
+        info = {
             "proposed": self.proposed,
             "applied": self.applied,
             "intervened": self.intervened,
@@ -98,6 +119,9 @@ class FilterResult:
             "fallback": self.fallback,
             "fallback_used": self.fallback is not None,
         }
+        if not timing:
+            del info["solve_time"]
+        return info
 
 
 class SafetyFilterController:
@@ -107,18 +131,17 @@ class SafetyFilterController:
         spec: the task (system, barrier, decoder, backup).
         form: a CBF form or its registry name (``"dcbf"``, ``"gocbf"``, ...).
         horizon: N >= 1 (1 with ``DCBF`` is the CBF-QP of Eq. 6).
-        backend: MPC backend (None: :data:`ocbf_gym.mpc.DEFAULT_BACKEND`).
-        tail_weight: rho of :class:`~ocbf_gym.objectives.FilterObjective`.
+        backend: MPC backend (None: :data:`ocbf_gym.mpc.DEFAULT_BACKEND`), shorthand for
+            ``settings.backend``.
+        settings: how the MPC is solved (:class:`~ocbf_gym.mpc.MPCSettings`; its
+            ``tail_weight`` is rho of :class:`~ocbf_gym.objectives.FilterObjective`).
         intervention_tol: relative change max_i |u_applied,i - u_ref,i| / (u_ub,i - u_lb,i)
             above which the filter counts as intervening (default 1e-3).
         warm_start: warm-start each solve from the previous one shifted by one stage.
-        solver_options: passed to the solver.
-        mpc_kwargs: further keyword arguments of :class:`~ocbf_gym.mpc.MPC` (``check_tol``,
-            ``stage_terms``).
-        mpc: an already built MPC (with a :class:`FilterObjective`) to share, e.g. between the
-            agents of :class:`~ocbf_gym.wrappers.ParallelSafetyFilter`; the form, horizon,
-            backend, tail weight and solver options are then that MPC's, and giving any of
-            them raises ``ValueError``.
+        stage_terms: extra per-stage rows (:class:`~ocbf_gym.objectives.StageTerm`).
+
+    Use :meth:`from_mpc` to build a filter around an MPC that already exists (one compiled
+    problem shared by the agents of :class:`~ocbf_gym.wrappers.ParallelSafetyFilter`).
     """
 
     def __init__(
@@ -128,44 +151,43 @@ class SafetyFilterController:
         horizon: int = 1,
         *,
         backend: str | None = None,
-        tail_weight: float = 1e-3,
+        settings: MPCSettings | None = None,
         intervention_tol: float = 1e-3,
         warm_start: bool = True,
-        solver_options: dict[str, Any] | None = None,
-        mpc: MPC | None = None,
-        **mpc_kwargs: Any,
+        stage_terms: tuple[StageTerm, ...] = (),
     ) -> None:
+        settings = MPCSettings.coerce(settings).with_backend(backend)
+        mpc = MPC.filter(spec, form, horizon, stage_terms=stage_terms, settings=settings)
+        self._setup(spec, mpc, intervention_tol, warm_start)
+
+    @classmethod
+    def from_mpc(
+        cls,
+        spec: ControlSpec,
+        mpc: MPC,
+        *,
+        intervention_tol: float = 1e-3,
+        warm_start: bool = True,
+    ) -> SafetyFilterController:
+        """A filter around ``mpc`` (built with :meth:`MPC.filter`), e.g. to share one compiled
+        problem between agents; its form, horizon and settings are that MPC's.
+
+        Raises:
+            TypeError: if ``mpc`` is not an MPC with a filter objective.
+        """
+        if not isinstance(mpc, MPC) or not isinstance(mpc.objective, FilterObjective):
+            raise TypeError("mpc must be an MPC with a FilterObjective (MPC.filter(...))")
+        self = cls.__new__(cls)
+        self._setup(spec, mpc, intervention_tol, warm_start)
+        return self
+
+    def _setup(self, spec, mpc, intervention_tol, warm_start) -> None:
         intervention_tol = as_real("intervention_tol", intervention_tol)
         if not (np.isfinite(intervention_tol) and intervention_tol >= 0):
             raise ValueError(f"intervention_tol must be finite and >= 0, got {intervention_tol!r}")
+        if not isinstance(warm_start, (bool, np.bool_)):
+            raise TypeError(f"warm_start must be True or False, got {warm_start!r}")
         self.spec = spec
-        if mpc is None:
-            mpc = MPC(
-                spec,
-                form,
-                horizon,
-                objective=FilterObjective(tail_weight=tail_weight),
-                backend=backend,
-                solver_options=solver_options,
-                **mpc_kwargs,
-            )
-        else:
-            if not isinstance(mpc, MPC) or not isinstance(mpc.objective, FilterObjective):
-                raise TypeError("a shared mpc must be an MPC with a FilterObjective")
-            given = {
-                "form": form != "dcbf",
-                "horizon": horizon != 1,
-                "backend": backend is not None,
-                "tail_weight": tail_weight != 1e-3,
-                "solver_options": bool(solver_options),
-                **{k: True for k in mpc_kwargs},
-            }
-            clash = [k for k, v in given.items() if v]
-            if clash:
-                raise ValueError(
-                    f"with a shared mpc, {', '.join(clash)} must not be given: they are that "
-                    f"MPC's own ({mpc!r})"
-                )
         self.mpc = mpc
         self.intervention_tol = float(intervention_tol)
         self.warm_start = bool(warm_start)
@@ -179,6 +201,10 @@ class SafetyFilterController:
     @property
     def form(self) -> CBFForm:
         return self.mpc.form
+
+    @property
+    def settings(self) -> MPCSettings:
+        return self.mpc.settings
 
     def reset(self) -> None:
         """Forget plans, warm starts and the MPC's solve history (call at every episode
@@ -198,13 +224,11 @@ class SafetyFilterController:
             A :class:`FilterResult`; its ``applied`` is what to send to the environment.
 
         Raises:
-            ValueError: for a proposed action of the wrong size or not finite (a caller bug,
-                not a solver failure).
+            ValueError: for a proposed action that is not n_u finite real numbers (a caller
+                bug, not a solver failure).
         """
         sys = self.spec.system
-        u_ref = np.asarray(proposed, dtype=float).ravel()
-        if u_ref.shape != (sys.n_u,) or not np.all(np.isfinite(u_ref)):
-            raise ValueError(f"proposed action must be {sys.n_u} finite numbers, got {proposed!r}")
+        u_ref = as_proposed_action(proposed, sys.n_u)
         u_clip = sys.clip_input(u_ref)
         inputs = self.spec.decoder.decode(obs, self.horizon)
         mem = self._memory

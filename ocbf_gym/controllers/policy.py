@@ -21,25 +21,17 @@ into the input bounds, reported as ``"solver_iterate"`` with a warning.
 
 from __future__ import annotations
 
-import dataclasses
-import warnings
 from typing import Any
 
 import numpy as np
 
-from .forms import CBFForm
-from .mpc import MPC, MPCSolution
-from .spec import ControlSpec
+from ..forms import CBFForm
+from ..mpc import MPC, MPCSettings, MPCSolution
+from ..objectives import Objective, StageTerm
+from ..spec import ControlSpec, spec_of
+from .plan import PlanMemory
 
-__all__ = [
-    "FALLBACKS",
-    "MPCController",
-    "MPCFailure",
-    "PlanMemory",
-    "check_same_task",
-    "spec_of",
-    "spec_signature",
-]
+__all__ = ["FALLBACKS", "MPCController", "MPCFailure"]
 
 #: Accepted values of ``MPCController(fallback=...)``.
 FALLBACKS = ("previous_plan", "backup", "raise")
@@ -53,132 +45,6 @@ class MPCFailure(RuntimeError):
         self.solution = solution
 
 
-def spec_of(env: Any) -> ControlSpec:
-    """The ``ControlSpec`` of an environment (looked up through wrappers).
-
-    Raises:
-        TypeError: if the environment does not provide ``control_spec()``.
-    """
-    base = getattr(env, "unwrapped", env)
-    fn = getattr(base, "control_spec", None)
-    if not callable(fn):
-        raise TypeError(
-            f"{type(base).__name__} has no control_spec() method; an MPC controller or "
-            "safety filter needs one (see ocbf_gym.spec.ControlSpec and the README's "
-            "'Your own environment' section)"
-        )
-    spec = fn()
-    if not isinstance(spec, ControlSpec):
-        raise TypeError(f"control_spec() returned {type(spec).__name__}, expected ControlSpec")
-    return spec
-
-
-def _plain_fields(obj: Any) -> tuple:
-    """(name, value) of an object's plain numeric/string attributes (arrays as tuples)."""
-    out = []
-    for k, v in sorted(vars(obj).items()):
-        if isinstance(v, (bool, int, float, str, np.integer, np.floating)):
-            out.append((k, v if isinstance(v, str) else float(v)))
-        elif isinstance(v, (tuple, list, np.ndarray)):
-            try:
-                arr = np.asarray(v)
-            except ValueError:  # ragged nesting: not a plain numeric parameter
-                continue
-            if arr.dtype.kind in "biuf":
-                out.append((k, tuple(arr.ravel().tolist())))
-    return tuple(out)
-
-
-def spec_signature(spec: ControlSpec) -> tuple:
-    """What a controller's spec and an env's must share for the controller to be valid there:
-    the system (type and plain parameters: dt, bounds, ...), the barrier (type and plain
-    parameters), the number of barriers and the decoder (type and, for a dataclass decoder,
-    its fields, e.g. the crowd's d_safe).  The cost is left out (a controller may track with
-    its own)."""
-    dec = spec.decoder
-    dec_fields = dataclasses.astuple(dec) if dataclasses.is_dataclass(dec) else ()
-    return (
-        (type(spec.system).__name__, _plain_fields(spec.system)),
-        (type(spec.barrier).__name__, _plain_fields(spec.barrier)),
-        spec.n_barriers,
-        (type(dec).__name__, repr(dec_fields)),
-    )
-
-
-def check_same_task(policy: Any, env: Any) -> None:
-    """``ValueError`` if ``policy`` (anything with a ``spec``) was built for another task than
-    ``env``'s ``control_spec()``: its model, barrier or observation layout would not be the
-    env's, and nothing else would notice (two crowds of different agent radii share the
-    observation size)."""
-    spec = getattr(policy, "spec", None)
-    if not isinstance(spec, ControlSpec):
-        return
-    try:
-        env_spec = spec_of(env)
-    except TypeError:
-        return  # an env without control_spec(): nothing to compare
-    mine, theirs = spec_signature(spec), spec_signature(env_spec)
-    if mine != theirs:
-        parts = ("system", "barrier", "number of barriers", "decoder")
-        diff = [n for n, a, b in zip(parts, mine, theirs, strict=True) if a != b]
-        raise ValueError(
-            f"the policy's control spec does not match the env's ({', '.join(diff)} differ): "
-            "build the controller from this env (MPCController.from_env(env, ...))"
-        )
-
-
-@dataclasses.dataclass
-class PlanMemory:
-    """Warm start and fallback state of one receding-horizon loop (one env of a batch).
-
-    Shared by :class:`MPCController` and the safety filter, so both warm-start and fall back
-    the same way.
-
-    Attributes:
-        plan: the last successful solution.
-        age: steps since ``plan`` was computed.
-        last: the last solution of any kind.
-    """
-
-    plan: MPCSolution | None = None
-    age: int = 0
-    last: MPCSolution | None = None
-
-    def warm_start(self, mpc: MPC) -> MPCSolution | np.ndarray | None:
-        """Guess for the next solve: the last solution shifted one stage, or, after a failure,
-        the last good plan shifted by its age (a failed iterate is a poor warm start)."""
-        if self.last is None or self.last.success or self.plan is None:
-            return self.last
-        return mpc.shifted_guess(self.plan, steps=self.age + 1)
-
-    def record(self, sol: MPCSolution) -> None:
-        """Remember ``sol``; a success becomes the plan, a failure ages the plan."""
-        self.last = sol
-        if sol.success:
-            self.plan, self.age = sol, 0
-        else:
-            self.age += 1
-
-    def fallback(
-        self, sol: MPCSolution, spec: ControlSpec, x0: np.ndarray, *, use_plan: bool = True
-    ) -> tuple[np.ndarray, str]:
-        """(input, label) to apply after the failed ``sol``: the plan's next input while the
-        plan lasts (if ``use_plan``), else ``spec.backup``, else the clipped solver iterate."""
-        horizon = len(sol.u)
-        if use_plan and self.plan is not None and self.age < horizon:
-            return self.plan.u[self.age].copy(), f"previous_plan[{self.age}]"
-        if spec.backup is not None:
-            return spec.system.clip_input(spec.backup(x0)), "backup"
-        warnings.warn(
-            f"MPC solve failed ({sol.status}) and the spec has no backup action; applying the "
-            "solver's last iterate clipped to the input bounds",
-            RuntimeWarning,
-            stacklevel=4,
-        )
-        u = sol.u0 if np.all(np.isfinite(sol.u0)) else np.zeros(spec.system.n_u)
-        return spec.system.clip_input(u), "solver_iterate"
-
-
 class MPCController:
     """The MPC as a policy: ``action, _ = ctrl.predict(obs)``.
 
@@ -186,11 +52,13 @@ class MPCController:
         spec: the task's :class:`~ocbf_gym.spec.ControlSpec`.
         horizon: MPC horizon N >= 1.
         form: a CBF form or its registry name.
-        backend: MPC solver backend (see :data:`ocbf_gym.mpc.BACKENDS`; None: the default).
+        backend: MPC solver backend (see :data:`ocbf_gym.mpc.BACKENDS`; None: the default),
+            shorthand for ``settings.backend``.
+        settings: how the MPC is solved (:class:`~ocbf_gym.mpc.MPCSettings`).
         fallback: what to do when a solve fails, one of :data:`FALLBACKS`.
         warm_start: warm-start each solve from the previous solution shifted by one stage.
-        solver_options: passed to the solver.
-        mpc_kwargs: further keyword arguments of :class:`~ocbf_gym.mpc.MPC`.
+        objective: the MPC's cost (default the spec's tracking cost of Eq. 23).
+        stage_terms: extra per-stage rows with their own variables (e.g. a CLF).
     """
 
     def __init__(
@@ -200,16 +68,25 @@ class MPCController:
         form: CBFForm | str = "dcbf",
         *,
         backend: str | None = None,
+        settings: MPCSettings | None = None,
         fallback: str = "previous_plan",
         warm_start: bool = True,
-        solver_options: dict[str, Any] | None = None,
-        **mpc_kwargs: Any,
+        objective: Objective | None = None,
+        stage_terms: tuple[StageTerm, ...] = (),
     ) -> None:
         if fallback not in FALLBACKS:
             raise ValueError(f"unknown fallback {fallback!r}; expected one of {FALLBACKS}")
+        if not isinstance(warm_start, (bool, np.bool_)):
+            raise TypeError(f"warm_start must be True or False, got {warm_start!r}")
         self.spec = spec
         self.mpc = MPC(
-            spec, form, horizon, backend=backend, solver_options=solver_options, **mpc_kwargs
+            spec,
+            form,
+            horizon,
+            objective=objective,
+            stage_terms=stage_terms,
+            settings=settings,
+            backend=backend,
         )
         self.fallback = fallback
         self.warm_start = bool(warm_start)

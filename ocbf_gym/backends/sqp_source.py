@@ -1,11 +1,13 @@
 """Changes to the generated C code of CasADi's ``sqpmethod`` (the ``"sqp-qrqp-c"`` backend).
 
 ``"sqp-qrqp-c"`` compiles the C code that CasADi generates for its SQP method (exact Hessian,
-l1-merit line search) around the active-set QP solver qrqp.  Before compiling, the MPC applies
-the changes named in :data:`SQP_CHANGES` to that source.  Each one changes *how* the SQP gets
-to a KKT point, never which conditions it stops on, and every answer is still checked by the
-MPC (constraint violation, first-order optimality, and the interpreted twin on the first
-solves), so a change can cost speed but never correctness.
+l1-merit line search) around the active-set QP solver qrqp.  Before compiling, the changes named
+in :attr:`ocbf_gym.mpc.MPCSettings.codegen_changes` (default :data:`DEFAULT_CHANGES`) are
+applied to that source.  Each one changes *how* the SQP gets to a KKT point, never which
+conditions it stops on, and every answer is still checked by the MPC (constraint violation and
+first-order optimality), so a change can cost speed but never correctness.  The compiled solver
+is the only implementation of its backend (it is compiled before the first solve), so a change
+never makes results depend on when a compile finished.
 
 ``"first_hessian"`` (on by default)
     The first QP of a solve is built with the Hessian of the Lagrangian evaluated with the
@@ -14,20 +16,17 @@ solves), so a change can cost speed but never correctness.
     brings the previous solution's multipliers, shifted one stage; on a CBF row
     ``h(x_{k+1}) - (1 - gamma) h(x_k) >= 0`` they put the barrier's curvature into the
     Hessian with a negative sign (for the double integrator's circle: -2 lambda I on
-    p_{k+1}, lambda up to ~800 in J's units), so the first QP is nonconvex, and qrqp,
-    starting from the shifted active set, alternates "enforce / drop for regularity" for
-    15-25 iterations (``benchmarks/qp_iterations.py``).  With the equality multipliers only
-    (for linear dynamics: the cost's own Hessian, positive definite) the first QP is convex,
-    qrqp changes its active set in fewer iterations, and the exact Hessian takes over at once.
-    A cold start (zero multipliers) is unchanged.  A/B in ``benchmarks/sqp_changes.py``.
+    p_{k+1}), so the first QP is nonconvex and qrqp, starting from the shifted active set,
+    alternates between enforcing and dropping constraints.  With the equality multipliers only
+    (for linear dynamics: the cost's own Hessian, positive definite) the first QP is convex
+    and the exact Hessian takes over at once.  A cold start (zero multipliers) is unchanged.
+    ``benchmarks/sqp_changes.py`` measures it.
 ``"qp_warm_start_last"`` (off)
     Warm-start the QP of every SQP iteration after the first from the previous QP's
     multipliers instead of CasADi's line-search blend ``(1 - t) lam + t lam_QP`` (whose
-    nonzero pattern is the union of two active sets, a singular start for qrqp).  Together
-    with ``"first_hessian"`` the fastest overall in the A/B (crowd -11..17 %), but it changes
-    the path of a cold start too, where the MPC verifies the generated solver against
-    CasADi's interpreted one, and that check then rejected it on 1-4 of 12 random starts; so
-    it is an option, not the default.
+    nonzero pattern is the union of two active sets, a singular start for qrqp).  It changes
+    the path of cold starts too, so generated and interpreted SQP then differ even from zero
+    multipliers; it stays an option.
 
 A change whose anchor is not found in the source (another CasADi version) is skipped with a
 warning: the solver is then CasADi's own.
@@ -38,14 +37,13 @@ from __future__ import annotations
 import re
 import warnings
 
-__all__ = ["KNOWN_CHANGES", "SQP_CHANGES", "patch_sqp_source"]
+__all__ = ["DEFAULT_CHANGES", "KNOWN_CHANGES", "patch_sqp_source"]
 
 #: Every change :func:`patch_sqp_source` knows.
 KNOWN_CHANGES = ("first_hessian", "qp_warm_start_last")
 
-#: The changes applied to the generated SQP of new MPCs (read when the MPC is built; the
-#: benchmarks set it to compare variants).
-SQP_CHANGES: tuple[str, ...] = ("first_hessian",)
+#: The changes applied to the generated SQP unless the MPC's settings name others.
+DEFAULT_CHANGES: tuple[str, ...] = ("first_hessian",)
 
 
 def patch_sqp_source(text: str, n_x: int, n_g: int, changes=None) -> str:
@@ -55,7 +53,7 @@ def patch_sqp_source(text: str, n_x: int, n_g: int, changes=None) -> str:
         text: C source from ``casadi.CodeGenerator`` holding one ``sqpmethod`` function.
         n_x: number of decision variables of the NLP.
         n_g: number of constraint rows of the NLP.
-        changes: names from :data:`KNOWN_CHANGES`; None means :data:`SQP_CHANGES`.
+        changes: names from :data:`KNOWN_CHANGES`; None means :data:`DEFAULT_CHANGES`.
 
     Returns:
         The changed source (``text`` itself if nothing applies).
@@ -63,7 +61,7 @@ def patch_sqp_source(text: str, n_x: int, n_g: int, changes=None) -> str:
     Raises:
         ValueError: for an unknown change name.
     """
-    changes = tuple(dict.fromkeys(SQP_CHANGES if changes is None else changes))  # no repeats
+    changes = tuple(dict.fromkeys(DEFAULT_CHANGES if changes is None else changes))  # no repeats
     unknown = [c for c in changes if c not in KNOWN_CHANGES]
     if unknown:
         raise ValueError(f"unknown SQP change(s) {unknown}; expected names from {KNOWN_CHANGES}")

@@ -1,0 +1,183 @@
+"""What a solver backend is: a :class:`Backend` description, the NLP's stage structure, checks.
+
+A backend turns the MPC's NLP (CasADi SX expressions ``{"x", "p", "f", "g"}``) into a CasADi
+solver ``Function`` with the inputs and outputs of ``nlpsol``.  It declares what it is through
+its capabilities, so that the MPC never tests backend names:
+
+=====================  ======================================================================
+capability             what the MPC does with it
+=====================  ======================================================================
+``reference``          the backend every fast one falls back to (IPOPT)
+``sqp``                an SQP with an exact Hessian: a concave cost term is convexified
+                       (``convexify_strategy="eigen-clip"``)
+``objective_scaling``  the backend minimises s J instead of J (see
+                       :meth:`ocbf_gym.mpc.transcription.Transcription.objective_scale`);
+                       ``scale_options`` adapts its tolerances to s
+``generated``          the solver runs as generated C code, compiled once per machine and
+                       cached (:mod:`ocbf_gym.backends.codegen`); ``source_transform``
+                       rewrites the source before it is compiled
+``quiet_build``        building the solver prints a banner, which is kept off stdout
+=====================  ======================================================================
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+
+__all__ = [
+    "IPOPT_OK",
+    "Backend",
+    "OCPStructure",
+    "check_options",
+    "merge_options",
+]
+
+#: IPOPT return statuses that count as converged.
+IPOPT_OK = frozenset({"Solve_Succeeded", "Solved_To_Acceptable_Level"})
+
+
+@dataclass(frozen=True)
+class OCPStructure:
+    """Stage structure of the NLP, in the convention of CasADi's HPIPM/FATROP interfaces.
+
+    Attributes:
+        N: number of stages.
+        nx: states per stage, length N+1 (0 at stage 0: x_0 is a parameter).
+        nu: "controls" (u_k, v_k, e_k) per stage, length N+1 (0 at stage N).
+        ng: non-gap constraint rows per stage, length N+1.
+    """
+
+    N: int
+    nx: tuple[int, ...]
+    nu: tuple[int, ...]
+    ng: tuple[int, ...]
+
+    def options(self) -> dict[str, Any]:
+        return {"N": self.N, "nx": list(self.nx), "nu": list(self.nu), "ng": list(self.ng)}
+
+
+#: Signature of a backend's solver factory: (nlp, structure, options) -> nlpsol-like Function.
+SolverFactory = Callable[[dict, OCPStructure, dict], ca.Function]
+
+
+@dataclass(frozen=True)
+class Backend:
+    """A solver backend: its name, what it is, and how to build its solver.
+
+    Attributes:
+        name: the registry name (``MPCSettings(backend=...)``).
+        description: one line for ``ocbf-gym list`` and the docs.
+        make: builds the (interpreted) solver from the NLP, its structure and the user's
+            options (merged over the backend's defaults by ``make`` itself).
+        reference: the reference backend (IPOPT), the fallback of the fast ones.
+        sqp: an SQP with an exact Hessian (see the module docstring).
+        objective_scaling: minimises s J instead of J.
+        scale_options: ``(options, s) -> options`` adapting tolerances to the scaled
+            objective (used with ``objective_scaling``).
+        generated: runs as compiled generated C code.
+        source_transform: ``(text, n_w, n_g, options, changes) -> text``, a rewrite of the
+            generated source (``generated`` only; ``changes`` from
+            :attr:`ocbf_gym.mpc.MPCSettings.codegen_changes`).
+        quiet_build: building the solver prints to stdout; the build is silenced.
+    """
+
+    name: str
+    description: str
+    make: SolverFactory
+    reference: bool = False
+    sqp: bool = False
+    objective_scaling: bool = False
+    scale_options: Callable[[dict, float], dict] | None = None
+    generated: bool = False
+    source_transform: Callable[..., str] | None = None
+    quiet_build: bool = False
+
+    def build(self, nlp: dict, structure: OCPStructure, options: dict) -> ca.Function:
+        """The interpreted solver ``Function`` (its banner, if any, kept off stdout).
+
+        Raises:
+            RuntimeError: when CasADi cannot build it (an unknown option, a structure that
+                does not fit).
+        """
+        if not self.quiet_build:
+            return self.make(nlp, structure, options)
+        from .quiet import quiet_stdout
+
+        with quiet_stdout():
+            return self.make(nlp, structure, options)
+
+
+def merge_options(base: Mapping[str, Any], extra: Mapping[str, Any] | None) -> dict[str, Any]:
+    """``base`` updated by ``extra``, merging nested dicts one level deep."""
+    out = dict(base)
+    for key, val in (extra or {}).items():
+        if isinstance(val, Mapping) and isinstance(out.get(key), Mapping):
+            out[key] = {**out[key], **val}
+        else:
+            out[key] = val
+    return out
+
+
+#: Solver options whose value must be an integer >= 1 (an iteration cap of 0 or below is
+#: accepted by CasADi and makes every solve fail, silently falling back).
+_INTEGER_OPTIONS = ("max_iter", "ipopt.max_iter", "max_iter_ls", "iter_max")
+#: Solver options whose value must be a finite number > 0 (tolerances, step sizes).
+_POSITIVE_OPTIONS = (
+    "tol_pr",
+    "tol_du",
+    "min_step_size",
+    "ipopt.tol",
+    "ipopt.constr_viol_tol",
+    "ipopt.dual_inf_tol",
+    "ipopt.compl_inf_tol",
+    "ipopt.acceptable_tol",
+    "constr_viol_tol",
+    "tol",
+)
+
+
+def check_options(options: Any, where: str = "solver_options") -> dict[str, Any]:
+    """``options`` as a dict of solver options, with the iteration caps and tolerances checked.
+
+    Nested dicts (``qpsol_options``, ``fatrop``, ``hpipm``) are checked too.  Unknown option
+    names are left to CasADi, which refuses them when the solver is built.
+
+    Raises:
+        TypeError: if ``options`` (or a nested value that must be) is not a mapping with
+            string keys.
+        ValueError: for an iteration cap that is not an integer >= 1 or a tolerance that is
+            not a finite number > 0, naming the option and the value.
+    """
+    if options is None:
+        return {}
+    if not isinstance(options, Mapping):
+        raise TypeError(f"{where} must be a dict of solver options, got {options!r}")
+    out: dict[str, Any] = {}
+    for key, val in options.items():
+        if not isinstance(key, str):
+            raise TypeError(f"{where} keys must be option names (str), got {key!r}")
+        name = f"{where}[{key!r}]"
+        short = key.rsplit(".", 1)[-1] if key.startswith("ipopt.") else key
+        if key in _INTEGER_OPTIONS or short in _INTEGER_OPTIONS:
+            ok = isinstance(val, numbers.Integral) and not isinstance(val, bool) and int(val) >= 1
+            if not ok:
+                raise ValueError(f"{name} must be an integer >= 1, got {val!r}")
+        elif key in _POSITIVE_OPTIONS:
+            ok = (
+                isinstance(val, numbers.Real)
+                and not isinstance(val, bool)
+                and math.isfinite(val)
+                and val > 0
+            )
+            if not ok:
+                raise ValueError(f"{name} must be a finite number > 0, got {val!r}")
+        if isinstance(val, Mapping):
+            val = check_options(val, name)
+        out[key] = val
+    return out

@@ -1,0 +1,99 @@
+"""``NLPBuffer``: a solver ``Function`` called through preallocated numpy arrays.
+
+``Function.buffer()`` binds the inputs and outputs once, which removes the argument conversion
+of an ordinary Python call (tens of microseconds, as much as a fast solve).
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from .base import IPOPT_OK
+
+__all__ = ["NLPBuffer"]
+
+
+class NLPBuffer:
+    """A CasADi ``nlpsol``-shaped Function called through ``Function.buffer()``.
+
+    Inputs and outputs live in preallocated numpy arrays (``x0``, ``p``, ``lam_x0``,
+    ``lam_g0`` are written before :meth:`run`; ``x``, ``f``, ``lam_x``, ``lam_g`` are read
+    after), which removes the argument conversion of an ordinary Python call.
+
+    Args:
+        fn: the solver (interpreted ``nlpsol`` or its ``external`` twin).
+        lbx, ubx, lbg, ubg: the constant bounds of the problem.
+        has_stats: whether ``fn`` keeps solver statistics (``external`` functions do not).
+        objective_scale: the factor ``fn``'s objective carries (``fn`` solves
+            min s J(w)); the multipliers written to ``lam_x0``/``lam_g0`` and read from
+            ``lam_x``/``lam_g``, and ``f``, stay in the units of the unscaled problem.
+    """
+
+    def __init__(
+        self,
+        fn: ca.Function,
+        lbx,
+        ubx,
+        lbg,
+        ubg,
+        *,
+        has_stats: bool = True,
+        objective_scale: float = 1.0,
+    ) -> None:
+        self.fn = fn
+        self.has_stats = has_stats
+        self.objective_scale = float(objective_scale)
+        n_w, n_g = len(lbx), len(lbg)
+        n_p = fn.nnz_in(1)
+        self.x0 = np.zeros(n_w)
+        self.p = np.zeros(n_p)
+        self.lam_x0 = np.zeros(n_w)
+        self.lam_g0 = np.zeros(n_g)
+        self._bounds = [np.array(b, dtype=float) for b in (lbx, ubx, lbg, ubg)]
+        if self.objective_scale == 1.0:
+            self._lam0_scaled = None  # the solver reads lam_x0 / lam_g0 directly
+            lam_in = [self.lam_x0, self.lam_g0]
+        else:
+            self._lam0_scaled = (np.zeros(n_w), np.zeros(n_g))
+            lam_in = list(self._lam0_scaled)
+        ins = [self.x0, self.p, *self._bounds, *lam_in]
+        self.x = np.zeros(n_w)
+        self.f = np.zeros(1)
+        self.g = np.zeros(n_g)
+        self.lam_x = np.zeros(n_w)
+        self.lam_g = np.zeros(n_g)
+        self.lam_p = np.zeros(n_p)
+        outs = [self.x, self.f, self.g, self.lam_x, self.lam_g, self.lam_p]
+        self._buf, self._eval = fn.buffer()
+        for i, arr in enumerate(ins):
+            self._buf.set_arg(i, memoryview(arr))
+        for i, arr in enumerate(outs):
+            self._buf.set_res(i, memoryview(arr))
+        self._keep = (ins, outs)
+
+    def run(self) -> tuple[bool, str, int]:
+        """Solve with the current inputs.
+
+        Returns:
+            (solver_ok, status, iterations); without statistics (generated code) the status
+            is ``"generated"`` and iterations -1, and the caller's own checks decide.
+        """
+        scale = self.objective_scale
+        if self._lam0_scaled is None:
+            self._eval()
+        else:
+            np.multiply(self.lam_x0, scale, out=self._lam0_scaled[0])
+            np.multiply(self.lam_g0, scale, out=self._lam0_scaled[1])
+            self._eval()
+            self.lam_x /= scale
+            self.lam_g /= scale
+            self.lam_p /= scale
+            self.f /= scale
+        if not self.has_stats:
+            ok = self._buf.ret() == 0
+            return ok, "generated" if ok else "generated_failed", -1
+        st = self._buf.stats()
+        status = str(st.get("return_status", "unknown"))
+        ok = bool(st.get("success", False)) or status in IPOPT_OK
+        return ok, status, int(st.get("iter_count", -1))

@@ -1,0 +1,32 @@
+"""Controllers built from a task's :class:`~ocbf_gym.spec.ControlSpec`.
+
+=============================================  ===============================================
+module                                         what it holds
+=============================================  ===============================================
+:mod:`~ocbf_gym.controllers.policy`            :class:`MPCController`, the MPC as a policy
+                                               (stable-baselines3's ``predict`` protocol)
+:mod:`~ocbf_gym.controllers.safety_filter`     :class:`SafetyFilterController`, the closest
+                                               safe action to a proposed one
+:mod:`~ocbf_gym.controllers.plan`              :class:`PlanMemory`, warm starts and fallbacks
+                                               shared by both
+=============================================  ===============================================
+"""
+
+from __future__ import annotations
+
+from ..spec import check_same_task, spec_of, spec_signature
+from .plan import PlanMemory
+from .policy import FALLBACKS, MPCController, MPCFailure
+from .safety_filter import FilterResult, SafetyFilterController
+
+__all__ = [
+    "FALLBACKS",
+    "FilterResult",
+    "MPCController",
+    "MPCFailure",
+    "PlanMemory",
+    "SafetyFilterController",
+    "check_same_task",
+    "spec_of",
+    "spec_signature",
+]

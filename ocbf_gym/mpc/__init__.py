@@ -1,0 +1,40 @@
+"""The MPC with CBF constraints (Eqs. 7, 14, 19), as a package of single concepts.
+
+=====================================  ==========================================================
+module                                 what it holds
+=====================================  ==========================================================
+:mod:`~ocbf_gym.mpc.settings`          :class:`MPCSettings`, how an MPC is solved
+:mod:`~ocbf_gym.mpc.transcription`     the NLP: decision layout, rows, bounds, parameters
+:mod:`~ocbf_gym.mpc.check`             the independent check of an answer (violation, KKT)
+:mod:`~ocbf_gym.mpc.warmstart`         cold guess, shifted plans and multipliers
+:mod:`~ocbf_gym.mpc.solvers`           the fast solver and the reference as they run
+:mod:`~ocbf_gym.mpc.solution`          :class:`MPCSolution`, the result of one solve
+:mod:`~ocbf_gym.mpc.core`              :class:`MPC`, which owns the fallback chain
+=====================================  ==========================================================
+
+The solver backends themselves are :mod:`ocbf_gym.backends`.
+"""
+
+from __future__ import annotations
+
+from ..backends import DEFAULT_BACKEND, REFERENCE_BACKEND, REGISTRY
+from .core import MAX_HORIZON, MPC, SKIPPED
+from .settings import MPCSettings
+from .solution import MPCSolution
+
+#: Solver backends :class:`MPC` accepts (see :mod:`ocbf_gym.backends`).
+BACKENDS = tuple(REGISTRY)
+#: Default longest run of solves sent straight to IPOPT after fast-backend rejections.
+BACKOFF_MAX = MPCSettings().backoff_max
+
+__all__ = [
+    "BACKENDS",
+    "BACKOFF_MAX",
+    "DEFAULT_BACKEND",
+    "MAX_HORIZON",
+    "MPC",
+    "REFERENCE_BACKEND",
+    "SKIPPED",
+    "MPCSettings",
+    "MPCSolution",
+]

@@ -1,0 +1,364 @@
+"""``MPC``: finite-horizon optimal control with a CBF form, built once, solved many times.
+
+The problem is transcribed once (:mod:`~ocbf_gym.mpc.transcription`); each solve only sets the
+measured state, the reference and the barrier parameters.  ``MPC.solve`` never raises on a
+solver failure: it returns an :class:`~ocbf_gym.mpc.solution.MPCSolution` with
+``success=False``, the solver's status and the last iterate.
+
+**The fallback chain** of a fast backend, per solve:
+
+1. the fast solver from the warm start (the last plan shifted, with its shifted multipliers);
+2. if rejected (:func:`~ocbf_gym.mpc.check.accepts`) and it had multipliers, once more from
+   zero multipliers (the shifted ones can mislead an SQP);
+3. if still rejected, the reference backend (IPOPT) from the same guess
+   (``MPCSolution.fallback_backend``, :attr:`MPC.n_backend_fallbacks`), after which the next
+   1, 2, 4, ... (at most ``backoff_max``) solves go straight to the reference (failures come
+   in runs, and a failing fast attempt costs several reference solves);
+4. with ``cold_retry``, a failed warm-started solve is repeated from the cold guess.
+
+**Determinism.**  The same inputs give the same outputs bit for bit: the backend's
+implementation is fixed when the MPC is built (a generated solver is compiled, or loaded from
+an intact cached copy, before the first solve), and the only state carried between solves is
+the backoff, which :meth:`MPC.reset` clears (controllers call it at every episode start).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from .. import backends as _backends
+from .. import forms as _forms
+from ..checks import check_int
+from ..forms import CBFForm
+from ..objectives import FilterObjective, Objective, StageTerm, TrackingObjective
+from ..spec import ControlSpec
+from .check import CheckBuffer, accepts, check_function
+from .settings import MPCSettings
+from .solution import MPCSolution
+from .solvers import FastSolver, ReferenceSolver, build_fast
+from .transcription import Transcription
+from .warmstart import WarmStart
+
+__all__ = ["MAX_HORIZON", "MPC", "SKIPPED"]
+
+#: Longest horizon accepted: the problem is built symbolically stage by stage and compiled as
+#: C code, both growing linearly with N, so a horizon beyond this is a mistake, not a request.
+MAX_HORIZON = 1000
+#: ``MPCSolution.primary_status`` of a solve that skipped the fast backend (``backoff_max``).
+SKIPPED = "skipped (fast backend rejected on a recent solve)"
+
+
+class MPC:
+    """Finite-horizon optimal control with a CBF form, compiled once.
+
+    Args:
+        spec: the task (system, barrier, number of barriers, nominal cost).
+        form: a :class:`~ocbf_gym.forms.CBFForm` or a registry name.
+        horizon: N, 1 <= N <= :data:`MAX_HORIZON`.
+        objective: the cost; default the spec's tracking cost of Eq. (23).
+        stage_terms: extra per-stage constraints with their own variables (e.g. a CLF with
+            slack, :class:`~ocbf_gym.objectives.StageTerm`); their variables follow v_k in the
+            stage's block and are returned in ``MPCSolution.extra`` as (N, n_var) arrays.
+        settings: how it is solved (:class:`~ocbf_gym.mpc.MPCSettings`; None: the defaults).
+        backend: shorthand for ``settings.backend`` (giving both, different, is an error).
+
+    Raises:
+        ValueError: for a horizon out of range, an unknown backend or option, or a form that
+            does not fit N.
+        TypeError: for a spec, objective or stage term of the wrong type.
+
+    Attributes:
+        n_solves: solves so far.
+        n_backend_fallbacks: solves whose fast answer was rejected and IPOPT's used instead.
+        n_backend_skips: solves sent straight to IPOPT after a recent rejection (backoff).
+        backend_impl: how the backend runs: ``"interpreted"``, ``"generated"`` (compiled C),
+            ``"interpreted (...)"`` (a generated backend without its compiled code, and why),
+            ``"unsupported"`` (the backend cannot take this problem; IPOPT solves every step).
+        objective_scale: the factor the fast solver multiplies the objective by (1 unless
+            the backend has ``objective_scaling``); costs and multipliers of every solution
+            are in the unscaled objective's units.
+    """
+
+    def __init__(
+        self,
+        spec: ControlSpec,
+        form: CBFForm | str = "dcbf",
+        horizon: int = 8,
+        *,
+        objective: Objective | None = None,
+        stage_terms: tuple[StageTerm, ...] | list[StageTerm] = (),
+        settings: MPCSettings | None = None,
+        backend: str | None = None,
+    ) -> None:
+        if not isinstance(spec, ControlSpec):
+            raise TypeError(f"spec must be a ControlSpec, got {type(spec).__name__}")
+        horizon = check_int("horizon", horizon, 1)
+        if horizon > MAX_HORIZON:
+            raise ValueError(f"horizon must be an integer <= {MAX_HORIZON}, got {horizon!r}")
+        if objective is not None and not isinstance(objective, Objective):
+            raise TypeError(f"objective must be an Objective, got {type(objective).__name__}")
+        for term in stage_terms:
+            if not isinstance(term, StageTerm):
+                raise TypeError(f"stage_terms must hold StageTerm objects, got {term!r}")
+        self.settings = MPCSettings.coerce(settings).with_backend(backend)
+        self.spec = spec
+        self.form = _forms.resolve(form)
+        self.horizon = horizon
+        self.form.check_horizon(self.horizon)
+        self.objective = objective if objective is not None else TrackingObjective(spec.cost)
+        self.stage_terms = tuple(stage_terms)
+        self._build()
+
+    @classmethod
+    def filter(
+        cls,
+        spec: ControlSpec,
+        form: CBFForm | str = "dcbf",
+        horizon: int = 1,
+        *,
+        stage_terms: tuple[StageTerm, ...] = (),
+        settings: MPCSettings | None = None,
+    ) -> MPC:
+        """The safety-filter MPC (cost of :class:`~ocbf_gym.objectives.FilterObjective` with
+        ``settings.tail_weight``; the reference of each solve is the proposed action)."""
+        settings = MPCSettings.coerce(settings)
+        objective = FilterObjective(tail_weight=settings.tail_weight)
+        return cls(
+            spec, form, horizon, objective=objective, stage_terms=stage_terms, settings=settings
+        )
+
+    # ------------------------------------------------------------------ building
+    @property
+    def backend(self) -> str:
+        """The backend that runs (``settings.resolved_backend``)."""
+        return self.settings.resolved_backend
+
+    def _build(self) -> None:
+        self._tr = Transcription(
+            self.spec, self.form, self.horizon, self.objective, self.stage_terms
+        )
+        self._warm = WarmStart(self._tr)
+        self.n_solves = 0
+        self.n_backend_fallbacks = 0
+        self.n_backend_skips = 0
+        self._backoff = 0  # solves to skip after the next rejection (doubles, <= backoff_max)
+        self._skip_left = 0
+        backend = _backends.get(self.backend)
+        fast = None
+        if not backend.reference:
+            fast = build_fast(self._tr, backend, self.settings)
+        self._fast: FastSolver | None = fast
+        # build IPOPT now when it is the backend, or when its options are given (a bad option
+        # fails here, not at the first fallback)
+        now = backend.reference or bool(self.settings.reference_options())
+        self._reference = ReferenceSolver(self._tr, self.settings, now=now)
+        if backend.reference:
+            self._check = CheckBuffer(check_function(self._tr), self._tr)
+            self.backend_impl = "interpreted"
+            self.objective_scale = 1.0
+        elif fast is None:
+            self._check = CheckBuffer(check_function(self._tr), self._tr)
+            self.backend_impl = "unsupported"
+            self.objective_scale = 1.0
+        else:
+            self._check = fast.check
+            self.backend_impl = fast.impl
+            self.objective_scale = fast.objective_scale
+
+    # ------------------------------------------------------------------ queries
+    @property
+    def n_barriers(self) -> int:
+        return self._tr.nb
+
+    @property
+    def transcription(self) -> Transcription:
+        """The NLP (expressions, bounds, layout)."""
+        return self._tr
+
+    def reset(self) -> None:
+        """Forget the recent solve history (the backoff run); call between episodes, so that
+        an episode's solves do not depend on the previous episode's."""
+        self._backoff = 0
+        self._skip_left = 0
+
+    def initial_guess(self, x0: np.ndarray) -> np.ndarray:
+        """Cold-start guess: hold x_0, zero input (clipped into bounds), the form's default."""
+        return self._warm.initial(x0)
+
+    def shifted_guess(self, solution: MPCSolution, steps: int = 1) -> np.ndarray:
+        """Warm start from ``solution`` shifted by ``steps`` stages (the tail repeats)."""
+        return self._warm.shifted(solution, steps)
+
+    # ------------------------------------------------------------------ solving
+    def solve(
+        self,
+        x0,
+        reference=None,
+        barrier_params=None,
+        *,
+        warm_start: MPCSolution | np.ndarray | None = None,
+    ) -> MPCSolution:
+        """Solve the MPC from state ``x0``.
+
+        Args:
+            x0: measured state (n_x,).
+            reference: goal state (tracking objective) or proposed action (filter objective);
+                zeros if None.
+            barrier_params: (n_barriers, n_params) static, or (n_barriers, N+1, n_params).
+            warm_start: a previous solution (shifted by one stage), a raw guess of the
+                decision vector, or None for a cold start.
+
+        Returns:
+            An :class:`MPCSolution`; ``success=False`` (never an exception) when the solver
+            fails or the point violates a constraint (see the module docstring for the
+            fallback chain of a fast backend).
+
+        Raises:
+            ValueError: if an input has the wrong shape or is not finite.
+        """
+        tr = self._tr
+        p = tr.param_vector(x0, reference, barrier_params)
+        lam = None
+        if isinstance(warm_start, MPCSolution):
+            w0 = self._warm.shifted(warm_start)
+            lam = self._warm.shifted_duals(warm_start)
+        elif warm_start is None:
+            w0 = self._warm.initial(p[: tr.nx])
+        else:
+            w0 = np.asarray(warm_start, dtype=float)
+            if w0.shape != (tr.n_w,) or not np.all(np.isfinite(w0)):
+                raise ValueError(
+                    f"warm_start must be a finite array of shape ({tr.n_w},), got shape "
+                    f"{w0.shape}" + ("" if w0.shape != (tr.n_w,) else " with NaN/inf")
+                )
+        sol = self._solve_numeric(p, w0, lam)
+        if sol.success or not self.settings.cold_retry or warm_start is None:
+            return sol
+        retry = self._solve_numeric(p, self._warm.initial(p[: tr.nx]))
+        best = retry if retry.success else sol
+        return dataclasses.replace(best, solve_time=sol.solve_time + retry.solve_time)
+
+    def _solve_numeric(self, p, w0, lam=None) -> MPCSolution:
+        self.n_solves += 1
+        fast = self._fast
+        if fast is None:
+            sol = self._solve_reference(p, w0)
+            if self.backend_impl == "unsupported":
+                sol = dataclasses.replace(sol, fallback_backend=_backends.REFERENCE_BACKEND)
+            return sol
+        if self._skip_left > 0:
+            self._skip_left -= 1
+            self.n_backend_skips += 1
+            sol = self._solve_reference(p, w0)
+            return dataclasses.replace(
+                sol, fallback_backend=_backends.REFERENCE_BACKEND, primary_status=SKIPPED
+            )
+        t0 = time.perf_counter()
+        buf, check, s = fast.buffer, fast.check, self.settings
+        buf.x0[:] = w0
+        buf.p[:] = p
+        if lam is None:
+            buf.lam_x0[:] = 0.0
+            buf.lam_g0[:] = 0.0
+        else:
+            buf.lam_x0[:] = lam[0]
+            buf.lam_g0[:] = lam[1]
+        solver_ok, status, iterations = fast.run(w0)
+        check.eval(buf.x, p, buf.lam_x, buf.lam_g)
+        ok = accepts(solver_ok, check, s.check_tol, s.kkt_tol)
+        if not ok and lam is not None:
+            buf.x0[:] = w0
+            buf.lam_x0[:] = 0.0
+            buf.lam_g0[:] = 0.0
+            solver_ok, status, iterations = fast.run(w0)
+            check.eval(buf.x, p, buf.lam_x, buf.lam_g)
+            ok = accepts(solver_ok, check, s.check_tol, s.kkt_tol)
+        if not ok:
+            sol = self._solve_reference(p, w0)
+            self.n_backend_fallbacks += 1
+            self._backoff = min(max(1, 2 * self._backoff), s.backoff_max)
+            self._skip_left = self._backoff
+            return dataclasses.replace(
+                sol,
+                solve_time=time.perf_counter() - t0,
+                fallback_backend=_backends.REFERENCE_BACKEND,
+                primary_status=status,
+            )
+        self._backoff = 0
+        elapsed = time.perf_counter() - t0
+        sol = self._solution(
+            buf.x.copy(), p, status, True, iterations, elapsed, self.backend, float(check.kkt[0])
+        )
+        object.__setattr__(sol, "lam_x", buf.lam_x.copy())
+        object.__setattr__(sol, "lam_g", buf.lam_g.copy())
+        return sol
+
+    def _solve_reference(self, p: np.ndarray, w0: np.ndarray) -> MPCSolution:
+        w, lam, status, ok, iterations, elapsed = self._reference.solve(p, w0)
+        self._check.eval(w, p, None, None)
+        sol = self._solution(
+            w, p, status, ok, iterations, elapsed, _backends.REFERENCE_BACKEND, float("nan")
+        )
+        object.__setattr__(sol, "lam_x", lam[0])
+        object.__setattr__(sol, "lam_g", lam[1])
+        return sol
+
+    def _solution(self, w, p, status, solver_ok, iterations, elapsed, backend, kkt):
+        """The :class:`MPCSolution` of ``w``, from the check function's last evaluation."""
+        tr, check, N = self._tr, self._check, self.horizon
+        viol, J = float(check.viol[0]), float(check.f[0])
+        finite = math.isfinite(viol) and math.isfinite(J)  # NaN in w makes both NaN
+        if finite:
+            h = check.h.reshape(tr.nb, N + 1).copy()
+        else:
+            J, viol = float("nan"), float("inf")
+            h = np.full((tr.nb, N + 1), np.nan)
+        success = bool(solver_ok) and finite and viol <= self.settings.check_tol
+        xs = np.empty((N + 1, tr.nx))
+        xs[0] = p[: tr.nx]
+        xs[1:] = w[tr.idx_x]
+        us = w[tr.idx_u]
+        return MPCSolution(
+            u0=us[0].copy(),
+            x=xs,
+            u=us,
+            variable=self.form.variable,
+            v=w[tr.idx_v].T.copy(),
+            h=h,
+            extra=tr.split_extra(w) if tr.ne else {},
+            success=success,
+            status=status,
+            iterations=iterations,
+            solve_time=elapsed,
+            cost=J,
+            max_violation=viol,
+            backend=backend,
+            w=w,
+            kkt_error=kkt,
+        )
+
+    # ------------------------------------------------------------------ pickling
+    def __repr__(self) -> str:
+        return (
+            f"MPC(form={self.form!r}, horizon={self.horizon}, backend={self.backend!r}, "
+            f"n_barriers={self.n_barriers})"
+        )
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {
+            "spec": self.spec,
+            "form": self.form,
+            "horizon": self.horizon,
+            "objective": self.objective,
+            "stage_terms": self.stage_terms,
+            "settings": self.settings,
+        }
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._build()

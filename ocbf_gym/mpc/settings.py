@@ -1,0 +1,176 @@
+"""``MPCSettings``: how an MPC is solved (not what it solves), one frozen object for every layer.
+
+The problem (system, barrier, CBF form, horizon, objective) comes from the task and the user's
+choice of form; *how* it is solved is this object, handed whole from a policy, a safety filter,
+a parallel filter or an evaluation sweep down to :class:`~ocbf_gym.mpc.MPC`::
+
+    from ocbf_gym.mpc import MPCSettings
+    settings = MPCSettings(backend="ipopt", solver_options={"ipopt.tol": 1e-10})
+    ctrl = MPCController.from_env(env, horizon=8, form="gocbf", settings=settings)
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import numbers
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .. import backends as _backends
+from ..backends import sqp_source as _sqp_source
+from ..checks import check_int
+
+__all__ = ["MPCSettings"]
+
+
+def _positive(name: str, value: Any) -> float:
+    if (
+        isinstance(value, (bool, np.bool_))
+        or not isinstance(value, numbers.Real)
+        or not (math.isfinite(value) and value > 0)
+    ):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    return float(value)
+
+
+@dataclass(frozen=True)
+class MPCSettings:
+    """How an MPC is solved.
+
+    Attributes:
+        backend: solver backend, a key of :data:`ocbf_gym.backends.REGISTRY`; None selects
+            ``"ipopt"`` when every key of ``solver_options`` is an IPOPT option
+            (``"ipopt.*"``) and the default backend otherwise (see :attr:`resolved_backend`).
+        solver_options: options of the backend's solver, merged over its defaults
+            (``nlpsol`` options; for the SQP backends e.g. ``{"max_iter": 5}`` or
+            ``{"qpsol_options": {...}}``).  Keys ``"ipopt.*"`` configure IPOPT, also when it
+            is only the fallback of a fast backend.  Iteration caps and tolerances are
+            checked here; unknown names are refused when the solver is built.
+        check_tol: largest constraint violation a successful solve may have, each bound's
+            relative to max(1, |bound|) (IPOPT relaxes bounds by 1e-8 max(1, |bound|): an
+            absolute test would reject its converged points on a bound of 4000 N).
+        kkt_tol: largest relative first-order optimality error a fast backend's answer may
+            have (stationarity of the Lagrangian and complementarity).
+        backoff_max: after a fast answer is rejected, the next 1, 2, 4, ... (at most this
+            many) solves go straight to the reference backend; 0 turns it off.
+        cold_retry: when a warm-started solve fails, solve once more from the cold-start
+            guess and return the better of the two (the adaptive-cruise QPs use it: a warm
+            start from a plan that became infeasible can leave IPOPT in its restoration phase).
+        tail_weight: rho of a safety filter's cost ||u_0 - u_ref||^2 + rho sum_k>=1 ||u_k||^2
+            (:class:`~ocbf_gym.objectives.FilterObjective`); unused by a tracking MPC.
+        codegen_changes: changes applied to a generated SQP's source
+            (:mod:`ocbf_gym.backends.sqp_source`).
+    """
+
+    backend: str | None = None
+    solver_options: Mapping[str, Any] = field(default_factory=dict)
+    check_tol: float = 1e-6
+    kkt_tol: float = 1e-6
+    backoff_max: int = 8
+    cold_retry: bool = False
+    tail_weight: float = 1e-3
+    codegen_changes: tuple[str, ...] = _sqp_source.DEFAULT_CHANGES
+
+    def __post_init__(self) -> None:
+        if self.backend is not None:
+            _backends.get(self.backend)  # ValueError naming the valid ones
+        options = _backends.check_options(self.solver_options)
+        object.__setattr__(self, "solver_options", copy.deepcopy(options))
+        object.__setattr__(self, "check_tol", _positive("check_tol", self.check_tol))
+        object.__setattr__(self, "kkt_tol", _positive("kkt_tol", self.kkt_tol))
+        object.__setattr__(self, "backoff_max", check_int("backoff_max", self.backoff_max, 0))
+        if not isinstance(self.cold_retry, (bool, np.bool_)):
+            raise TypeError(f"cold_retry must be True or False, got {self.cold_retry!r}")
+        object.__setattr__(self, "cold_retry", bool(self.cold_retry))
+        rho = self.tail_weight
+        if (
+            isinstance(rho, (bool, np.bool_))
+            or not isinstance(rho, numbers.Real)
+            or not (math.isfinite(rho) and rho >= 0)
+        ):
+            raise ValueError(f"tail_weight must be a finite number >= 0, got {rho!r}")
+        object.__setattr__(self, "tail_weight", float(rho))
+        changes = self.codegen_changes
+        if isinstance(changes, str) or not all(
+            c in _sqp_source.KNOWN_CHANGES for c in tuple(changes)
+        ):
+            raise ValueError(
+                f"codegen_changes must be names from {_sqp_source.KNOWN_CHANGES}, got {changes!r}"
+            )
+        object.__setattr__(self, "codegen_changes", tuple(dict.fromkeys(changes)))
+
+    __hash__ = None  # type: ignore[assignment]  # solver_options is a dict
+
+    @property
+    def resolved_backend(self) -> str:
+        """The backend that runs: ``backend``, or the rule for None (see the attribute)."""
+        if self.backend is not None:
+            return self.backend
+        keys = [str(k) for k in self.solver_options]
+        if keys and all(k.startswith("ipopt.") for k in keys):
+            return _backends.REFERENCE_BACKEND
+        return _backends.DEFAULT_BACKEND
+
+    def fast_options(self) -> dict[str, Any]:
+        """The options of the fast backend's solver (every key but ``"ipopt.*"``)."""
+        return {k: v for k, v in self.solver_options.items() if not str(k).startswith("ipopt.")}
+
+    def reference_options(self) -> dict[str, Any]:
+        """The options of the reference solver (``"ipopt.*"`` keys)."""
+        return {k: v for k, v in self.solver_options.items() if str(k).startswith("ipopt.")}
+
+    def replace(self, **changes: Any) -> MPCSettings:
+        """A copy with ``changes`` (``dataclasses.replace``)."""
+        return dataclasses.replace(self, **changes)
+
+    def with_backend(self, backend: str | None) -> MPCSettings:
+        """These settings with ``backend`` if it is given (not None).
+
+        The user-facing constructors take ``backend=`` beside ``settings=``; giving both with
+        different backends is a contradiction, not an override.
+
+        Raises:
+            ValueError: if ``backend`` and ``self.backend`` are both set and differ.
+        """
+        if backend is None or backend == self.backend:
+            return self
+        if self.backend is not None:
+            raise ValueError(
+                f"backend={backend!r} contradicts settings.backend={self.backend!r}; give one"
+            )
+        return self.replace(backend=backend)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain values (for results files and sweep configurations)."""
+        out = dataclasses.asdict(self)
+        out["solver_options"] = copy.deepcopy(dict(self.solver_options))
+        out["codegen_changes"] = list(self.codegen_changes)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> MPCSettings:
+        """The inverse of :meth:`to_dict`; unknown keys raise ``TypeError``."""
+        data = dict(data)
+        if "codegen_changes" in data:
+            data["codegen_changes"] = tuple(data["codegen_changes"])
+        return cls(**data)
+
+    @classmethod
+    def coerce(cls, settings: MPCSettings | Mapping[str, Any] | None) -> MPCSettings:
+        """``settings`` as an :class:`MPCSettings` (None gives the defaults, a dict its fields).
+
+        Raises:
+            TypeError: for anything else.
+        """
+        if settings is None:
+            return cls()
+        if isinstance(settings, cls):
+            return settings
+        if isinstance(settings, Mapping):
+            return cls.from_dict(settings)
+        raise TypeError(f"settings must be an MPCSettings (or None), got {settings!r}")

@@ -1,0 +1,91 @@
+"""``MPCSolution``: the result of one MPC solve, a frozen record with shapes and units."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["MPCSolution"]
+
+
+@dataclass(frozen=True)
+class MPCSolution:
+    """Result of one MPC solve.
+
+    Attributes:
+        u0: first input (n_u,), the one to apply when ``success``.
+        x: predicted states x_0..x_N, (N+1, n_x).
+        u: predicted inputs u_0..u_{N-1}, (N, n_u).
+        variable: name of the form's variable ("gamma", "omega", "S") or None.
+        v: the form's variable, (n_barriers, N); an empty (0, N) array for forms without one.
+        h: barrier values h(x_k) along the prediction, (n_barriers, N+1).
+        success: the solver converged *and* the point satisfies every constraint.
+        status: the solver's status string (e.g. IPOPT's ``"Solve_Succeeded"``).
+        iterations: solver iterations (-1 when unknown: generated code keeps no statistics).
+        solve_time: wall time of the solver call [s].
+        cost: objective value at the returned point.
+        max_violation: largest constraint or bound violation at the returned point, each
+            bound's relative to max(1, |bound|) (:mod:`ocbf_gym.mpc.check`).
+        backend: the backend that produced the point.
+        fallback: set by a controller when it did not apply ``u0`` (which fallback it used).
+        applied: the input a controller actually applied (equal to ``u0`` without a fallback).
+        extra: variables of the MPC's extra stage terms by term name, each (N, n_var).
+        fallback_backend: the reference backend ("ipopt") when the requested fast backend's
+            answer was rejected (solver failure or failed check) and this point is the
+            reference's; None otherwise.
+        primary_status: status of the rejected fast solve when ``fallback_backend`` is set.
+        kkt_error: relative first-order optimality error of the fast backend's point
+            (stationarity of the Lagrangian and complementarity), NaN when not computed.
+        lam_x, lam_g: the solver's multipliers of the bounds and constraints (CasADi's sign
+            convention), shifted with ``w`` to warm-start the next solve's duals.
+    """
+
+    u0: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    variable: str | None
+    v: np.ndarray
+    h: np.ndarray
+    success: bool
+    status: str
+    iterations: int
+    solve_time: float
+    cost: float
+    max_violation: float
+    backend: str
+    fallback: str | None = None
+    applied: np.ndarray | None = None
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
+    w: np.ndarray = field(default=None, repr=False)  # raw decision vector, for warm starts
+    fallback_backend: str | None = None
+    primary_status: str | None = None
+    kkt_error: float = float("nan")
+    lam_x: np.ndarray | None = field(default=None, repr=False)  # bound multipliers (n_w,)
+    lam_g: np.ndarray | None = field(default=None, repr=False)  # constraint multipliers
+
+    def annotated(self, fallback: str | None, applied: np.ndarray) -> MPCSolution:
+        """This solution with ``fallback`` and ``applied`` set by the controller that used it.
+
+        Controllers call it on the solution :meth:`MPC.solve` just returned (a fresh object
+        nobody else holds), so it fills the two fields in place instead of copying the other
+        twenty: a copy costs as much as a tenth of a fast solve.
+        """
+        object.__setattr__(self, "fallback", fallback)
+        object.__setattr__(self, "applied", applied)
+        return self
+
+    @property
+    def gamma(self) -> np.ndarray | None:
+        """gamma_k of OCBF, (n_barriers, N), else None."""
+        return self.v if self.variable == "gamma" else None
+
+    @property
+    def S(self) -> np.ndarray | None:
+        """S_k of GOCBF, (n_barriers, N), else None."""
+        return self.v if self.variable == "S" else None
+
+    @property
+    def omega(self) -> np.ndarray | None:
+        """omega_k of ODCBF, (n_barriers, N), else None."""
+        return self.v if self.variable == "omega" else None

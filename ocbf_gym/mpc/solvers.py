@@ -1,0 +1,165 @@
+"""The MPC's two solvers as they run: the fast backend's (buffered, maybe compiled) and the
+reference (IPOPT) that answers when the fast one is rejected."""
+
+from __future__ import annotations
+
+import functools
+import re
+import time
+import warnings
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from .. import backends as _backends
+from ..backends import codegen as _codegen
+from .check import CheckBuffer, check_function
+from .settings import MPCSettings
+from .transcription import Transcription
+
+__all__ = ["FastSolver", "ReferenceSolver", "build_fast"]
+
+
+def _option_error(exc: RuntimeError) -> str | None:
+    """The unknown option's name in a CasADi construction error, or None for other errors."""
+    m = re.search(r"(?:Unknown option|No such IPOPT option): (\S+)", str(exc))
+    return m.group(1) if m else None
+
+
+@dataclass
+class FastSolver:
+    """The fast backend's solver and the check of its answers, each called through buffers.
+
+    Attributes:
+        buffer: the solver (:class:`~ocbf_gym.backends.NLPBuffer`).
+        check: the check function (:class:`~ocbf_gym.mpc.check.CheckBuffer`).
+        impl: ``"interpreted"`` or ``"generated"`` (compiled C), with the reason in brackets
+            when a generated backend runs interpreted.
+        objective_scale: the factor the solver's objective carries.
+    """
+
+    buffer: _backends.NLPBuffer
+    check: CheckBuffer
+    impl: str
+    objective_scale: float
+
+    def run(self, w0: np.ndarray) -> tuple[bool, str, int]:
+        """Solve with the buffer's current inputs: (solver_ok, status, iterations); an
+        evaluation error is a failed solve whose point is the guess ``w0``."""
+        try:
+            return self.buffer.run()
+        except RuntimeError as exc:
+            self.buffer.x[:] = w0
+            return False, f"exception: {exc}", -1
+
+
+class ReferenceSolver:
+    """IPOPT on the same NLP, built on first use (most fast solves never need it)."""
+
+    def __init__(self, tr: Transcription, settings: MPCSettings, *, now: bool = False) -> None:
+        self.tr, self.settings = tr, settings
+        self._fn: ca.Function | None = None
+        if now:
+            self.function()
+
+    def function(self) -> ca.Function:
+        if self._fn is None:
+            ref = _backends.get(_backends.REFERENCE_BACKEND)
+            try:
+                self._fn = ref.build(
+                    self.tr.nlp, self.tr.structure, self.settings.reference_options()
+                )
+            except RuntimeError as exc:
+                name = _option_error(exc)
+                if name is None:
+                    raise
+                raise ValueError(f"unknown IPOPT option {name!r} in solver_options") from exc
+        return self._fn
+
+    def solve(self, p: np.ndarray, w0: np.ndarray):
+        """(w, (lam_x, lam_g), status, solver_ok, iterations, elapsed [s]); never raises on a
+        failed solve (an evaluation error returns the guess with status ``"exception: ..."``)."""
+        fn, tr = self.function(), self.tr
+        t0 = time.perf_counter()
+        try:
+            res = fn(x0=w0, p=p, lbx=tr.lbw, ubx=tr.ubw, lbg=tr.lbg, ubg=tr.ubg)
+            elapsed = time.perf_counter() - t0
+            stats = fn.stats()
+            w = np.asarray(res["x"], dtype=float).ravel()
+            lam = (
+                np.asarray(res["lam_x"], dtype=float).ravel(),
+                np.asarray(res["lam_g"], dtype=float).ravel(),
+            )
+            status = str(stats.get("return_status", "unknown"))
+            ok = bool(stats.get("success", False)) or status in _backends.IPOPT_OK
+            iterations = int(stats.get("iter_count", -1))
+        except RuntimeError as exc:  # evaluation errors (NaN/inf in the model) and the like
+            elapsed = time.perf_counter() - t0
+            w, status, ok, iterations = w0.copy(), f"exception: {exc}", False, -1
+            lam = (None, None)
+        return w, lam, status, ok, iterations, elapsed
+
+
+def build_fast(
+    tr: Transcription, backend: _backends.Backend, settings: MPCSettings
+) -> FastSolver | None:
+    """The fast solver of ``backend`` for ``tr``; None (warned) if the backend cannot take it.
+
+    A generated backend is compiled here, before the MPC's first solve (from the cache when
+    an intact library is there), so that every solve runs the same implementation.
+
+    Raises:
+        ValueError: for an unknown option in ``settings.solver_options``.
+    """
+    options = settings.fast_options()
+    if backend.sqp and tr.concave_cost():
+        # a concave cost term (aggressive OCBF, -W gamma^2) makes the exact Hessian
+        # indefinite: the QP solvers then stall; clipping its eigenvalues keeps every QP convex
+        options.setdefault("convexify_strategy", "eigen-clip")
+    nlp, scale = tr.nlp, 1.0
+    if backend.objective_scaling:
+        scale = tr.objective_scale()
+        if scale != 1.0:
+            nlp = {**nlp, "f": scale * nlp["f"]}
+            if backend.scale_options is not None:
+                options = backend.scale_options(options, scale)
+    bounds = (tr.lbw, tr.ubw, tr.lbg, tr.ubg)
+    try:
+        interp = backend.build(nlp, tr.structure, options)
+        buffer = _backends.NLPBuffer(interp, *bounds, objective_scale=scale)
+    except RuntimeError as exc:
+        name = _option_error(exc)
+        if name is not None:  # a typo in solver_options, not a problem the backend rejects
+            raise ValueError(
+                f"unknown option {name!r} in solver_options for backend {backend.name!r}"
+            ) from exc
+        warnings.warn(
+            f"backend {backend.name!r} cannot solve this problem ({str(exc)[-300:]}); "
+            f"every solve uses {_backends.REFERENCE_BACKEND!r}",
+            RuntimeWarning,
+            stacklevel=4,
+        )
+        return None
+    check_fn = check_function(tr)
+    fast = FastSolver(buffer, CheckBuffer(check_fn, tr), "interpreted", scale)
+    if not backend.generated:
+        return fast
+    transform = None
+    if backend.source_transform is not None:
+        transform = functools.partial(
+            backend.source_transform,
+            n_w=tr.n_w,
+            n_g=tr.n_g,
+            options=options,
+            changes=settings.codegen_changes,
+        )
+    loaded = _codegen.load_generated(interp, [check_fn], owner=fast, transform=transform)
+    if loaded is None:
+        fast.impl = "interpreted (generated code unavailable)"
+        return fast
+    ext_solver, ext_check = loaded
+    fast.buffer = _backends.NLPBuffer(ext_solver, *bounds, has_stats=False, objective_scale=scale)
+    fast.check = CheckBuffer(ext_check, tr)
+    fast.impl = "generated"
+    return fast
