@@ -336,7 +336,10 @@ def qp_feasible(system: AdaptiveCruise, x, form: CBFForm, tol: float = 0.0) -> t
 
     Returns:
         (feasible, margin): margin [m] is the CBF row's value at full braking (>= -tol means
-        feasible).
+        feasible).  It is computed with the model's own step, so it is exact up to rounding
+        (a few ulps of the headway).  A solver that accepts rows violated by its constraint
+        tolerance (``MPC.check_tol``) may decide a state with |margin| below that tolerance
+        either way: such a state is on the feasibility boundary to solver precision.
     """
     _require_acc("qp_feasible's system", system)
     x = np.asarray(x, dtype=float)

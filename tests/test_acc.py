@@ -2,8 +2,8 @@
 
 The mapping of ref. [5]'s continuous-time QPs onto the package's discrete forms is checked
 against an independent solve of ref. [5]'s QP written straight from its equations (exact
-active-set enumeration in numpy, below).  The closed-loop claims run the faithful set-up
-(dt = 0.01 s, one IPOPT solve per step).  To keep the file fast the closed-loop tests run the
+active-set enumeration in rational arithmetic, below).  The closed-loop claims run the faithful
+set-up (dt = 0.01 s, one IPOPT solve per step).  To keep the file fast the closed-loop tests run the
 cases each claim is about, no longer than the claim needs: the fixed rate at all four v0 (until
 its first failure for 30 and 32; 12 s, ref. [5]'s episode length, for 26 and 28), the optimal
 decay at v0 = 32 for 12 s, both GOCBF controllers at v0 = 32 for the full 30 s (their claims are
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+from fractions import Fraction
 
 import gymnasium as gym
 import numpy as np
@@ -29,55 +30,103 @@ from ocbf_gym.experiments.acc import run_episode
 
 M, G, F0, F1, F2, VL, CA, CD, DT = 1650.0, 9.81, 0.1, 5.0, 0.25, 16.0, 0.25, 0.25, 0.01
 V_D = 30.0
+#: The model constants of the reference QP (the env's defaults, Eq. 24 and ref. [5]).
+MODEL = {"m": M, "g": G, "f0": F0, "f1": F1, "f2": F2, "v_lead": VL, "c_a": CA, "c_d": CD}
+MODEL |= {"dt": DT, "v_d": V_D}
 
 
-def reference_qp(x, kind, gamma=0.5, p_omega=1e8, s0=25.0, w_s=1e4, p=1.0):
-    """Ref. [5]'s continuous-time CLF-CBF-QP at state x, written from its equations.
-
-    Variables y = [u, delta] (+ omega for "omega", + S for "gocbf"); cost
-    ((u - F_r)/m)^2 + p delta^2 (+ p_omega (omega - 1)^2 or W_S (S - s0)^2); rows A y <= b.
-    Solved exactly by enumerating active sets (in coordinates where the Hessian is I).
-    Returns (y, feasible); omega is free, as in ref. [5].
-    """
-    v, z = x[1], x[2]
-    fr = F0 + F1 * v + F2 * v**2
-    h = z - 1.8 * v
-    lfh, lgh = VL - v + 1.8 * fr / M, -1.8 / M
-    e = v - V_D
-    phi0, phi1 = -2 * e * fr / M + e**2, 2 * e / M
-    H = [2 / M**2, 2 * p]
-    f = [-2 * fr / M**2, 0.0]
-    A = [[phi1, -1.0], [1.0, 0.0], [-1.0, 0.0]]
-    b = [-phi0, CA * M * G, CD * M * G]
+def _ref5_qp_data(x, kind, gamma, p_omega, s0, w_s, p, omega_max, model):
+    """Ref. [5]'s QP at state x as exact rationals: diag(H), f, A, b of
+    min 1/2 y'Hy + f'y s.t. A y <= b (the constant of the cost dropped)."""
+    q = {k: Fraction(val) for k, val in model.items()}
+    v, z = Fraction(float(x[1])), Fraction(float(x[2]))
+    gamma, p_omega, s0, w_s, p = map(Fraction, (gamma, p_omega, s0, w_s, p))
+    m = q["m"]
+    fr = q["f0"] + q["f1"] * v + q["f2"] * v * v
+    h = z - Fraction(9, 5) * v
+    lfh, lgh = q["v_lead"] - v + Fraction(9, 5) * fr / m, -Fraction(9, 5) / m
+    e = v - q["v_d"]
+    phi0, phi1 = -2 * e * fr / m + e * e, 2 * e / m
+    H = [2 / m**2, 2 * p]
+    f = [-2 * fr / m**2, Fraction(0)]
+    A = [[phi1, -1], [1, 0], [-1, 0]]
+    b = [-phi0, q["c_a"] * m * q["g"], q["c_d"] * m * q["g"]]
     if kind == "fixed":  # L_f h + L_g h u + gamma h >= 0
-        A.append([-lgh, 0.0])
+        A.append([-lgh, 0])
         b.append(lfh + gamma * h)
     elif kind == "omega":  # L_f h + L_g h u + omega gamma h >= 0
         H.append(2 * p_omega)
         f.append(-2 * p_omega)
-        A = [[*r, 0.0] for r in A] + [[-lgh, 0.0, -gamma * h]]
+        A = [[*r, 0] for r in A] + [[-lgh, 0, -gamma * h]]
         b.append(lfh)
+        if omega_max is not None:
+            A.append([0, 0, 1])
+            b.append(Fraction(omega_max))
     elif kind == "gocbf":  # h + dt (L_f h + L_g h u) >= S >= 0
+        dt = q["dt"]
         H.append(2 * w_s)
         f.append(-2 * w_s * s0)
-        A = [[*r, 0.0] for r in A] + [[-DT * lgh, 0.0, 1.0], [0.0, 0.0, -1.0]]
-        b += [h + DT * lfh, 0.0]
-    H, f, A, b = np.diag(H), np.array(f), np.array(A), np.array(b)
-    n = len(f)
-    D = np.diag(1 / np.sqrt(np.diag(H)))
-    Ht, ft, At = D @ H @ D, D @ f, A @ D
-    scale = np.linalg.norm(At, axis=1)
-    At, bt = At / scale[:, None], b / scale
+        A = [[*r, 0] for r in A] + [[-dt * lgh, 0, 1], [0, 0, -1]]
+        b += [h + dt * lfh, Fraction(0)]
+    else:
+        raise ValueError(f"kind must be 'fixed', 'omega' or 'gocbf', got {kind!r}")
+    return H, f, [[Fraction(a) for a in r] for r in A], b
+
+
+def _solve_exactly(M, r):
+    """The solution of the square system M lam = r in rationals, or None if M is singular."""
+    k = len(r)
+    aug = [[*row, ri] for row, ri in zip(M, r, strict=True)]
+    for c in range(k):
+        piv = next((i for i in range(c, k) if aug[i][c] != 0), None)
+        if piv is None:
+            return None
+        aug[c], aug[piv] = aug[piv], aug[c]
+        for i in range(k):
+            if i != c and aug[i][c] != 0:
+                t = aug[i][c] / aug[c][c]
+                aug[i] = [a - t * bc for a, bc in zip(aug[i], aug[c], strict=True)]
+    return [aug[i][k] / aug[i][i] for i in range(k)]
+
+
+def reference_qp(
+    x, kind, gamma=0.5, p_omega=1e8, s0=25.0, w_s=1e4, p=1.0, omega_max=None, model=None
+):
+    """Ref. [5]'s continuous-time CLF-CBF-QP at state x, written from its equations.
+
+    Variables y = [u, delta] (+ omega for "omega", + S for "gocbf"); cost
+    ((u - F_r)/m)^2 + p delta^2 (+ p_omega (omega - 1)^2 or W_S (S - s0)^2); rows A y <= b.
+    omega is free, as in ref. [5], unless ``omega_max`` bounds it.  ``model`` overrides the
+    constants of :data:`MODEL`.
+
+    Solved exactly: the data are the rationals the floats x and the constants stand for, and
+    the active sets are enumerated in rational arithmetic (y = -H^-1 (f + A_act' lam) with
+    (A_act H^-1 A_act') lam = -(b_act + A_act H^-1 f)).  The QP is strictly convex with linear
+    rows, so it is feasible iff some active set with independent rows gives lam >= 0 and
+    A y <= b, and that point is the minimiser; exact arithmetic makes this decision a property
+    of the inputs alone, with no tolerance and no dependence on the linear algebra library
+    (the KKT systems are ill-conditioned: p_omega = 1e8 against 1/m^2 = 3.7e-7).
+    Returns (y, feasible), y as floats (None when infeasible).
+    """
+    H, f, A, b = _ref5_qp_data(
+        x, kind, gamma, p_omega, s0, w_s, p, omega_max, {**MODEL, **(model or {})}
+    )
+    n, rows = len(f), range(len(b))
+
+    def dot(a, y):
+        return sum(ai * yi for ai, yi in zip(a, y, strict=True))
+
+    hinv_f = [fj / hj for fj, hj in zip(f, H, strict=True)]
+    hinv_a = [[aj / hj for aj, hj in zip(a, H, strict=True)] for a in A]
     for k in range(n + 1):
-        for act in map(list, itertools.combinations(range(len(bt)), k)):
-            K = np.block([[Ht, At[act].T], [At[act], np.zeros((k, k))]])
-            try:
-                sol = np.linalg.solve(K, np.concatenate([-ft, bt[act]]))
-            except np.linalg.LinAlgError:
+        for act in itertools.combinations(rows, k):
+            gram = [[dot(hinv_a[i], A[j]) for j in act] for i in act]
+            lam = _solve_exactly(gram, [-(b[i] + dot(A[i], hinv_f)) for i in act])
+            if lam is None or any(li < 0 for li in lam):
                 continue
-            yt, lam = sol[:n], sol[n:]
-            if np.all(At @ yt <= bt + 1e-9) and np.all(lam >= -1e-9):
-                return D @ yt, True  # a KKT point of a strictly convex QP: the minimiser
+            y = [-hinv_f[j] - dot(lam, [hinv_a[i][j] for i in act]) for j in range(n)]
+            if all(dot(A[i], y) <= b[i] for i in rows):
+                return np.array([float(yj) for yj in y]), True
     return None, False
 
 
@@ -126,14 +175,27 @@ def test_optimal_decay_row_and_cost_equal_ref5(env, sigma):
         assert form.cost(omega_d) == pytest.approx(1e8 * (omega_c - 1.0) ** 2, rel=1e-8)
 
 
+#: ODCBF keeps omega_d >= 0, i.e. omega_c <= 1/(gamma dt) (``ocbf_gym.acc``'s docstring): the
+#: package's optimal-decay QP is ref. [5]'s with that bound, which the comparison adds.
+OMEGA_MAX = 1.0 / (0.5 * DT)
+
+
 @pytest.mark.parametrize("name, kind", [("cbf", "fixed"), ("odcbf", "omega"), ("gocbf25", "gocbf")])
 def test_mpc_equals_an_independent_solve_of_ref5_qp(env, name, kind):
     ctrl = acc.make_controller(env, name)
-    n_feasible = 0
-    for x in _states(40, seed=3):
-        y, feasible = reference_qp(x, kind)
-        ok, _ = acc.qp_feasible(env.system, x, ctrl.form, tol=1e-9)
-        assert ok == feasible, x
+    # The MPC accepts a point that violates a row by up to check_tol (the CBF row is in metres),
+    # so a state whose feasibility margin is within check_tol of 0 is on the boundary to solver
+    # precision and either answer is right there: such states are not compared.
+    band = ctrl.mpc.check_tol
+    states = _states(40, seed=3)
+    n_feasible = n_compared = 0
+    for x in states:
+        ok, margin = acc.qp_feasible(env.system, x, ctrl.form)
+        if abs(margin) <= band:
+            continue
+        n_compared += 1
+        y, feasible = reference_qp(x, kind, omega_max=OMEGA_MAX if kind == "omega" else None)
+        assert ok == feasible, (x, margin)
         sol = ctrl.mpc.solve(x, [0.0, V_D, 0.0])
         assert sol.success == feasible, (x, sol.status)
         if not feasible:
@@ -146,9 +208,77 @@ def test_mpc_equals_an_independent_solve_of_ref5_qp(env, name, kind):
             assert omega == pytest.approx(y[2], abs=1e-7)
         if kind == "gocbf":
             assert sol.v[0, 0] == pytest.approx(y[2], abs=1e-6)
+    assert n_compared >= 0.9 * len(states)  # the band is thin: it excludes hardly any state
     assert n_feasible >= 10
     if kind == "fixed":
-        assert n_feasible < 40  # the sample holds infeasible states of the fixed rate too
+        assert n_feasible < n_compared  # the sample holds infeasible states of the fixed rate too
+
+
+#: A state of _states(40, seed=3) where ref. [5]'s optimal-decay QP has its minimiser at a
+#: vertex of ill-conditioned rows (full braking, CLF and CBF rows active; the CBF row is
+#: nearly parallel to the braking bound in the Hessian's metric): a floating-point active-set
+#: solve with absolute tolerances called it infeasible with another linear algebra library.
+ILL_CONDITIONED_STATE = np.array([0.0, 28.91898617, 60.53138841])
+
+
+def test_reference_qp_at_an_ill_conditioned_vertex(env):
+    x = ILL_CONDITIONED_STATE
+    y, feasible = reference_qp(x, "omega")
+    assert feasible  # with omega free the QP is feasible whenever h > 0 (here h = 8.48 m)
+    v, h = x[1], x[2] - 1.8 * x[1]
+    fr = F0 + F1 * v + F2 * v**2
+    u = -CD * M * G
+    assert y[0] == pytest.approx(u, rel=1e-12)  # full braking
+    e = v - V_D
+    assert y[1] == pytest.approx(-2 * e * fr / M + e**2 + 2 * e / M * u, rel=1e-9)  # CLF active
+    omega = -((VL - v + 1.8 * fr / M) - 1.8 / M * u) / (0.5 * h)  # CBF row active
+    assert y[2] == pytest.approx(omega, rel=1e-9)
+    assert reference_qp(x, "omega", omega_max=OMEGA_MAX) == (pytest.approx(y), True)
+    ok, margin = acc.qp_feasible(env.system, x, acc.make_form("odcbf", DT))
+    assert ok and margin == pytest.approx(8.40, abs=0.01)  # h(x_1) under full braking [m]
+
+
+def _ulp_neighbours(value, ulps):
+    """The floats 1..ulps units in the last place below and above ``value``."""
+    out = []
+    for direction in (-np.inf, np.inf):
+        w = float(value)
+        for _ in range(ulps):
+            w = float(np.nextafter(w, direction))
+            out.append(w)
+    return out
+
+
+#: The same model in tonnes, kilonewtons and kilonewton-seconds: the constants round
+#: differently, the QP is the same (u in kN; every other variable unchanged).
+MODEL_IN_KN = {"m": M / 1e3, "f0": F0 / 1e3, "f1": F1 / 1e3, "f2": F2 / 1e3}
+
+
+@pytest.mark.parametrize("kind", ["fixed", "omega", "gocbf"])
+def test_reference_qp_decision_and_solution_survive_rounding_of_its_inputs(kind):
+    # Inputs moved by a few ulps, and the same QP in other units, stand for the rounding any
+    # other implementation of the data would make; the reference's decision must not change
+    # and its solution must not move by more than the MPC comparison above resolves.
+    tol = np.array([1e-3, 1e-6, 1e-7 if kind == "omega" else 1e-6])
+    for x in [ILL_CONDITIONED_STATE, *_states(40, seed=3)]:
+        y, feasible = reference_qp(x, kind)
+        variants = [(reference_qp(x, kind, model=MODEL_IN_KN), 1e3)]
+        for i in (1, 2):
+            for w in _ulp_neighbours(x[i], 4):
+                variants.append((reference_qp(np.where(np.arange(3) == i, w, x), kind), 1.0))
+        for name in ("m", "f2", "v_lead", "c_d"):
+            for w in _ulp_neighbours(MODEL[name], 1):
+                variants.append((reference_qp(x, kind, model={name: w}), 1.0))
+        for param in ("gamma", "p_omega", "w_s"):
+            default = {"gamma": 0.5, "p_omega": 1e8, "w_s": 1e4}[param]
+            for w in _ulp_neighbours(default, 1):
+                variants.append((reference_qp(x, kind, **{param: w}), 1.0))
+        for (y2, feasible2), u_unit in variants:
+            assert feasible2 == feasible, x
+            if feasible:
+                y2 = y2.copy()
+                y2[0] *= u_unit
+                assert np.all(np.abs(y2 - y) <= tol[: len(y)]), (x, y2 - y)
 
 
 def test_qp_feasible_is_the_bound_against_full_braking(env):
