@@ -80,19 +80,24 @@ def test_pickling_continues_identically():
     env.close()
 
 
-def test_cost_when_headway_violated_and_crash():
-    env = AdaptiveCruiseEnv(v0=30.0, z0=50.0)  # h = 50 - 54 = -4 m
-    _, info = env.reset()
-    assert info["cost"] == 1.0 and info["h"][0] == pytest.approx(-4.0)
-    _, info = AdaptiveCruiseEnv().reset()
-    assert info["cost"] == 0.0
-    env = AdaptiveCruiseEnv(v0=30.0, z0=0.5)
-    env.reset()
+def _throttle_until(env, condition, max_steps=3000):
+    """Step ``env`` at full throttle until ``condition(info)``; the last step's results."""
     full = env.action_space.high
-    for _ in range(10):
-        _, r, terminated, truncated, info = env.step(full)
-        if terminated:
-            break
+    for _ in range(max_steps):
+        out = env.step(full)
+        if condition(out[-1]) or out[2]:
+            return out
+    raise AssertionError("condition not reached")
+
+
+def test_cost_when_headway_violated_and_crash():
+    env = AdaptiveCruiseEnv(v0=30.0, z0=54.5)  # h = 0.5 m, closing at 14 m/s
+    _, info = env.reset()
+    assert info["cost"] == 0.0
+    obs, _, terminated, _, info = _throttle_until(env, lambda i: i["h_min"] < -1e-6)
+    assert not terminated and info["cost"] == 1.0
+    assert info["h"][0] == pytest.approx(obs[2] - 1.8 * obs[1])
+    _, r, terminated, truncated, info = _throttle_until(env, lambda i: i["crash"])
     assert terminated and info["crash"] and info["cost"] == 1.0 and not truncated
     assert r < -100.0  # crash penalty
 
@@ -103,11 +108,57 @@ def test_reward_tracks_speed_and_penalises_gap():
     fr = 0.1 + 5.0 * 30.0 + 0.25 * 30.0**2
     _, r, *_ = env.step(np.array([fr]))  # hold 30 m/s (up to float32 rounding of u)
     assert r == pytest.approx(0.0, abs=1e-10)
-    env = AdaptiveCruiseEnv(v0=20.0, z0=10.0)  # h = -26 m
+    env = AdaptiveCruiseEnv(v0=20.0, z0=36.0)  # h = 0 m
     env.reset()
-    obs, r, *_ = env.step(np.array([0.0]))
+    obs, r, *_ = _throttle_until(env, lambda i: i["h_min"] < -1.0)
     h = obs[2] - 1.8 * obs[1]
-    assert r == pytest.approx(-(((obs[1] - 30.0) / 30.0) ** 2) + h)
+    assert h < -1.0 and r == pytest.approx(-(((obs[1] - 30.0) / 30.0) ** 2) + h)
+
+
+def test_start_outside_the_safe_set_is_refused():
+    # h0 = z0 - 1.8 v0 = 10 - 54 = -44 m: the start already violates the 1.8 s headway
+    match = r"v0=30.0 m/s, z0=10.0 m {}lies outside the safe set: h0 = z0 - 1.8 v0 = -44 m"
+    with pytest.raises(ValueError, match=match.format("")):
+        AdaptiveCruiseEnv(v0=30.0, z0=10.0)
+    env = AdaptiveCruiseEnv()
+    with pytest.raises(ValueError, match=match.format(r"\(from the reset options\) ")):
+        env.reset(options={"v0": 30, "z0": 10})
+    with pytest.raises(ValueError, match=r"v0=80.0 m/s, z0=100.0 m.*h0 = .* = -44 m"):
+        env.reset(options={"v0": 80.0})  # z0 = 100 m from the constructor
+    # the boundary h0 = 0 is in the safe set
+    _, info = env.reset(options={"v0": 30.0, "z0": 54.0})
+    assert info["h"][0] == 0.0 and info["cost"] == 0.0
+    assert AdaptiveCruiseEnv(v0=30.0, z0=54.0).reset()[1]["h"][0] == 0.0
+
+
+def test_a_noisy_start_speed_must_stay_in_the_safe_set():
+    # v0 = 30 +- 2 m/s from z0 = 55 m: the fastest start, 32 m/s, has h0 = 55 - 57.6 < 0
+    match = r"v0_noise=2.0 m/s .*h0 = z0 - 1.8 \(v0 \+ v0_noise\) = -2.6 m"
+    with pytest.raises(ValueError, match=match):
+        AdaptiveCruiseEnv(v0=30.0, z0=55.0, v0_noise=2.0)
+    env = AdaptiveCruiseEnv(v0_noise=2.0)
+    with pytest.raises(ValueError, match=r"v0_noise=2.0 m/s \(from the reset options\)"):
+        env.reset(options={"z0": 55.0})
+    with pytest.raises(ValueError, match=r"v0_noise must be below v0.*v0=1.5"):
+        env.reset(options={"v0": 1.5})  # the start speed could reach -0.5 m/s
+    for seed in range(20):
+        _, info = env.reset(seed=seed, options={"z0": 57.6})  # h0 >= 0 at 32 m/s
+        assert info["h"][0] >= 0.0
+
+
+@pytest.mark.parametrize(
+    "options, match",
+    [
+        ({"v0": "30"}, r"options\['v0'\] must be a number"),
+        ({"z0": None}, r"options\['z0'\] must be a number"),
+        ({"v0": float("nan")}, r"options\['v0'\] must be a finite number"),
+        ({"v0": 0.0}, "v0 .*must be > 0"),
+        ({"z0": -1.0}, "gap"),
+    ],
+)
+def test_bad_reset_option_values(options, match):
+    with pytest.raises(ValueError, match=match):
+        AdaptiveCruiseEnv().reset(options=options)
 
 
 def test_truncation_after_max_steps():
@@ -157,6 +208,8 @@ def test_reset_options_override_start():
         ({"v0_noise": 40.0}, "v0_noise"),
         ({"render_mode": "ascii"}, "render_mode"),
         ({"v0": "fast"}, "v0"),
+        ({"v0": "30"}, "v0 must be a number"),
+        ({"v_lead": True}, "v_lead must be a number"),
     ],
 )
 def test_bad_constructor_values(kwargs, match):

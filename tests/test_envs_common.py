@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import re
 
 import gymnasium as gym
 import numpy as np
@@ -81,3 +82,74 @@ def test_non_numbers_are_named(build, match):
 
 def test_zero_dimensional_arrays_still_count_as_numbers():
     assert forms.DCBF(np.array(0.25)).gamma == 0.25
+
+
+# ----------------------------------------------------------------------------- reset options
+#: The documented reset options of each registered env.
+RESET_OPTIONS = {
+    "ocbf_gym/DoubleIntegrator-v0": (),
+    "ocbf_gym/TripleIntegrator-v0": ("state",),
+    "ocbf_gym/AdaptiveCruise-v0": ("v0", "z0"),
+    "ocbf_gym/UnicycleCrowd-v0": (),
+}
+
+
+def _env_class(env_id):
+    module, name = ENV_IDS[env_id].split(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def test_every_registered_env_has_its_reset_options_listed_here():
+    assert set(RESET_OPTIONS) == set(ENV_IDS)
+
+
+@pytest.mark.parametrize("env_id", list(ENV_IDS))
+def test_reset_options_are_documented_and_declared(env_id):
+    cls = _env_class(env_id)
+    assert tuple(cls.reset_options) == RESET_OPTIONS[env_id]
+    doc = cls.__doc__
+    assert "**Reset options**" in doc
+    section = re.split(r"\n\s*\n\s*(?:\*\*|Args:)", doc[doc.index("**Reset options**") :])[0]
+    for key in RESET_OPTIONS[env_id]:
+        assert f'"{key}"' in section, key
+
+
+@pytest.mark.parametrize("bad", [[("v0", 1.0)], "v0", 1, ("state",)])
+@pytest.mark.parametrize("env_id", list(ENV_IDS))
+def test_reset_options_of_another_type_raise_a_type_error(env_id, bad):
+    env = gym.make(env_id)
+    with pytest.raises(TypeError, match=r"options must be None or a mapping .*got"):
+        env.reset(options=bad)
+
+
+@pytest.mark.parametrize("env_id", list(ENV_IDS))
+def test_unknown_reset_option_keys_are_refused_with_the_accepted_ones(env_id):
+    env = gym.make(env_id)
+    accepted = RESET_OPTIONS[env_id]
+    listing = ", ".join(repr(k) for k in accepted) if accepted else "none"
+    with pytest.raises(ValueError, match=r"'V0'.*accepted keys: " + listing):
+        env.reset(options={"V0": 30.0})  # a misspelt key is not ignored
+
+
+@pytest.mark.parametrize("env_id", list(ENV_IDS))
+def test_reset_without_options_or_with_an_empty_mapping(env_id):
+    from types import MappingProxyType
+
+    env = gym.make(env_id)
+    first, _ = env.reset(seed=0)
+    for options in (None, {}, MappingProxyType({})):
+        obs, _ = env.reset(seed=0, options=options)
+        np.testing.assert_array_equal(obs, first)
+
+
+def test_check_options_returns_a_copy_and_can_warn_instead():
+    from ocbf_gym.envs._common import check_options
+
+    given = {"state": [1.0, 2.0, 3.0]}
+    out = check_options(given, ("state",))
+    assert out == given and out is not given
+    assert check_options(None, ()) == {}
+    with pytest.warns(UserWarning, match=r"'typo'.*accepted keys: none"):
+        assert check_options({"typo": 1}, (), unknown="warn") == {"typo": 1}
+    with pytest.raises(ValueError, match="unknown"):
+        check_options({}, (), unknown="ignore")

@@ -227,6 +227,27 @@ def test_swarm_pettingzoo_api_and_seed_tests():
         parallel_seed_test(lambda: unicycle_swarm_v0.parallel_env(n_agents=4), num_cycles=100)
 
 
+def test_swarm_reset_options_are_checked():
+    # The swarm takes no reset options.  A non-mapping is refused; an unknown key is warned
+    # about rather than refused, because PettingZoo's own parallel_api_test resets with
+    # options={"options": 1} to check the signature.
+    env = unicycle_swarm_v0.parallel_env(n_agents=2)
+    with pytest.raises(TypeError, match=r"options must be None or a mapping .*got list"):
+        env.reset(options=[("seed", 0)])
+    first, _ = env.reset(seed=0)
+    with pytest.warns(UserWarning, match=r"'typo'.*accepted keys: none"):
+        obs, _ = env.reset(seed=0, options={"typo": 1})
+    for agent in first:
+        np.testing.assert_array_equal(obs[agent], first[agent])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        env.reset(seed=0, options={})
+        unicycle_swarm_v0.env(n_agents=2).reset(seed=0, options=None)
+    with pytest.raises(TypeError, match="options must be None or a mapping"):
+        unicycle_swarm_v0.env(n_agents=2).reset(seed=0, options="typo")
+    assert "**Reset options**" in unicycle_swarm_v0.UnicycleSwarmEnv.__doc__
+
+
 def test_swarm_spaces_spec_and_pickle():
     env = unicycle_swarm_v0.parallel_env(n_agents=3)
     assert env.possible_agents == ["agent_0", "agent_1", "agent_2"] and env.agents == []

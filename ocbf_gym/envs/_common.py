@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import warnings
+from collections.abc import Collection, Mapping
+from typing import Any
+
 import numpy as np
 from gymnasium import spaces
 
 from ..checks import as_real, check_int
 
-__all__ = ["as_finite_vector", "check_action"]
+__all__ = ["as_finite_vector", "check_action", "check_options"]
 
 
 def as_finite_vector(name: str, value, size: int) -> np.ndarray:
@@ -34,6 +38,34 @@ def check_action(action, space: spaces.Box) -> np.ndarray:
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"action must be finite, got {arr}")
     return arr
+
+
+def check_options(options: Any, accepted: Collection[str], *, unknown: str = "raise") -> dict:
+    """``reset``'s ``options`` as a new dict: None (no options, ``{}``) or a mapping whose keys
+    are among ``accepted``, the env's documented reset options.
+
+    A non-mapping is a ``TypeError``.  A key outside ``accepted`` is a ``ValueError`` listing
+    the accepted keys, so that a misspelt option is never silently ignored; with
+    ``unknown="warn"`` it is a ``UserWarning`` instead (for PettingZoo envs: PettingZoo's API
+    test resets with a made-up key to check the signature).
+    """
+    if unknown not in ("raise", "warn"):
+        raise ValueError(f"unknown must be 'raise' or 'warn', got {unknown!r}")
+    if options is None:
+        return {}
+    keys = ", ".join(repr(k) for k in accepted) or "none"
+    if not isinstance(options, Mapping):
+        raise TypeError(
+            f"reset options must be None or a mapping (a dict) with keys among {keys}, got "
+            f"{type(options).__name__} {options!r}"
+        )
+    bad = [k for k in options if k not in accepted]
+    if bad:
+        msg = f"unknown reset option key(s) {', '.join(map(repr, bad))}; accepted keys: {keys}"
+        if unknown == "raise":
+            raise ValueError(msg)
+        warnings.warn(msg + " (ignored)", UserWarning, stacklevel=3)
+    return dict(options)
 
 
 def check_positive_int(name: str, value) -> int:

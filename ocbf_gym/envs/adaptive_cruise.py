@@ -3,24 +3,29 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
 from ..barriers import LinearBarrier
+from ..checks import as_real
 from ..spec import BackupPolicy, ControlSpec, QuadraticCost, SliceDecoder
 from ..systems import AdaptiveCruise
 from ._common import (
     FigureMixin,
     check_episode_limit,
+    check_options,
     check_render_mode,
     input_space,
     limit_reached,
 )
 
-__all__ = ["AdaptiveCruiseEnv", "FullBrake"]
+__all__ = ["HEADWAY", "AdaptiveCruiseEnv", "FullBrake"]
+
+#: Time headway [s] of the barrier h = z - HEADWAY v (ref. [5]).
+HEADWAY = 1.8
 
 
 @dataclass(frozen=True)
@@ -34,10 +39,7 @@ class FullBrake(BackupPolicy):
 
 
 def _finite(name: str, value: Any) -> float:
-    try:
-        val = float(value)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be a finite number, got {value!r}") from exc
+    val = as_real(name, value)
     if not np.isfinite(val):
         raise ValueError(f"{name} must be a finite number, got {value!r}")
     return val
@@ -83,8 +85,19 @@ class AdaptiveCruiseEnv(FigureMixin, gym.Env):
 
     **Starting state**: [0, v0, z0] (defaults v0 = 30 m/s, z0 = 100 m as in ref. [5]).  With
     ``v0_noise > 0`` v0 is perturbed uniformly by up to that many m/s (from ``np_random``;
-    useful for RL); the default 0 is the deterministic paper set-up.  ``reset(options=
-    {"v0": ..., "z0": ...})`` overrides the start for one episode (the Fig. 8 sweeps).
+    useful for RL); the default 0 is the deterministic paper set-up.  Every start must lie in
+    the safe set, h0 = z0 - 1.8 v >= 0 for every start speed v up to v0 + v0_noise, and have
+    a positive speed (v0 > v0_noise): an episode that starts with the headway violated
+    measures nothing about a controller, so such a start raises ``ValueError`` naming v0, z0
+    and h0.
+
+    **Reset options**: ``reset(options=...)`` takes None or a dict with the keys
+
+    * ``"v0"``: initial speed [m/s] of this episode (default the constructor's ``v0``);
+    * ``"z0"``: initial gap [m] of this episode (default the constructor's ``z0``).
+
+    The start they give is checked as the constructor's is.  Any other key raises
+    ``ValueError`` (a misspelt option is not ignored), a non-mapping ``TypeError``.
 
     Args:
         v0: initial speed [m/s], > 0.
@@ -101,13 +114,15 @@ class AdaptiveCruiseEnv(FigureMixin, gym.Env):
         render_mode: ``"rgb_array"`` (speed and gap over time, via matplotlib) or ``"human"``.
 
     Raises:
-        ValueError: for a v0 <= 0, a negative gap, a non-finite value, or any other bad
-            argument (the message names it).
+        ValueError: for a v0 <= 0, a negative gap, a start outside the safe set (h0 < 0), a
+            non-finite or non-numeric value, or any other bad argument (the message names it).
 
     **Version history**: v0, first release.
     """
 
-    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
+    #: The keys ``reset(options=...)`` accepts.
+    reset_options: ClassVar[tuple[str, ...]] = ("v0", "z0")
 
     def __init__(
         self,
@@ -143,25 +158,20 @@ class AdaptiveCruiseEnv(FigureMixin, gym.Env):
                 c_d=c_d,
             ).items()
         }
-        self._check_start(vals["v0"], vals["z0"])
         if vals["v_d"] <= 0:
             raise ValueError(f"v_d must be > 0 m/s, got {v_d!r}")
         for name in ("v0_noise", "gap_penalty", "crash_penalty", "violation_tolerance"):
             if vals[name] < 0:
                 raise ValueError(f"{name} must be >= 0, got {vals[name]!r}")
-        if vals["v0_noise"] >= vals["v0"]:
-            raise ValueError(
-                f"v0_noise must be below v0 so that the start speed stays > 0, got "
-                f"v0_noise={v0_noise!r}, v0={v0!r}"
-            )
+        self.barrier = LinearBarrier([0.0, -HEADWAY, 1.0])
+        self.v0_noise = vals["v0_noise"]
+        self._check_start(vals["v0"], vals["z0"], "")
         self.max_episode_steps = check_episode_limit(max_episode_steps)
         self.render_mode = check_render_mode(render_mode, self.metadata)
         self.system = AdaptiveCruise(
             dt=vals["dt"], m=vals["m"], v_lead=vals["v_lead"], c_a=vals["c_a"], c_d=vals["c_d"]
         )
-        self.barrier = LinearBarrier([0.0, -1.8, 1.0])
         self.v0, self.z0, self.v_d = vals["v0"], vals["z0"], vals["v_d"]
-        self.v0_noise = vals["v0_noise"]
         self.gap_penalty, self.crash_penalty = vals["gap_penalty"], vals["crash_penalty"]
         self.violation_tolerance = vals["violation_tolerance"]
         self.action_space = input_space(self.system)
@@ -170,12 +180,30 @@ class AdaptiveCruiseEnv(FigureMixin, gym.Env):
         self._steps = 0
         self._history: list[np.ndarray] = []
 
-    @staticmethod
-    def _check_start(v0: float, z0: float) -> None:
+    def _check_start(self, v0: float, z0: float, where: str) -> None:
+        """ValueError unless every start [0, v, z0], |v - v0| <= v0_noise, has v > 0 and
+        h0 >= 0 (``where`` says where v0 and z0 came from, for the message)."""
         if v0 <= 0:
-            raise ValueError(f"v0 must be > 0 m/s, got {v0!r}")
+            raise ValueError(f"v0 {where}must be > 0 m/s, got {v0!r}")
         if z0 < 0:
-            raise ValueError(f"z0 (the gap to the lead car) must be >= 0 m, got {z0!r}")
+            raise ValueError(f"z0 (the gap to the lead car) {where}must be >= 0 m, got {z0!r}")
+        noise = self.v0_noise
+        if noise >= v0:
+            raise ValueError(
+                f"v0_noise must be below v0 {where}so that the start speed stays > 0, got "
+                f"v0_noise={noise!r}, v0={v0!r}"
+            )
+        # h decreases with the speed: the fastest start is the least safe
+        h0 = float(self.barrier(np.array([0.0, v0 + noise, z0]), ()))
+        if h0 < 0:
+            with_noise, speed = (f"with v0_noise={noise!r} m/s ", "(v0 + v0_noise)")
+            if noise == 0:
+                with_noise, speed = "", "v0"
+            raise ValueError(
+                f"the start v0={v0!r} m/s, z0={z0!r} m {with_noise}{where}lies outside the "
+                f"safe set: h0 = z0 - {HEADWAY} {speed} = {h0:.6g} m, expected h0 >= 0, i.e. "
+                f"z0 >= {HEADWAY * (v0 + noise):.6g} m"
+            )
 
     # ----------------------------------------------------------------- model
     def control_spec(self) -> ControlSpec:
@@ -225,12 +253,12 @@ class AdaptiveCruiseEnv(FigureMixin, gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        options = options or {}
+        options = check_options(options, self.reset_options)
         v0 = _finite("options['v0']", options.get("v0", self.v0))
         z0 = _finite("options['z0']", options.get("z0", self.z0))
-        self._check_start(v0, z0)
+        self._check_start(v0, z0, "(from the reset options) ")
         if self.v0_noise > 0:
-            v0 = max(v0 + float(self.np_random.uniform(-self.v0_noise, self.v0_noise)), 1e-3)
+            v0 = v0 + float(self.np_random.uniform(-self.v0_noise, self.v0_noise))
         self._state = np.array([0.0, v0, z0])
         self._steps = 0
         # columns: t [s], v [m/s], h [m], z [m]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -18,6 +18,7 @@ from ._common import (
     check_action,
     check_episode_limit,
     check_nonnegative,
+    check_options,
     check_render_mode,
     input_space,
     limit_reached,
@@ -68,7 +69,11 @@ class DoubleIntegratorEnv(PlanarRenderMixin, gym.Env):
 
     **Starting state**: ``start`` (default [-5, -5, 0, 0]).  With ``start_noise > 0`` the start
     position is perturbed uniformly by up to that many metres (from ``np_random``), which is
-    useful for RL; the default 0 is the deterministic paper set-up.
+    useful for RL; the default 0 is the deterministic paper set-up.  The start must lie in the
+    state box and outside every obstacle (h >= 0), else the constructor raises ``ValueError``.
+
+    **Reset options**: none.  ``reset(options=...)`` takes None or an empty dict; any key raises
+    ``ValueError`` (a misspelt option is not ignored), a non-mapping ``TypeError``.
 
     Args:
         start: initial state (4,).
@@ -87,7 +92,9 @@ class DoubleIntegratorEnv(PlanarRenderMixin, gym.Env):
     **Version history**: v0, first release.
     """
 
-    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 5}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array", "human"], "render_fps": 5}
+    #: The keys ``reset(options=...)`` accepts (none).
+    reset_options: ClassVar[tuple[str, ...]] = ()
 
     def __init__(
         self,
@@ -214,6 +221,7 @@ class DoubleIntegratorEnv(PlanarRenderMixin, gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
+        check_options(options, self.reset_options)
         state = self.start.copy()
         if self.start_noise > 0:
             for _ in range(100):

@@ -19,6 +19,7 @@ from ._common import (
     check_action,
     check_episode_limit,
     check_nonnegative,
+    check_options,
     check_render_mode,
     input_space,
     limit_reached,
@@ -95,8 +96,15 @@ class TripleIntegratorEnv(FigureMixin, gym.Env):
 
     **Starting state**: ``start`` (default [-2, 0, 0], a corner of the grid of Fig. 7), or, with
     ``random_start=True``, uniform in the box of Fig. 7 (-2 <= x <= 0, 0 <= v <= 2,
-    0 <= a <= 2) from ``np_random``, redrawn until h > ``start_margin``.  ``reset(options=
-    {"state": [x, v, a]})`` starts an episode from a given state (it must satisfy h > 0).
+    0 <= a <= 2) from ``np_random``, redrawn until h > ``start_margin``.
+
+    **Reset options**: ``reset(options=...)`` takes None or a dict with the key
+
+    * ``"state"``: initial state [x, v, a] (3,) of this episode; it must satisfy h > 0
+      (``ValueError`` otherwise); None: the constructor's start.
+
+    Any other key raises ``ValueError`` (a misspelt option is not ignored), a non-mapping
+    ``TypeError``.
 
     Args:
         barrier: ``"ball"`` or ``"half-space"``.
@@ -116,6 +124,8 @@ class TripleIntegratorEnv(FigureMixin, gym.Env):
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
+    #: The keys ``reset(options=...)`` accepts.
+    reset_options: ClassVar[tuple[str, ...]] = ("state",)
 
     def __init__(
         self,
@@ -218,7 +228,8 @@ class TripleIntegratorEnv(FigureMixin, gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        if options and options.get("state") is not None:
+        options = check_options(options, self.reset_options)
+        if options.get("state") is not None:
             state = as_finite_vector('options["state"]', options["state"], 3)
             if not self.barrier(state, ()) > 0:
                 raise ValueError(

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -16,6 +16,7 @@ from ._common import (
     check_episode_limit,
     check_nonnegative,
     check_nonnegative_int,
+    check_options,
     check_render_mode,
     input_space,
     limit_reached,
@@ -74,6 +75,13 @@ class UnicycleCrowdEnv(PlanarRenderMixin, gym.Env):
     **truncation** after ``max_episode_steps``.  Success in Table 1 = goal reached without a
     collision.  ``info["position"]`` is the ego position (for path lengths).
 
+    **Starting state**: the ego at ``start`` (inside the arena, outside the goal rectangle,
+    else ``ValueError``); the others uniform in the arena from ``np_random``, at least
+    ``spawn_clearance`` (>= d_safe, so h > 0 at t = 0) from the ego's start.
+
+    **Reset options**: none.  ``reset(options=...)`` takes None or an empty dict; any key raises
+    ``ValueError`` (a misspelt option is not ignored), a non-mapping ``TypeError``.
+
     **Choices** (the paper does not give these; each is a constructor option):
 
     ============================  ==========  ==============================================
@@ -120,7 +128,9 @@ class UnicycleCrowdEnv(PlanarRenderMixin, gym.Env):
     **Version history**: v0, first release.
     """
 
-    metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
+    #: The keys ``reset(options=...)`` accepts (none).
+    reset_options: ClassVar[tuple[str, ...]] = ()
 
     def __init__(
         self,
@@ -225,6 +235,7 @@ class UnicycleCrowdEnv(PlanarRenderMixin, gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
+        check_options(options, self.reset_options)
         self._ego = self.start.copy()
         self._others = self.world.sample_poses(
             self.np_random,

@@ -12,7 +12,7 @@ agent is controlled.  ::
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -25,6 +25,7 @@ from ..spec import ControlSpec, QuadraticCost
 from ._common import (
     check_action,
     check_nonnegative,
+    check_options,
     check_positive_int,
     check_render_mode,
     input_space,
@@ -74,6 +75,11 @@ class UnicycleSwarmEnv(PlanarRenderMixin, ParallelEnv):
     (1.91 m by default), the largest distance a start at the arena's centre can have from a
     goal centre.
 
+    **Reset options**: none.  ``reset(options=...)`` takes None or a mapping (a non-mapping
+    raises ``TypeError``); a key in it is ignored with a ``UserWarning`` naming it rather than
+    refused, because PettingZoo's own API test (``parallel_api_test``) resets with a made-up
+    key to check the signature.
+
     Args:
         n_agents: number of agents (>= 1).
         arena_half_width, agent_radius, dt, v_max, omega_max, n_nearest: the world (see
@@ -92,6 +98,8 @@ class UnicycleSwarmEnv(PlanarRenderMixin, ParallelEnv):
         "render_fps": 10,
         "is_parallelizable": True,
     }
+    #: The keys ``reset(options=...)`` accepts (none).
+    reset_options: ClassVar[tuple[str, ...]] = ()
 
     def __init__(
         self,
@@ -236,6 +244,7 @@ class UnicycleSwarmEnv(PlanarRenderMixin, ParallelEnv):
 
     # ----------------------------------------------------------------- API
     def reset(self, seed: int | None = None, options: dict | None = None):
+        check_options(options, self.reset_options, unknown="warn")
         if seed is not None:
             self.np_random, _ = seeding.np_random(seed)
         self._poses = self.world.sample_poses(
