@@ -186,7 +186,7 @@ def test_mpc_equals_an_independent_solve_of_ref5_qp(env, name, kind):
     # The MPC accepts a point that violates a row by up to check_tol (the CBF row is in metres),
     # so a state whose feasibility margin is within check_tol of 0 is on the boundary to solver
     # precision and either answer is right there: such states are not compared.
-    band = ctrl.mpc.check_tol
+    band = ctrl.mpc.settings.check_tol
     states = _states(40, seed=3)
     n_feasible = n_compared = 0
     for x in states:

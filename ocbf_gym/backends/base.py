@@ -22,6 +22,7 @@ capability             what the MPC does with it
 
 from __future__ import annotations
 
+import contextlib
 import math
 import numbers
 from collections.abc import Callable, Mapping
@@ -105,12 +106,17 @@ class Backend:
             RuntimeError: when CasADi cannot build it (an unknown option, a structure that
                 does not fit).
         """
-        if not self.quiet_build:
+        with self.quiet():
             return self.make(nlp, structure, options)
+
+    def quiet(self) -> contextlib.AbstractContextManager:
+        """The context to build or instantiate this backend's solvers in (stdout silenced for
+        a backend that prints a banner, e.g. when its first memory block is allocated)."""
+        if not self.quiet_build:
+            return contextlib.nullcontext()
         from .quiet import quiet_stdout
 
-        with quiet_stdout():
-            return self.make(nlp, structure, options)
+        return quiet_stdout()
 
 
 def merge_options(base: Mapping[str, Any], extra: Mapping[str, Any] | None) -> dict[str, Any]:

@@ -126,8 +126,9 @@ def build_fast(
                 options = backend.scale_options(options, scale)
     bounds = (tr.lbw, tr.ubw, tr.lbg, tr.ubg)
     try:
-        interp = backend.build(nlp, tr.structure, options)
-        buffer = _backends.NLPBuffer(interp, *bounds, objective_scale=scale)
+        with backend.quiet():
+            interp = backend.make(nlp, tr.structure, options)
+            buffer = _backends.NLPBuffer(interp, *bounds, objective_scale=scale)
     except RuntimeError as exc:
         name = _option_error(exc)
         if name is not None:  # a typo in solver_options, not a problem the backend rejects
