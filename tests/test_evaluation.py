@@ -418,11 +418,7 @@ def test_resumed_sweep_with_other_settings_is_an_error(tmp_path):
     # same numbers do not count
     assert sweep(ENV_ID, [Method("rand", policy="random", horizon=4, backend="ipopt")],
                  max_steps=np.int64(3), **kw).n_run == 0  # fmt: skip
-    # a record without settings (files from before) is still reused
-    lines = [json.loads(line) for line in out.read_text().splitlines()]
-    out.write_text("".join(json.dumps({k: v for k, v in r.items() if k != "config"}) + "\n"
-                           for r in lines))  # fmt: skip
-    assert sweep(ENV_ID, [Method("rand", policy="random")], max_steps=5, **kw).n_run == 0
+    # a record that stores no settings is refused too: tests/test_sweep.py
 
 
 def test_infeasible_steps_count_a_step_once_behind_a_filter():

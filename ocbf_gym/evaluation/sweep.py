@@ -7,16 +7,21 @@
     res = sweep("ocbf_gym/UnicycleCrowd-v0", methods, grid={"n_agents": [20, 30]},
                 seeds=range(100), out="results.jsonl", executor="process", jobs=2)
 
-Each finished episode is appended to ``out`` (one JSON object per line, flushed at once) as it
-completes, whatever the executor.  Running the same sweep again with the same ``out`` reads
-the file first and runs only the episodes not recorded yet, so an interrupted sweep loses at
-most the episodes that were in flight.  An episode is identified by its *key*: method label,
-environment id and keyword arguments, seed.
+Each finished episode is appended to ``out`` (one JSON object per line, locked and flushed
+per record) as it completes, whatever the executor; one sweep at a time writes a file (a second
+one is refused with :class:`ResultsFileBusy`).  Running the same sweep again with the same
+``out`` reads the file first and runs only the episodes not recorded yet, so an interrupted
+sweep loses at most the episodes that were in flight.  An episode is identified by its *key*:
+method label, environment id and keyword arguments, seed.  The file's rules (locks, lines that
+are not records, compaction) are in :mod:`ocbf_gym.evaluation.results_file`.
 
 Workers build each (environment, controller) pair once and keep it in a module-level cache
 (:data:`_CACHE`), so the CasADi problem is compiled once per worker and method, not once per
-episode.  An episode whose controller raises comes back as a record with ``error`` set (its
-message) and the sweep goes on.
+episode.  An episode that fails comes back as a record with ``error`` set (its message) and
+``error_kind`` saying whose failure it was (:data:`~ocbf_gym.executors.TASK`: its controller,
+env or policy raised; :data:`~ocbf_gym.executors.INFRASTRUCTURE`: its worker process died or
+Ray lost it), and the sweep goes on.  A resume runs again the infrastructure failures (they
+say nothing about the method) and keeps the others unless ``retry_errors=True``.
 """
 
 from __future__ import annotations
@@ -26,7 +31,6 @@ import json
 import os
 import pickle
 import time
-import warnings
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
@@ -37,7 +41,7 @@ import gymnasium as gym
 import numpy as np
 
 from .. import forms as _forms
-from ..executors import TaskError, run_tasks
+from ..executors import INFRASTRUCTURE, TaskError, run_tasks
 from .episodes import (
     EpisodeRecord,
     RandomPolicy,
@@ -46,10 +50,12 @@ from .episodes import (
     run_episode,
     summarize,
 )
+from .results_file import ResultsFileBusy, ResultsWriter, load_results
 
 __all__ = [
     "POLICIES",
     "Method",
+    "ResultsFileBusy",
     "SweepResult",
     "Task",
     "load_results",
@@ -265,7 +271,7 @@ def run_task(task: Task) -> dict[str, Any]:
     env, policy = _env_and_policy(task)
     t0 = time.perf_counter()
     rec = run_episode(env, policy, task.seed, max_steps=task.max_steps)
-    fields = rec.to_dict()
+    fields = {**rec.to_dict(), "error_kind": None}
     mpc = getattr(policy, "mpc", None) or getattr(getattr(env, "controller", None), "mpc", None)
     fields["backend"] = getattr(mpc, "backend", None) if mpc is not None else task.method.backend
     return _record(task, fields, time.perf_counter() - t0)
@@ -282,26 +288,6 @@ def _record(task: Task, fields: dict[str, Any], wall: float) -> dict[str, Any]:
         "wall_time": wall,
     }
     return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in out.items()}
-
-
-def load_results(path: str | os.PathLike) -> list[dict[str, Any]]:
-    """Records of a results file; a torn last line (an interrupted write) is skipped."""
-    path = Path(path)
-    if not path.exists():
-        return []
-    out = []
-    with path.open() as fh:
-        for n, line in enumerate(fh, 1):
-            line = line.strip()
-            if not line:
-                continue
-            try:
-                out.append(json.loads(line))
-            except json.JSONDecodeError:
-                warnings.warn(
-                    f"{path}:{n}: skipping a malformed line", RuntimeWarning, stacklevel=2
-                )
-    return out
 
 
 @dataclass(frozen=True)
@@ -356,12 +342,15 @@ def sweep(
             grid point.
         out: JSON-lines results file; existing records of the same tasks (method label, env
             id and kwargs, seed) are not run again -- if they were made with the same method
-            settings and ``max_steps``, else ValueError.  Env kwargs and grid values must
-            then be JSON-serialisable.
+            settings and ``max_steps``, else ValueError (also for a record that stores no
+            settings: it cannot be checked).  Env kwargs and grid values must then be
+            JSON-serialisable.  One sweep at a time may write it.
         executor, jobs, chunksize, progress, ray_address: see
             :func:`ocbf_gym.executors.run_tasks` (``"process"`` by default).
         max_steps: per-episode step cap, an integer >= 1 (default: the env's own).
-        retry_errors: run again the episodes recorded with an error.
+        retry_errors: run again every episode recorded with an error; by default only
+            those with an infrastructure error (``error_kind="infrastructure"``: a dead
+            worker, a lost Ray task), keeping those that failed by themselves.
         on_record: called with each new record right after it is written.
 
     Raises:
@@ -369,6 +358,7 @@ def sweep(
             grid, bad or repeated seeds, a bad ``max_steps``, or (with ``out``) env kwargs
             that JSON cannot encode or stored records made with other settings; all before
             any episode runs.
+        ResultsFileBusy: another sweep is writing ``out``.
     """
     t0 = time.perf_counter()
     if env_id not in gym.registry:
@@ -403,32 +393,15 @@ def sweep(
         for pt in points
         for m in resolved
     ]
-    done: dict[str, dict[str, Any]] = {}
-    if path is not None:
-        for rec in load_results(path):
-            if retry_errors and rec.get("error"):
-                continue
-            done[rec["key"]] = rec
-    stale = [t for t in tasks if t.key in done and done[t.key].get("config", t.config) != t.config]
-    if stale:
-        t = stale[0]
-        raise ValueError(
-            f"{path} holds {len(stale)} record(s) of these tasks made with other settings, e.g. "
-            f"method {t.method.label!r}, seed {t.seed}: stored {done[t.key]['config']}, asked "
-            f"{t.config}; use another results file (out=) or a new method label"
-        )
-    todo = [t for t in tasks if t.key not in done]
-    n_skipped = len(tasks) - len(todo)
-    fh = None
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        torn = path.exists() and path.stat().st_size > 0 and not _ends_with_newline(path)
-        fh = path.open("a")
-        if torn:
-            fh.write("\n")
+    writer = ResultsWriter(path) if path is not None else None
     new: dict[str, dict[str, Any]] = {}
+    outcomes = None
     try:
-        for i, outcome in run_tasks(
+        done = _reusable(writer.records() if writer else [], retry_errors)
+        _check_settings(path, tasks, done)
+        todo = [t for t in tasks if t.key not in done]
+        n_skipped = len(tasks) - len(todo)
+        outcomes = run_tasks(
             run_task,
             todo,
             executor=executor,
@@ -437,21 +410,20 @@ def sweep(
             progress=progress,
             desc="episodes",
             ray_address=ray_address,
-        ):
+        )
+        for i, outcome in outcomes:
             task = todo[i]
-            if isinstance(outcome, TaskError):
-                rec = _record(task, EpisodeRecord.failed(task.seed, outcome.error).to_dict(), 0.0)
-            else:
-                rec = outcome
+            rec = _failure(task, outcome) if isinstance(outcome, TaskError) else outcome
             new[task.key] = rec
-            if fh is not None:
-                fh.write(json.dumps(rec) + "\n")
-                fh.flush()
+            if writer is not None:
+                writer.append(rec)
             if on_record is not None:
                 on_record(rec)
     finally:
-        if fh is not None:
-            fh.close()
+        if outcomes is not None:
+            outcomes.close()  # stop the workers (an interrupted sweep) before the file is free
+        if writer is not None:
+            writer.close()
     merged = {**done, **new}
     records = [merged[t.key] for t in tasks if t.key in merged]
     return SweepResult(records, path, len(new), n_skipped, time.perf_counter() - t0, tasks)
@@ -493,10 +465,40 @@ def _check_json(name: str, value: Any) -> None:
         ) from exc
 
 
-def _ends_with_newline(path: Path) -> bool:
-    with path.open("rb") as fh:
-        fh.seek(-1, os.SEEK_END)
-        return fh.read(1) == b"\n"
+def _failure(task: Task, error: TaskError) -> dict[str, Any]:
+    """The record of a task that failed with ``error`` (its message and kind)."""
+    fields = {**EpisodeRecord.failed(task.seed, error.error).to_dict(), "error_kind": error.kind}
+    return _record(task, fields, 0.0)
+
+
+def _reusable(stored: Iterable[dict[str, Any]], retry_errors: bool) -> dict[str, dict[str, Any]]:
+    """Key -> last stored record of that key, for the records a resume keeps: those without
+    an error and, unless ``retry_errors``, those whose error is not an infrastructure error.
+    An infrastructure error is run again because it says nothing about the method: keeping
+    it would lose the episode.  An error record that does not say its kind (written before
+    kinds were recorded) is kept, as it was then."""
+    latest = {rec["key"]: rec for rec in stored}
+    return {
+        key: rec
+        for key, rec in latest.items()
+        if not rec.get("error") or (not retry_errors and rec.get("error_kind") != INFRASTRUCTURE)
+    }
+
+
+def _check_settings(path: Path | None, tasks: Sequence[Task], done: Mapping[str, Any]) -> None:
+    """ValueError if a stored record to be reused was made with other settings than its task
+    asks for, or stores none (then it cannot be checked)."""
+    stale = [t for t in tasks if t.key in done and done[t.key].get("config") != t.config]
+    if not stale:
+        return
+    t = stale[0]
+    stored = done[t.key].get("config")
+    what = "stored no settings" if stored is None else f"stored {stored}"
+    raise ValueError(
+        f"{path} holds {len(stale)} record(s) of these tasks made with other settings, e.g. "
+        f"method {t.method.label!r}, seed {t.seed}: {what}, asked {t.config}; use another "
+        "results file (out=) or a new method label"
+    )
 
 
 def summarize_by(
