@@ -34,10 +34,10 @@ import warnings
 import gymnasium as gym
 import numpy as np
 from _timing import warm_up
+from baseline import OptiBaseline
 
 import ocbf_gym  # noqa: F401
 from ocbf_gym import MPCController, forms
-from ocbf_gym.baseline import OptiBaseline
 from ocbf_gym.mpc import BACKENDS, DEFAULT_BACKEND, SKIPPED
 
 FORMS = {

@@ -1,4 +1,4 @@
-"""CLF-CBF-QP for adaptive cruise control (ocbf_gym.acc) and the claims of Sec. 5.2 (2), Fig. 8.
+"""CLF-CBF-QP for adaptive cruise control (ocbf_gym.controllers.clf_cbf_qp) and the claims of Sec. 5.2 (2), Fig. 8.
 
 The mapping of ref. [5]'s continuous-time QPs onto the package's discrete forms is checked
 against an independent solve of ref. [5]'s QP written straight from its equations (exact
@@ -25,8 +25,9 @@ import numpy as np
 import pytest
 
 import ocbf_gym  # noqa: F401
-from ocbf_gym import acc, forms
-from ocbf_gym.experiments.acc import run_episode
+from ocbf_gym import forms
+from ocbf_gym.controllers import clf_cbf_qp as acc
+from ocbf_gym.experiments.adaptive_cruise import run_episode
 
 M, G, F0, F1, F2, VL, CA, CD, DT = 1650.0, 9.81, 0.1, 5.0, 0.25, 16.0, 0.25, 0.25, 0.01
 V_D = 30.0
@@ -175,7 +176,7 @@ def test_optimal_decay_row_and_cost_equal_ref5(env, sigma):
         assert form.cost(omega_d) == pytest.approx(1e8 * (omega_c - 1.0) ** 2, rel=1e-8)
 
 
-#: ODCBF keeps omega_d >= 0, i.e. omega_c <= 1/(gamma dt) (``ocbf_gym.acc``'s docstring): the
+#: ODCBF keeps omega_d >= 0, i.e. omega_c <= 1/(gamma dt) (``ocbf_gym.controllers.clf_cbf_qp``'s docstring): the
 #: package's optimal-decay QP is ref. [5]'s with that bound, which the comparison adds.
 OMEGA_MAX = 1.0 / (0.5 * DT)
 
@@ -427,7 +428,7 @@ def test_gocbf_feasible_and_s0_40_keeps_a_larger_gap_and_slows_sooner():
 
 
 def test_experiment_writes_figures_table_and_data(tmp_path):
-    import ocbf_gym.experiments.acc as exp
+    import ocbf_gym.experiments.adaptive_cruise as exp
 
     summary = exp.run(tmp_path, jobs=1, duration=0.3, controllers=("cbf", "gocbf40"), v0s=(32.0,))
     text = summary.read_text()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from ocbf_gym.experiments import acc
+from ocbf_gym.experiments import adaptive_cruise as acc
 
 
 @pytest.mark.parametrize(

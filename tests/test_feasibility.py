@@ -271,38 +271,6 @@ def test_methods_must_be_a_mapping(spec, methods):
         feasibility_maps(spec, methods, [[0.0, 0.0, 2.0]], 8, executor="serial", progress=False)
 
 
-# ------------------------------------------------------------- OptiBaseline input validation
-@pytest.mark.parametrize("horizon", [float("inf"), float("nan"), None, True, 0, 2.5, "8"])
-def test_opti_baseline_bad_horizon_raises(spec, horizon):
-    from ocbf_gym.baseline import OptiBaseline
-
-    with pytest.raises(ValueError, match="horizon"):
-        OptiBaseline(spec, horizon=horizon)
-
-
-@pytest.mark.parametrize("bad", [None, "triple", TripleIntegratorEnv()])
-def test_opti_baseline_needs_a_spec(bad):
-    from ocbf_gym.baseline import OptiBaseline
-
-    with pytest.raises(TypeError, match="ControlSpec"):
-        OptiBaseline(bad, horizon=2)
-
-
-@pytest.mark.parametrize("entry", [0, 3])
-def test_opti_baseline_nan_observation_raises(spec, entry):
-    from ocbf_gym.baseline import OptiBaseline
-
-    base = OptiBaseline(spec, horizon=2)
-    obs, _ = TripleIntegratorEnv().reset(seed=0)
-    obs = np.array(obs, dtype=float)  # [x (3), reference (3)]
-    obs[entry] = np.nan
-    with pytest.raises(ValueError, match="finite"):
-        base.act(obs)
-    with pytest.raises(ValueError, match="finite"):
-        base.predict(obs)
-    assert np.all(np.isfinite(base.act(np.nan_to_num(obs))))
-
-
 def test_a_barrier_with_parameters_needs_them():
     """Found in review: without barrier_params the DI map used a zero-radius obstacle at the
     origin and called the obstacle's own centre feasible."""

@@ -209,10 +209,10 @@ class AdaptiveCruiseEnv(FigureMixin, gym.Env):
     def control_spec(self) -> ControlSpec:
         """System, barrier h = z - 1.8 v, nominal cost and observation layout.
 
-        The nominal tracking cost (used by a plain ``MPCController``, not by the CLF-CBF-QP of
-        :mod:`ocbf_gym.acc`) is Q = P = diag(0, 1, 0) on the speed error and R = 1/m^2 on the
-        force (so the input term is the squared acceleration in (m/s^2)^2).  Backup: full
-        braking (:class:`FullBrake`).
+        The nominal tracking cost (used by a plain ``MPCController``, not by the CLF-CBF-QP
+        of :mod:`ocbf_gym.controllers.clf_cbf_qp`) is Q = P = diag(0, 1, 0) on the speed error
+        and R = 1/m^2 on the force (so the input term is the squared acceleration in
+        (m/s^2)^2).  Backup: full braking (:class:`FullBrake`).
         """
         sys_ = self.system
         q = np.diag([0.0, 1.0, 0.0])

@@ -22,7 +22,10 @@ SECTIONS: dict[str, tuple[str, str]] = {
         "Sec. 5.1: double integrator, Figs. 1-6",
     ),
     "feasibility": ("ocbf_gym.experiments.feasibility", "Sec. 5.2 (1): triple integrator, Fig. 7"),
-    "acc": ("ocbf_gym.experiments.acc", "Sec. 5.2 (2): adaptive cruise control, Fig. 8"),
+    "acc": (
+        "ocbf_gym.experiments.adaptive_cruise",
+        "Sec. 5.2 (2): adaptive cruise control, Fig. 8",
+    ),
     "multi-agent": (
         "ocbf_gym.experiments.multi_agent",
         "Sec. 5.3: unicycle crowd, Tables 1-3, Figs. 9-10",

@@ -92,11 +92,11 @@ from typing import Any
 
 import numpy as np
 
-from . import forms
-from .controllers import MPCController
-from .forms import CBFForm
-from .objectives import Objective, StageTerm
-from .systems import AdaptiveCruise, System
+from .. import forms
+from ..forms import CBFForm
+from ..objectives import Objective, StageTerm
+from ..systems import AdaptiveCruise, System
+from .policy import MPCController
 
 __all__ = [
     "CONTROLLERS",
@@ -309,8 +309,8 @@ def make_controller(
         An :class:`~ocbf_gym.controllers.MPCController` with ``fallback="backup"`` (full
         braking when a QP is infeasible).
     """
-    from .mpc import MPCSettings
-    from .spec import spec_of
+    from ..mpc import MPCSettings
+    from ..spec import spec_of
 
     spec = spec_of(env)
     system = spec.system

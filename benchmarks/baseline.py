@@ -27,10 +27,10 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from . import forms as _forms
-from .checks import check_int
-from .forms import CBFForm
-from .spec import ControlSpec
+from ocbf_gym import forms as _forms
+from ocbf_gym.checks import check_int
+from ocbf_gym.forms import CBFForm
+from ocbf_gym.spec import ControlSpec
 
 __all__ = ["OptiBaseline"]
 
