@@ -2,7 +2,8 @@
 
     python benchmarks/acc_qp.py [--v0 32] [--seconds 10] [--repeats 2] [--backend ipopt]
 
-Each controller of :data:`ocbf_gym.controllers.clf_cbf_qp.CONTROLLERS` drives ``AdaptiveCruise-v0`` from v0 for
+Each controller of :data:`ocbf_gym.controllers.clf_cbf_qp.CONTROLLERS` drives
+``AdaptiveCruise-v0`` from v0 for
 ``seconds`` (100 QPs per second), ``repeats`` times, interleaved controller by controller so
 that machine noise hits every controller alike.  Reported per step: the solver's own wall
 time (``MPCSolution.solve_time``, including the cold-start retry when there is one) and the

@@ -1,4 +1,4 @@
-"""CLF-CBF-QP for adaptive cruise control (ocbf_gym.controllers.clf_cbf_qp) and the claims of Sec. 5.2 (2), Fig. 8.
+"""CLF-CBF-QP for adaptive cruise (ocbf_gym.controllers.clf_cbf_qp) and the claims of Sec. 5.2 (2).
 
 The mapping of ref. [5]'s continuous-time QPs onto the package's discrete forms is checked
 against an independent solve of ref. [5]'s QP written straight from its equations (exact
@@ -176,7 +176,7 @@ def test_optimal_decay_row_and_cost_equal_ref5(env, sigma):
         assert form.cost(omega_d) == pytest.approx(1e8 * (omega_c - 1.0) ** 2, rel=1e-8)
 
 
-#: ODCBF keeps omega_d >= 0, i.e. omega_c <= 1/(gamma dt) (``ocbf_gym.controllers.clf_cbf_qp``'s docstring): the
+#: ODCBF keeps omega_d >= 0, i.e. omega_c <= 1/(gamma dt) (the clf_cbf_qp module docstring): the
 #: package's optimal-decay QP is ref. [5]'s with that bound, which the comparison adds.
 OMEGA_MAX = 1.0 / (0.5 * DT)
 

@@ -1,6 +1,7 @@
 """Sec. 5.2 (2) of the paper: adaptive cruise control with CLF-CBF-QPs, Fig. 8.
 
-Runs the four controllers of :data:`ocbf_gym.controllers.clf_cbf_qp.CONTROLLERS` (CLF-CBF-QP with the fixed rate
+Runs the four controllers of :data:`ocbf_gym.controllers.clf_cbf_qp.CONTROLLERS` (CLF-CBF-QP
+with the fixed rate
 0.5; ref. [5]'s optimal-decay CLF-CBF-QP, p_omega = 1e8, omega0 = 1; GOCBF-CLF-QP, W_S = 1e4,
 s0 = 25 and 40) on ``ocbf_gym/AdaptiveCruise-v0`` from v0 in {26, 28, 30, 32} m/s, z0 = 100 m,
 for 30 s (3000 QPs of horizon N = 1 each), and writes
@@ -10,7 +11,8 @@ for 30 s (3000 QPs of horizon N = 1 each), and writes
   shows speed, h and S of the two GOCBF controllers);
 - ``data/<controller>_v0<v0>.npz``: every recorded series;
 - ``summary.md``: per run, the first time a QP failed (and whether the independent
-  feasibility check of :func:`ocbf_gym.controllers.clf_cbf_qp.qp_feasible` agreed that it was infeasible), the
+  feasibility check of :func:`ocbf_gym.controllers.clf_cbf_qp.qp_feasible` agreed that it
+  was infeasible), the
   number of failed steps, min h, final h, final speed, and the time the speed first came
   half-way from v0 down to the lead's 16 m/s ("slows down sooner").
 
@@ -223,7 +225,8 @@ def run(
             before 3 s, the final values do not).
         jobs: worker processes (default: every core; at most the number of runs).
         duration: episode length [s] overriding ``quick``.
-        controllers: subset of :data:`ocbf_gym.controllers.clf_cbf_qp.CONTROLLERS` (default all four).
+        controllers: subset of :data:`ocbf_gym.controllers.clf_cbf_qp.CONTROLLERS` (default
+            all four).
         v0s: initial speeds (default :data:`V0S`).
     """
     from ..controllers.clf_cbf_qp import CONTROLLERS
@@ -268,7 +271,8 @@ def run(
         f"{wall:.0f} s with {workers} worker(s).  A failed QP applies full braking.",
         "",
         "first failure: first time [s] a QP failed (solver status or constraint check); "
-        "infeasible: first time the independent check (`ocbf_gym.controllers.clf_cbf_qp.qp_feasible`, the CBF row "
+        "infeasible: first time the independent check "
+        "(`ocbf_gym.controllers.clf_cbf_qp.qp_feasible`, the CBF row "
         "at full braking) says the QP has no solution; disagree: steps where the two differ; "
         "t_half: first time the speed is half-way from v0 to 16 m/s; var range: omega (ref. "
         "[5]'s continuous convention) or S over the successful steps.",
