@@ -534,3 +534,39 @@ def test_wrappers_that_change_observations_or_actions_must_sit_outside_the_filte
         assert not info["collision"]
         if term or trunc:
             break
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [{"a": 1.0}, np.array([object(), object()]), np.array([0.5 + 1j, 0.0]), "0.5", [0.5], None],
+)
+def test_a_malformed_proposal_is_a_value_error_naming_the_action(bad):
+    """A dict, an object or complex array (whose imaginary part would be dropped), a string,
+    a wrong size: each is a caller's bug, refused at once with the action named."""
+    env = SafetyFilter(gym.make(ENV_ID))
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="proposed action must be 2"):
+        env.step(bad)
+
+
+def test_a_previous_plan_fallback_stays_inside_the_action_box():
+    """A plan's input may sit a rounding error outside its bound (IPOPT relaxes bounds by
+    1e-8 relative); the applied fallback input is clipped into the box."""
+    from ocbf_gym.controllers import PlanMemory
+    from ocbf_gym.mpc import MPC
+
+    spec = gym.make(ENV_ID).unwrapped.control_spec()
+    mpc = MPC.filter(spec, "dcbf", 4)
+    good = mpc.solve([-5.0, -5.0, 0.0, 0.0], [1.0, 1.0], [[-2.0, -2.25, 1.5]])
+    assert good.success
+    u = good.u.copy()
+    u[1] = spec.system.u_ub + 1e-8  # the plan's next input, just outside its bound
+    object.__setattr__(good, "u", u)
+    mem = PlanMemory()
+    mem.record(good)
+    failed = mpc.solve([-5.0, -5.0, 0.0, 0.0], [1.0, 1.0], [[-2.0, -2.25, 1.5]])
+    object.__setattr__(failed, "success", False)
+    mem.record(failed)
+    u, how = mem.fallback(failed, spec, np.zeros(4))
+    assert how == "previous_plan[1]"
+    assert np.all(u <= spec.system.u_ub) and np.all(u >= spec.system.u_lb)

@@ -209,3 +209,29 @@ def test_an_error_record_of_unknown_kind_is_kept_unless_retry_errors(tmp_path):
     out.write_text(json.dumps(rec) + "\n")
     assert sweep(CARTPOLE, [MPC_ON_CARTPOLE], **kw).n_run == 0
     assert sweep(CARTPOLE, [MPC_ON_CARTPOLE], retry_errors=True, **kw).n_run == 1
+
+
+# ------------------------------------------------------------------------- determinism
+TIMING = {"wall_time", "wall", "solve_time_mean", "solve_time_median", "solve_time_p95"}
+TIMING |= {"solve_time_max", "time_s"}
+
+
+def _outcomes(res) -> list[dict]:
+    return [{k: v for k, v in r.items() if k not in TIMING} for r in res.records]
+
+
+def test_the_same_sweep_gives_the_same_records_whatever_the_executor_and_the_cache(
+    tmp_path, monkeypatch
+):
+    """The determinism contract: the issue's GOCBF set-up (DI with start noise, nonconvex, where
+    a different solver implementation reaches a different plan) gives identical records with
+    an empty cache and a filled one, serially, in a process pool and on Ray."""
+    monkeypatch.setenv("OCBF_GYM_CACHE", str(tmp_path / "cache"))
+    method = Method("gocbf", "gocbf", {"s0": 1.0, "weight": 1e2}, horizon=8)
+    kw = dict(env_kwargs={"start_noise": 1.0}, seeds=[56, 57, 3], progress=False)
+    env_id = "ocbf_gym/DoubleIntegrator-v0"
+    cold = _outcomes(sweep(env_id, [method], executor="process", jobs=2, **kw))
+    warm = _outcomes(sweep(env_id, [method], executor="serial", **kw))
+    assert cold == warm
+    if importlib.util.find_spec("ray") is not None:
+        assert _outcomes(sweep(env_id, [method], executor="ray", jobs=1, **kw)) == warm
