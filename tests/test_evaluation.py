@@ -244,7 +244,12 @@ def test_sweep_list_and_dict_kwargs_share_one_cached_controller(monkeypatch):
     methods = [
         Method("rnd", policy="random"),
         # a nested solver option ("qpsol_options" of the SQP backends) holds a dict
-        Method("m", "dcbf", backend="sqp-qrqp", solver_options={"qpsol_options": {"max_iter": 30}}),
+        Method(
+            "m",
+            "dcbf",
+            backend="sqp-qrqp",
+            settings={"solver_options": {"qpsol_options": {"max_iter": 30}}},
+        ),
     ]
     res = sweep(
         TRIPLE,

@@ -94,6 +94,7 @@ import numpy as np
 
 from .. import forms
 from ..forms import CBFForm
+from ..mpc import MPCSettings
 from ..objectives import Objective, StageTerm
 from ..systems import AdaptiveCruise, System
 from .policy import MPCController
@@ -293,7 +294,7 @@ def make_controller(
     clf_rate: float = 1.0,
     clf_weight: float = 1.0,
     backend: str | None = None,
-    solver_options: dict[str, Any] | None = None,
+    settings: MPCSettings | None = None,
 ) -> MPCController:
     """One of Fig. 8's CLF-CBF-QP controllers for an ``AdaptiveCruise-v0`` env (horizon 1).
 
@@ -302,25 +303,25 @@ def make_controller(
         name: ``"cbf"`` (fixed rate 0.5), ``"odcbf"`` (optimal decay, p_omega = 1e8,
             omega0 = 1), ``"gocbf25"`` / ``"gocbf40"`` (GOCBF, W_S = 1e4, s0 = 25 / 40).
         clf_rate, clf_weight: the CLF's rate c and slack weight p (ref. [5]: 1 and 1).
-        backend: MPC backend (None: IPOPT, the reference, with :data:`SOLVER_OPTIONS`).
-        solver_options: solver options (for IPOPT merged over :data:`SOLVER_OPTIONS`).
+        backend: MPC backend, shorthand for ``settings.backend`` (None: IPOPT, the
+            reference, with :data:`SOLVER_OPTIONS`).
+        settings: how the QP is solved (:class:`~ocbf_gym.mpc.MPCSettings`); with IPOPT
+            its ``solver_options`` are merged over :data:`SOLVER_OPTIONS`, and ``cold_retry``
+            is always on.
 
     Returns:
         An :class:`~ocbf_gym.controllers.MPCController` with ``fallback="backup"`` (full
         braking when a QP is infeasible).
     """
-    from ..mpc import MPCSettings
     from ..spec import spec_of
 
     spec = spec_of(env)
     system = spec.system
     _require_acc("make_controller's env (its control_spec().system)", system)
-    ipopt = backend in (None, "ipopt")
-    settings = MPCSettings(
-        backend=backend,
-        solver_options={**(SOLVER_OPTIONS if ipopt else {}), **(solver_options or {})},
-        cold_retry=True,
-    )
+    settings = MPCSettings.coerce(settings).with_backend(backend)
+    ipopt = settings.backend in (None, "ipopt")
+    options = {**(SOLVER_OPTIONS if ipopt else {}), **settings.solver_options}
+    settings = settings.replace(solver_options=options, cold_retry=True)
     return MPCController(
         spec,
         horizon=1,

@@ -40,16 +40,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from .. import forms as _forms
 from ..executors import INFRASTRUCTURE, TaskError, run_tasks
-from .episodes import (
-    EpisodeRecord,
-    RandomPolicy,
-    _check_max_steps,
-    _check_seeds,
-    run_episode,
-    summarize,
-)
+from .episodes import EpisodeRecord, _check_max_steps, _check_seeds, run_episode, summarize
+from .methods import POLICIES, Method, canonical, freeze, plain, resolve_method
 from .results_file import ResultsFileBusy, ResultsWriter, load_results
 
 __all__ = [
@@ -64,144 +57,6 @@ __all__ = [
     "summarize_by",
     "sweep",
 ]
-
-#: Policy kinds a :class:`Method` may use.
-POLICIES = ("mpc", "random")
-
-
-def _plain(value: Any) -> Any:
-    """``value`` with NumPy scalars and arrays (also nested in lists, tuples and dicts) turned
-    into plain Python values, so that they serialise to JSON and give stable task keys."""
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, Mapping):
-        return {_plain(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_plain(v) for v in value]
-    if isinstance(value, tuple):
-        return tuple(_plain(v) for v in value)
-    return value
-
-
-def _canonical(value: Any) -> Any:
-    """``value`` for comparisons of settings: plain Python, numbers (not bools) as floats,
-    tuples as lists."""
-    value = _plain(value)
-    if isinstance(value, bool) or value is None or isinstance(value, str):
-        return value
-    if isinstance(value, (int, float)):
-        return float(value)
-    if isinstance(value, Mapping):
-        return {str(k): _canonical(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_canonical(v) for v in value]
-    return value
-
-
-def _freeze(mapping: Mapping[str, Any] | None) -> tuple[tuple[str, Any], ...]:
-    return tuple(sorted((str(k), _plain(v)) for k, v in dict(mapping or {}).items()))
-
-
-@dataclass(frozen=True)
-class Method:
-    """One method of a sweep: a policy, optionally behind a safety filter.
-
-    Args:
-        label: name in the results and tables (unique within a sweep).
-        form: CBF form registry name of the MPC controller (``policy="mpc"``), e.g.
-            ``"odcbf"``, ``"gocbf"``; ignored for ``policy="random"``.
-        form_kwargs: keyword arguments of :func:`ocbf_gym.forms.make`.
-        horizon: MPC horizon N.
-        policy: one of :data:`POLICIES`.
-        filter_form: if set, wrap the env in :class:`~ocbf_gym.wrappers.SafetyFilter` with
-            this form (and ``filter_kwargs``, ``filter_horizon``).
-        solver_options: passed to the MPC solver.
-        fallback: the MPC controller's fallback on a failed solve.
-        backend: MPC backend of the controller and the filter (None: the package default,
-            :data:`ocbf_gym.mpc.DEFAULT_BACKEND`, at the time the worker builds it); each
-            record stores the backend actually used.
-
-    Raises:
-        ValueError: for an unknown policy kind or CBF form name, or bad form parameters.
-    """
-
-    label: str
-    form: str | None = None
-    form_kwargs: Mapping[str, Any] | tuple = ()
-    horizon: int = 8
-    policy: str = "mpc"
-    filter_form: str | None = None
-    filter_kwargs: Mapping[str, Any] | tuple = ()
-    filter_horizon: int = 1
-    solver_options: Mapping[str, Any] | tuple = ()
-    fallback: str = "previous_plan"
-    backend: str | None = None
-
-    def __post_init__(self) -> None:
-        for name in ("form_kwargs", "filter_kwargs", "solver_options"):
-            object.__setattr__(self, name, _freeze(dict(getattr(self, name))))
-        if self.policy not in POLICIES:
-            raise ValueError(
-                f"method {self.label!r}: unknown policy {self.policy!r}; expected one of {POLICIES}"
-            )
-        if self.policy == "mpc":
-            if self.form is None:
-                raise ValueError(f"method {self.label!r}: an 'mpc' method needs a CBF form name")
-            try:
-                _forms.make(self.form, **dict(self.form_kwargs))
-            except ValueError as exc:
-                raise ValueError(f"method {self.label!r}: {exc}") from exc
-        if self.filter_form is not None:
-            try:
-                _forms.make(self.filter_form, **dict(self.filter_kwargs))
-            except ValueError as exc:
-                raise ValueError(f"method {self.label!r} (filter): {exc}") from exc
-
-    def build(self, env: gym.Env) -> tuple[gym.Env, Any]:
-        """(possibly filtered env, policy) for ``env``."""
-        if self.filter_form is not None:
-            from ..wrappers import SafetyFilter
-
-            env = SafetyFilter(
-                env,
-                form=_forms.make(self.filter_form, **dict(self.filter_kwargs)),
-                horizon=self.filter_horizon,
-                backend=self.backend,
-            )
-        if self.policy == "random":
-            return env, RandomPolicy(env.action_space)
-        from ..controllers import MPCController
-        from ..mpc import MPCSettings
-
-        ctrl = MPCController.from_env(
-            env,
-            horizon=self.horizon,
-            form=_forms.make(self.form, **dict(self.form_kwargs)),
-            fallback=self.fallback,
-            settings=MPCSettings(solver_options=dict(self.solver_options)),
-            backend=self.backend,
-        )
-        return env, ctrl
-
-
-def resolve_method(method: Method | Mapping[str, Any], known: Mapping[str, Method] | None = None):
-    """A :class:`Method` from a Method, a mapping of its fields, or a name in ``known``.
-
-    Raises:
-        ValueError: for a name that is not in ``known`` (the message lists the known ones).
-    """
-    if isinstance(method, Method):
-        return method
-    if isinstance(method, str):
-        if known and method in known:
-            return known[method]
-        names = ", ".join(known) if known else "(none: pass Method objects)"
-        raise ValueError(f"unknown method name {method!r}; known methods: {names}")
-    if isinstance(method, Mapping):
-        return Method(**method)
-    raise TypeError(f"a method must be a Method, a mapping or a name, got {type(method).__name__}")
 
 
 @dataclass(frozen=True)
@@ -237,11 +92,13 @@ class Task:
         if m.policy != "mpc":
             skip |= {"form", "form_kwargs", "horizon", "fallback"}
             if m.filter_form is None:
-                skip.add("solver_options")
+                skip.add("settings")
         if m.filter_form is None:
             skip |= {"filter_kwargs", "filter_horizon"}
-        settings = {f.name: _canonical(getattr(m, f.name)) for f in fields(m) if f.name not in skip}
-        return json.dumps([settings, _canonical(self.max_steps)], sort_keys=True, default=str)
+        settings = {f.name: canonical(getattr(m, f.name)) for f in fields(m) if f.name not in skip}
+        if "settings" in settings:  # records are reused whatever their backend
+            settings["settings"] = canonical({k: v for k, v in m.settings if k != "backend"})
+        return json.dumps([settings, canonical(self.max_steps)], sort_keys=True, default=str)
 
 
 #: Worker-side cache: canonical key of (env id, env kwargs, method) -> (env, policy).
@@ -380,7 +237,7 @@ def sweep(
         raise ValueError(f"seeds must be distinct, got {repeated} more than once")
     max_steps = _check_max_steps(max_steps)
     path = Path(out) if out is not None else None
-    base = {str(k): _plain(v) for k, v in dict(env_kwargs or {}).items()}
+    base = {str(k): plain(v) for k, v in dict(env_kwargs or {}).items()}
     if path is not None:
         for k, v in base.items():
             _check_json(f"env_kwargs[{k!r}]", v)
@@ -389,7 +246,7 @@ def sweep(
                 _check_json(f"grid[{k!r}] value", v)
     # seed-major order: a partial (interrupted) sweep covers every method and grid point
     tasks = [
-        Task(env_id, _freeze({**base, **pt}), m, s, max_steps)
+        Task(env_id, freeze({**base, **pt}), m, s, max_steps)
         for s in seeds
         for pt in points
         for m in resolved
@@ -440,7 +297,7 @@ def _check_grid(grid: Mapping[str, Sequence[Any]] | None) -> dict[str, list[Any]
                 f"grid[{name!r}] must be a non-string sequence of values, got {values!r}"
                 f" (for a single value write [{values!r}] or put it in env_kwargs)"
             )
-        vals = [_plain(v) for v in values]
+        vals = [plain(v) for v in values]
         if not vals:
             raise ValueError(f"grid[{name!r}] must hold at least one value, got none")
         keys = [json.dumps(v, sort_keys=True, default=repr) for v in vals]
