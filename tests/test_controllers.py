@@ -19,7 +19,17 @@ def test_evaluate_policy_runs_the_controller():
     env = Monitor(gym.make(ENV_ID, max_episode_steps=60))
     ctrl = MPCController.from_env(env, horizon=8, form=forms.DCBF(0.1))
     mean_reward, _ = evaluation.evaluate_policy(ctrl, env, n_eval_episodes=1)
-    assert mean_reward > 40  # 10 per metre of progress: ~7 m of ~7.1 m plus the goal bonus
+    # SB3 ran our controller: the same episode by hand gives the same return (Monitor rounds
+    # the return to 6 decimals)
+    mine = gym.make(ENV_ID, max_episode_steps=60)
+    obs, _ = mine.reset()
+    ctrl.reset()
+    ret, done = 0.0, False
+    while not done:
+        obs, reward, terminated, truncated, _ = mine.step(ctrl.predict(obs)[0])
+        ret += reward
+        done = terminated or truncated
+    assert mean_reward == pytest.approx(ret, abs=1e-6)
 
 
 def test_batched_predict_and_episode_start():

@@ -75,7 +75,7 @@ def test_bad_max_episode_steps_is_named(bad):
     ],
 )
 def test_non_numbers_are_named(build, match):
-    """Found in review: strings and None raised numpy TypeErrors that named nothing."""
+    """Strings and None are named in a ValueError, not left to a numpy TypeError."""
     with pytest.raises(ValueError, match=match):
         build()
 

@@ -57,7 +57,12 @@ def test_evaluate_mpc_controller_solve_stats():
     assert r.success and not r.collision and r.min_h > -1e-6
     assert r.n_solves == r.time
     assert 0 < r.solve_time_median <= r.solve_time_p95 <= r.solve_time_max
-    assert 3.0 <= r.path_length <= 5.0
+    # bounds of the set-up: at least the distance from the start to the nearest point of the
+    # goal rectangle, at most the top speed times the episode's duration
+    u = gym.make(CROWD, n_agents=5).unwrapped
+    nearest = np.clip(u.start[:2], u.goal[:2], u.goal[2:])
+    v_max, dt = u.system.u_ub[0], u.system.dt
+    assert np.linalg.norm(nearest - u.start[:2]) <= r.path_length <= v_max * dt * r.time + 1e-9
     assert res.summary["time_mean"] == r.time and res.summary["time_std"] == 0.0
 
 
@@ -406,8 +411,8 @@ def test_anova_validation():
 
 
 def test_resumed_sweep_with_other_settings_is_an_error(tmp_path):
-    """Found in review: records were reused by (label, env, seed) alone, so a sweep asked with
-    another max_steps or another form got the old episodes back silently."""
+    """Records are reused only with the settings they were made with: a sweep asked with
+    another max_steps or another form must not get the old episodes back."""
     out = tmp_path / "r.jsonl"
     kw = dict(seeds=[0, 1], out=out, executor="serial", progress=False)
     first = sweep(ENV_ID, [Method("rand", policy="random")], max_steps=3, **kw)
@@ -445,8 +450,8 @@ def test_evaluate_refuses_a_vector_env():
 
 
 def test_evaluate_refuses_a_controller_built_for_another_task():
-    """Found in review: a crowd controller built for radius-0.1 agents drove radius-0.15 agents
-    (same observation size) into a 100 % collision rate without an error."""
+    """A crowd controller built for radius-0.1 agents is refused on radius-0.15 agents, whose
+    observation has the same size: its barrier would not be the env's."""
     big = gym.make(CROWD, n_agents=30, agent_radius=0.15, spawn_clearance=0.6)
     small = gym.make(CROWD, n_agents=30)
     ctrl = MPCController.from_env(small, horizon=8, form=forms.GOCBF(0.05, 1e4))

@@ -87,8 +87,8 @@ def test_leaving_early_cancels_the_queued_tasks(tmp_path):
 
 
 def test_a_dead_worker_fails_only_its_own_task():
-    """Found in review: one dead worker broke the pool and every remaining task came back as a
-    TaskError; now the unfinished tasks run again, each in a process of its own."""
+    """One dead worker fails only its own task: the tasks unfinished when it died run again
+    (the suspects one at a time), the others on a new pool."""
     out = dict(run_tasks(_die_on_3, range(8), executor="process", jobs=2, progress=False))
     assert sorted(out) == list(range(8))
     assert isinstance(out[3], TaskError) and "terminated abruptly" in out[3].error
@@ -200,8 +200,9 @@ def _die_on_5(item):
 
 
 def test_ray_unpicklable_result_is_a_task_error():
-    """Found in review: ray.get raised and aborted the whole run; a failed chunk must not take
-    its innocent items with it, and a dead Ray worker is an infrastructure error."""
+    """On Ray an unpicklable result is the task's own error and does not abort the run; a
+    failed chunk does not take its innocent items with it; a dead worker is an
+    infrastructure error."""
     ray = pytest.importorskip("ray")
     ray.shutdown()  # workers must import this test module: put its folder on their path
     here = str(Path(__file__).resolve().parent)

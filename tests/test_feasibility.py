@@ -272,8 +272,8 @@ def test_methods_must_be_a_mapping(spec, methods):
 
 
 def test_a_barrier_with_parameters_needs_them():
-    """Found in review: without barrier_params the DI map used a zero-radius obstacle at the
-    origin and called the obstacle's own centre feasible."""
+    """A barrier with parameters needs them: zeros would map a zero-radius obstacle at the
+    origin (and call the real obstacle's centre feasible)."""
     from ocbf_gym.envs.double_integrator import DoubleIntegratorEnv
 
     env = DoubleIntegratorEnv()

@@ -222,8 +222,9 @@ def test_cli_train_names_bad_json_and_writes_standard_json(tmp_path):
 
 
 def test_train_with_an_observing_filter_skips_the_unfiltered_evaluation():
-    """Found in review: with observe_intervention the unfiltered evaluation fed the policy a
-    shorter observation and crashed after training, losing the result."""
+    """With observe_intervention the policy's observation is longer than the env's: training
+    must skip the unfiltered evaluation (which would feed it the shorter one) and keep its
+    result."""
     from ocbf_gym.training import train
 
     res = train(

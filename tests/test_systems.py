@@ -151,8 +151,8 @@ def test_unicycle_bounds_kept():
 
 
 def test_control_spec_checks_its_parts():
-    """Found in review: a wrong barrier, decoder or index gave AttributeErrors or CasADi
-    assertions at the first predict instead of a message at construction."""
+    """A wrong barrier, decoder or index is named at construction, not discovered as an
+    AttributeError or a CasADi assertion at the first predict."""
     import dataclasses
 
     import gymnasium as gym
