@@ -265,8 +265,8 @@ def spec_of(env: Any) -> ControlSpec:
     if not callable(fn):
         raise TypeError(
             f"{type(base).__name__} has no control_spec() method; an MPC controller or "
-            "safety filter needs one (see ocbf_gym.spec.ControlSpec and the README's "
-            "'Your own environment' docs page)"
+            "safety filter needs one (see ocbf_gym.spec.ControlSpec and the docs page "
+            "'Your own environment')"
         )
     spec = fn()
     if not isinstance(spec, ControlSpec):

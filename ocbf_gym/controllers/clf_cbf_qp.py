@@ -1,88 +1,40 @@
 """Adaptive cruise control as CLF-CBF-QP (ref. [5]; Sec. 5.2 (2) and Fig. 8 of the paper).
 
-This module holds what the ACC controllers of Fig. 8 need on top of the generic MPC: the QP
-cost of ref. [5] (:class:`ACCObjective`), the control Lyapunov function constraint with its
-slack (:class:`CLFConstraint`), the exact mapping of ref. [5]'s continuous-time CBF conditions
-onto the package's discrete forms, the three controllers of Fig. 8 (:func:`make_controller`)
-and an independent feasibility test of the horizon-1 QP (:func:`qp_feasible`).
+What the ACC controllers of Fig. 8 need on top of the generic MPC: ref. [5]'s QP cost
+(:class:`ACCObjective`), its CLF row with slack (:class:`CLFConstraint`), the exact mapping of
+its continuous-time CBF conditions onto the package's discrete forms, the controllers
+(:func:`make_controller`) and an independent feasibility test of the horizon-1 QP
+(:func:`qp_feasible`).
 
-Model (Eq. 24, forward Euler, ``ocbf_gym.systems.AdaptiveCruise``), state x = [x1, v, z]:
+Model (Eq. 24, forward Euler), x = [x1, v, z]; barrier h = z - 1.8 v [m] with
+L_f h = v_l - v + 1.8 F_r / m, L_g h = -1.8 / m; Lyapunov function V = (v - v_d)^2.  Ref. [5]
+solves per step ``min ((u - F_r)/m)^2 + p delta^2 [+ p_omega (omega - omega0)^2]`` subject to
+the CLF row ``L_f V + c V + L_g V u <= delta`` and the CBF row ``L_f h + L_g h u + gamma h >= 0``
+(fixed rate) or ``... + omega gamma h >= 0`` (optimal decay), with u in [-c_d m g, c_a m g].
 
-    v+ = v + dt (u - F_r(v)) / m,   z+ = z + dt (v_l - v),   F_r(v) = f0 + f1 v + f2 v^2
+**Exact mapping.**  h is linear and the model forward Euler, so h(x_{k+1}) = h(x_k) +
+dt (L_f h + L_g h u) holds exactly, and with a = gamma dt the fixed-rate row *is*
+``DCBF(a)``: h_{k+1} >= (1 - a) h_k.  The optimal-decay row h_{k+1} >= (1 - a omega_c) h_k is
+``ODCBF``'s h_{k+1} >= omega_d (1 - gamma_d) h_k exactly when omega_d (1 - gamma_d) =
+1 - a omega_c; writing 1 - gamma_d = sigma a gives omega_c = 1/a - sigma omega_d and
+``ODCBF(1 - sigma a, p_omega sigma^2, (1/a - omega0) / sigma)``, the same feasible set and
+minimiser for any sigma.  sigma only sets the conditioning: sigma = 1 (or gamma_d = a) puts
+the omega weight 1e8-1e12 beside the input's 1/m^2 = 3.7e-7, which IPOPT cannot step on, so
+:func:`optimal_decay_form` uses sigma = 1e-2 (weight 1e4, as the GOCBF controller).
+``ODCBF`` bounds omega_d >= 0, i.e. omega_c <= 1/a (h_{k+1} >= 0 at the extreme), a bound
+ref. [5]'s QP does not have; the experiment reports the range omega_c takes.
+The GOCBF-CLF-QP (Eqs. 18-19 at N = 1) is already discrete (``forms.GOCBF``).  The CLF row is
+kept in ref. [5]'s continuous form at x_k (V is not linear, so its Euler step is not exact).
 
-Barrier and Lyapunov function (ref. [5]):
+**Solving.**  u is O(4000 N), the other variables O(1): IPOPT with :data:`SOLVER_OPTIONS`
+(tight constraint tolerance, adaptive barrier) and a cold-start retry when a warm-started
+solve fails.  A safety filter's cost is in N^2 rather than (m/s^2)^2, so :func:`filter_form`
+multiplies the form weights by m^2.
 
-    h(x) = z - 1.8 v                          [m]
-    L_f h = v_l - v + 1.8 F_r / m,  L_g h = -1.8 / m
-    V(x) = (v - v_d)^2                        [m^2/s^2]
-    L_f V = -2 (v - v_d) F_r / m,   L_g V = 2 (v - v_d) / m
-
-**The QP of ref. [5]** (one QP per step; decision variables u [N], delta, and omega for the
-optimal-decay variant)::
-
-    min  ((u - F_r)/m)^2 + p delta^2  [+ p_omega (omega - omega0)^2]
-    s.t. phi0 + phi1 u <= delta,  phi0 = L_f V + c V,  phi1 = L_g V      (CLF, c = 1, p = 1)
-         L_f h + L_g h u + gamma h >= 0                 (fixed rate, gamma = 0.5)
-      or L_f h + L_g h u + omega gamma h >= 0           (optimal decay, p_omega = 1e8, omega0 = 1)
-         -c_d m g <= u <= c_a m g
-
-**Mapping onto the package's discrete forms (exact, not an approximation).**  h is linear in
-x and the model is forward Euler, so along one step
-
-    h(x_{k+1}) = h(x_k) + dt (L_f h(x_k) + L_g h(x_k) u_k)                       (exact)
-
-and therefore, with a = gamma dt,
-
-    L_f h + L_g h u + gamma h >= 0   <=>   h_{k+1} >= (1 - a) h_k  = forms.DCBF(gamma=a)
-
-(the discrete row is dt times the continuous one: same feasible set, dual scaled by 1/dt).
-For the optimal-decay condition, write the continuous omega as omega_c and the package's
-``ODCBF`` variable (Eq. 13: h_{k+1} >= omega_d (1 - gamma_d) h_k) as omega_d.  The
-continuous condition is h_{k+1} >= (1 - a omega_c) h_k, so the two are the same set iff
-
-    omega_d (1 - gamma_d) = 1 - a omega_c.
-
-Any gamma_d in [0, 1) gives an exact map; write 1 - gamma_d = sigma a.  Then
-
-    omega_c = 1/a - sigma omega_d,   p_omega (omega_c - omega0)^2
-            = p_omega sigma^2 (omega_d - (1/a - omega0)/sigma)^2,
-
-so ``ODCBF(gamma=1 - sigma a, weight=p_omega sigma^2, omega0=(1/a - omega0)/sigma)`` is
-ref. [5]'s QP exactly (same feasible set, same minimiser, the cost differs by nothing).  The
-discrete omega is therefore *not* the continuous one: it is an affine, decreasing function of
-it.  The obvious choice gamma_d = a (omega_c = 1 <=> omega_d = 1) needs the weight
-p_omega ((1-a)/a)^2 = 3.96e12, and sigma = 1 keeps p_omega = 1e8 itself; with either, IPOPT
-fails on most steps of the critical phase (``Search_Direction_Becomes_Too_Small``,
-``Error_In_Step_Computation``: a Hessian ratio of 1e14-1e19 against the 1/m^2 = 3.7e-7 of the
-input).  :func:`optimal_decay_form` therefore uses sigma = 1e-2 (weight 1e4, the same
-conditioning as the GOCBF controller), which changes nothing but the conditioning.  Bounds:
-``ODCBF`` keeps omega_d >= 0, i.e. omega_c <= 1/a = 200 (h_{k+1} >= 0 at the extreme),
-whereas ref. [5]'s QP (as issue 6 states it) has no bound on omega; the omega_c of every run
-of the experiment stays far inside (within [1, 1.343]; the summary lists its range), so that
-bound is never active there.
-
-**GOCBF-CLF-QP** (the paper's Eq. 18-19 at N = 1): h_{k+1} >= S, S >= 0, cost
-W_S (S - s0)^2, W_S = 1e4, s0 in {25, 40} m; it is already discrete (``forms.GOCBF``).
-
-**CLF** (:class:`CLFConstraint`): kept in ref. [5]'s continuous-time form at x_k (V is not
-linear, so its Euler step is not exact; the continuous row is what ref. [5] solves), with v_d
-read from the objective's reference (the goal state [0, v_d, 0] the env's decoder provides).
-
-**Units and scaling.**  u is O(4000 N) while the other variables are O(1).  IPOPT solves this
-small QP reliably with :data:`SOLVER_OPTIONS` (tol 1e-8, constraint tolerance 1e-9, adaptive
-barrier parameter; IPOPT's default constraint tolerance 1e-4 reports success at points the
-MPC's own 1e-6 check rejects) and one cold-start retry when a warm-started solve fails
-(``MPCSettings(cold_retry=True)``).
-``tests/test_acc.py`` compares the solutions with an independent solve of ref. [5]'s
-continuous-time QP written straight from the equations above (exact active-set enumeration).
-A safety filter's cost is in N^2 rather than (m/s^2)^2, so :func:`filter_form` multiplies the
-form weights by m^2.
-
-**Infeasibility.**  The CLF has a free slack, so the horizon-1 QP is infeasible exactly when
-the CBF row cannot be met inside the input bounds.  L_g h < 0, so the least restrictive input
-is full braking u = -c_d m g, and :func:`qp_feasible` checks the row there.  Controllers are
-built with ``fallback="backup"``: a failed solve applies the spec's backup, full braking
-u = -c_d m g (``ocbf_gym.envs.adaptive_cruise.FullBrake``), and the episode goes on.
+**Infeasibility.**  The CLF has a free slack, so the QP is infeasible exactly when the CBF row
+cannot be met inside the input bounds; L_g h < 0 makes full braking the least restrictive
+input, where :func:`qp_feasible` checks the row.  Controllers fall back to full braking
+(``fallback="backup"``, :class:`~ocbf_gym.envs.adaptive_cruise.FullBrake`).
 """
 
 from __future__ import annotations

@@ -35,7 +35,7 @@ class Phase1:
     An unbounded form variable is capped at :data:`PHASE1_VARIABLE_CAP`.  Without the cap the
     infimum can be 0 without being attained: with ODCBF, a slack of 1e-8 lets h(x_k) = -1e-8,
     and omega_k ~ 1e7 then makes the row h(x_{k+1}) >= omega_k (1-gamma) h(x_k) vacuous, so an
-    infeasible problem looks feasible to tolerance (observed with ref. [4]'s h = -x).  The cap
+    infeasible problem looks feasible to tolerance (e.g. with ref. [4]'s h = -x).  The cap
     does not shrink the true feasible set of the built-in forms: their rows only get harder as
     omega_k or S_k grows while h(x_k) >= 0, which their rows imply.
     """
