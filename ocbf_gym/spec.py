@@ -192,6 +192,9 @@ class ControlSpec:
         decoder: reads :class:`MPCInputs` off an observation.
         backup: backup action for failed solves, or None.
         name: label of the task.
+        certificate: the terminal ingredient that makes a safety filter recursively feasible
+            on this task (:mod:`ocbf_gym.certificates`), or None (the filter then cannot be
+            certified).
     """
 
     system: System
@@ -201,6 +204,7 @@ class ControlSpec:
     decoder: ObservationDecoder
     backup: BackupPolicy | None = None
     name: str = ""
+    certificate: Any = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "n_barriers", check_int("n_barriers", self.n_barriers, 0))
@@ -216,6 +220,13 @@ class ControlSpec:
             )
         if self.backup is not None and not callable(self.backup):
             raise TypeError(f"backup must be callable or None, got {type(self.backup).__name__}")
+        from .certificates import TerminalIngredient
+
+        if self.certificate is not None and not isinstance(self.certificate, TerminalIngredient):
+            raise TypeError(
+                "certificate must be a TerminalIngredient (ocbf_gym.certificates) or None, got "
+                f"{type(self.certificate).__name__}"
+            )
         self._check_barrier()
         if isinstance(self.decoder, SliceDecoder):
             self._check_slice_decoder(self.decoder)

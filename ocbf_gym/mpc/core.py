@@ -33,6 +33,7 @@ import numpy as np
 
 from .. import backends as _backends
 from .. import forms as _forms
+from ..certificates import TerminalIngredient
 from ..checks import check_int
 from ..forms import CBFForm
 from ..objectives import FilterObjective, Objective, StageTerm, TrackingObjective
@@ -64,6 +65,9 @@ class MPC:
         stage_terms: extra per-stage constraints with their own variables (e.g. a CLF with
             slack, :class:`~ocbf_gym.objectives.StageTerm`); their variables follow v_k in the
             stage's block and are returned in ``MPCSolution.extra`` as (N, n_var) arrays.
+        terminal: rows on the last predicted state that make the problem recursively
+            feasible (:class:`~ocbf_gym.certificates.TerminalIngredient`, e.g. the task's
+            ``ControlSpec.certificate``), or None (the paper's problem).
         settings: how it is solved (:class:`~ocbf_gym.mpc.MPCSettings`; None: the defaults).
         backend: shorthand for ``settings.backend`` (giving both, different, is an error).
 
@@ -92,6 +96,7 @@ class MPC:
         *,
         objective: Objective | None = None,
         stage_terms: tuple[StageTerm, ...] | list[StageTerm] = (),
+        terminal: TerminalIngredient | None = None,
         settings: MPCSettings | None = None,
         backend: str | None = None,
     ) -> None:
@@ -105,6 +110,10 @@ class MPC:
         for term in stage_terms:
             if not isinstance(term, StageTerm):
                 raise TypeError(f"stage_terms must hold StageTerm objects, got {term!r}")
+        if terminal is not None and not isinstance(terminal, TerminalIngredient):
+            raise TypeError(
+                f"terminal must be a TerminalIngredient or None, got {type(terminal).__name__}"
+            )
         self.settings = MPCSettings.coerce(settings).with_backend(backend)
         self.spec = spec
         self.form = _forms.resolve(form)
@@ -112,6 +121,7 @@ class MPC:
         self.form.check_horizon(self.horizon)
         self.objective = objective if objective is not None else TrackingObjective(spec.cost)
         self.stage_terms = tuple(stage_terms)
+        self.terminal = terminal
         self._build()
 
     @classmethod
@@ -122,6 +132,7 @@ class MPC:
         horizon: int = 1,
         *,
         stage_terms: tuple[StageTerm, ...] = (),
+        terminal: TerminalIngredient | None = None,
         settings: MPCSettings | None = None,
     ) -> MPC:
         """The safety-filter MPC (cost of :class:`~ocbf_gym.objectives.FilterObjective` with
@@ -129,7 +140,13 @@ class MPC:
         settings = MPCSettings.coerce(settings)
         objective = FilterObjective(tail_weight=settings.tail_weight)
         return cls(
-            spec, form, horizon, objective=objective, stage_terms=stage_terms, settings=settings
+            spec,
+            form,
+            horizon,
+            objective=objective,
+            stage_terms=stage_terms,
+            terminal=terminal,
+            settings=settings,
         )
 
     # ------------------------------------------------------------------ building
@@ -140,7 +157,7 @@ class MPC:
 
     def _build(self) -> None:
         self._tr = Transcription(
-            self.spec, self.form, self.horizon, self.objective, self.stage_terms
+            self.spec, self.form, self.horizon, self.objective, self.stage_terms, self.terminal
         )
         self._warm = WarmStart(self._tr)
         self.n_solves = 0
@@ -356,9 +373,11 @@ class MPC:
             "horizon": self.horizon,
             "objective": self.objective,
             "stage_terms": self.stage_terms,
+            "terminal": self.terminal,
             "settings": self.settings,
         }
 
     def __setstate__(self, state: dict[str, Any]) -> None:
+        state.setdefault("terminal", None)
         self.__dict__.update(state)
         self._build()

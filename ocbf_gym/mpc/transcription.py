@@ -19,7 +19,8 @@ so the problem is compiled once and each step only sets numbers.  The rows of st
 
 with the CBF row written on (x_k, u_k) through the dynamics, which keeps every row local to one
 stage (the optimal-control structure of HPIPM and FATROP, :class:`OCPStructure`).  State bounds
-(on x_1..x_N) and input bounds are variable bounds (Eq. 7c).
+(on x_1..x_N) and input bounds are variable bounds (Eq. 7c).  A terminal ingredient
+(:mod:`ocbf_gym.certificates`) adds rows on x_N alone, after the last stage's.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ import casadi as ca
 import numpy as np
 
 from ..backends import OCPStructure
+from ..certificates import TerminalIngredient
 from ..forms import CBFForm
 from ..objectives import Objective, StageTerm
 from ..spec import ControlSpec
@@ -44,6 +46,7 @@ class Transcription:
         horizon: N >= 1.
         objective: the cost of the predicted states and inputs.
         stage_terms: extra per-stage rows with their own variables.
+        terminal: rows on x_N (:class:`~ocbf_gym.certificates.TerminalIngredient`), or None.
 
     Attributes:
         nlp: ``{"x": w, "p": p, "f": J, "g": g}`` (CasADi SX).
@@ -54,8 +57,10 @@ class Transcription:
         hmat: h(x_k) of every barrier instance along the horizon, (n_barriers, N+1) SX.
         idx_u, idx_v, idx_e, idx_x: positions in w of u_k (N, n_u), v_k (N, n_v),
             e_k (N, n_e) and x_{k+1} (N, n_x).
-        g_shift: for each row, the row of the next stage (the last stage repeats), used to
-            shift multipliers; None when stages have different numbers of rows.
+        g_shift: for each row, the row of the next stage (the last stage repeats; terminal
+            rows map to themselves), used to shift multipliers; None when stages have
+            different numbers of rows.
+        n_terminal: number of terminal rows (the last rows of g).
     """
 
     def __init__(
@@ -65,9 +70,11 @@ class Transcription:
         horizon: int,
         objective: Objective,
         stage_terms: tuple[StageTerm, ...] = (),
+        terminal: TerminalIngredient | None = None,
     ) -> None:
         self.spec, self.form, self.horizon = spec, form, int(horizon)
         self.objective, self.stage_terms = objective, tuple(stage_terms)
+        self.terminal = terminal
         sys, bar = spec.system, spec.barrier
         self.nx, self.nu, self.nb = sys.n_x, sys.n_u, spec.n_barriers
         self.npar = bar.n_params
@@ -136,6 +143,15 @@ class Transcription:
             ng_stage.append(n_rows)
             xs.append(xk1)
             us.append(uk)
+        n_term = 0
+        if self.terminal is not None:
+            params_N = [self._bparam(bp, i, N) for i in range(nb)]
+            for expr, lo, hi in self.terminal.rows(sys, bar, xs[-1], params_N):
+                g.append(expr)
+                lbg.append(np.full(1, lo, dtype=float))
+                ubg.append(np.full(1, hi, dtype=float))
+                n_term += 1
+        self.n_terminal = n_term
 
         self.J_objective = self.objective.expr(xs, us, ref)
         wv, pv, gv = ca.vertcat(*w), ca.vertcat(x0, ref, bp), ca.vertcat(*g)
@@ -145,7 +161,7 @@ class Transcription:
         self.ubg = np.concatenate(ubg) if ubg else np.zeros(0)
         self.n_w, self.n_p, self.n_g = wv.shape[0], pv.shape[0], gv.shape[0]
         self.structure = OCPStructure(
-            N=N, nx=(0,) + (nx,) * N, nu=(nu + nv + ne,) * N + (0,), ng=(*ng_stage, 0)
+            N=N, nx=(0,) + (nx,) * N, nu=(nu + nv + ne,) * N + (0,), ng=(*ng_stage, n_term)
         )
         rows_h = [
             ca.horzcat(*[bar.expr(xs[k], self._bparam(bp, i, k)) for k in range(N + 1)])
@@ -161,7 +177,9 @@ class Transcription:
         if len(rows) == 1:
             r = rows.pop()
             nxt = np.minimum(np.arange(N) + 1, N - 1)
-            self.g_shift = (nxt[:, None] * r + np.arange(r)).ravel().astype(np.intp)
+            stage = (nxt[:, None] * r + np.arange(r)).ravel()
+            term = N * r + np.arange(n_term)
+            self.g_shift = np.concatenate([stage, term]).astype(np.intp)
         else:
             self.g_shift = None
 
