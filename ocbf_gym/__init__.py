@@ -7,8 +7,8 @@ Importing the package registers every environment with Gymnasium
 from __future__ import annotations
 
 from . import envs, forms
-from .controllers import MPCController, MPCFailure
-from .mpc import MPC, MPCSolution
+from .controllers import MPCController, MPCFailure, SafetyFilterController
+from .mpc import MPC, MPCSettings, MPCSolution
 from .spec import ControlSpec
 
 __version__ = "0.1.0"
@@ -18,7 +18,9 @@ __all__ = [
     "ControlSpec",
     "MPCController",
     "MPCFailure",
+    "MPCSettings",
     "MPCSolution",
+    "SafetyFilterController",
     "__version__",
     "envs",
     "forms",

@@ -52,16 +52,24 @@ class PlanMemory:
             self.age += 1
 
     def fallback(
-        self, sol: MPCSolution, spec: ControlSpec, x0: np.ndarray, *, use_plan: bool = True
+        self,
+        sol: MPCSolution,
+        spec: ControlSpec,
+        x0: np.ndarray,
+        *,
+        use_plan: bool = True,
+        backup=None,
     ) -> tuple[np.ndarray, str]:
         """(input, label) to apply after the failed ``sol``: the plan's next input while the
-        plan lasts (if ``use_plan``), else ``spec.backup``, else the clipped solver iterate."""
+        plan lasts (if ``use_plan``), else ``backup`` (default ``spec.backup``), else the
+        clipped solver iterate."""
         horizon = len(sol.u)
         if use_plan and self.plan is not None and self.age < horizon:
             # clipped: a solver may return an input a rounding error outside its bound
             return spec.system.clip_input(self.plan.u[self.age]), f"previous_plan[{self.age}]"
-        if spec.backup is not None:
-            return spec.system.clip_input(spec.backup(x0)), "backup"
+        backup = spec.backup if backup is None else backup
+        if backup is not None:
+            return spec.system.clip_input(backup(x0)), "backup"
         warnings.warn(
             f"MPC solve failed ({sol.status}) and the spec has no backup action; applying the "
             "solver's last iterate clipped to the input bounds",

@@ -78,6 +78,9 @@ class FilterResult:
             ``"solver_iterate"``.
         solution: the :class:`~ocbf_gym.mpc.MPCSolution` of the solve (``applied`` and
             ``fallback`` filled in).
+        certified: the applied action keeps the state safe forever under the task's
+            certificate: it is the first input of a solved certified problem, the next input
+            of the last certified plan, or (after that plan's end) the certificate's backup.
     """
 
     proposed: np.ndarray
@@ -86,6 +89,7 @@ class FilterResult:
     correction: float
     fallback: str | None
     solution: MPCSolution
+    certified: bool = False
 
     def as_info(self, timing: bool = False) -> dict[str, Any]:
         """The ``info["safety"]`` dictionary of the wrappers.
@@ -97,7 +101,8 @@ class FilterResult:
         two runs with the same seed); ``variable`` (the form's variable name or None)
         and ``gamma`` / ``S`` / ``omega`` (n_barriers, N) for the form that has it, else None;
         ``h`` (n_barriers, N+1) barrier values along the filter's plan; ``h0`` (n_barriers,)
-        at the current state; ``fallback`` (None or which fallback); ``fallback_used`` (bool).
+        at the current state; ``fallback`` (None or which fallback); ``fallback_used`` (bool);
+        ``certified`` (bool, see :attr:`certified`).
         """
         sol = self.solution
         info = {
@@ -118,6 +123,7 @@ class FilterResult:
             "h0": sol.h[:, 0].copy() if sol.h.size else np.zeros(0),
             "fallback": self.fallback,
             "fallback_used": self.fallback is not None,
+            "certified": self.certified,
         }
         if not timing:
             del info["solve_time"]
@@ -139,6 +145,13 @@ class SafetyFilterController:
             above which the filter counts as intervening (default 1e-3).
         warm_start: warm-start each solve from the previous one shifted by one stage.
         stage_terms: extra per-stage rows (:class:`~ocbf_gym.objectives.StageTerm`).
+        certified: add the task's terminal ingredient (``spec.certificate``,
+            :mod:`ocbf_gym.certificates`) so that the filter stays feasible for any proposal
+            (see :attr:`FilterResult.certified`); False: the paper's filter; None (default):
+            certified when the task declares a certificate.
+
+    Raises:
+        ValueError: ``certified=True`` on a task without a certificate.
 
     Use :meth:`from_mpc` to build a filter around an MPC that already exists (one compiled
     problem shared by the agents of :class:`~ocbf_gym.wrappers.ParallelSafetyFilter`).
@@ -155,9 +168,21 @@ class SafetyFilterController:
         intervention_tol: float = 1e-3,
         warm_start: bool = True,
         stage_terms: tuple[StageTerm, ...] = (),
+        certified: bool | None = None,
     ) -> None:
+        if certified is not None and not isinstance(certified, (bool, np.bool_)):
+            raise TypeError(f"certified must be True, False or None, got {certified!r}")
+        if certified and spec.certificate is None:
+            raise ValueError(
+                f"certified=True but the task {spec.name or type(spec.system).__name__!r} "
+                "declares no certificate (ControlSpec.certificate); give certified=False for "
+                "the paper's filter"
+            )
+        terminal = spec.certificate if certified is None or certified else None
         settings = MPCSettings.coerce(settings).with_backend(backend)
-        mpc = MPC.filter(spec, form, horizon, stage_terms=stage_terms, settings=settings)
+        mpc = MPC.filter(
+            spec, form, horizon, stage_terms=stage_terms, terminal=terminal, settings=settings
+        )
         self._setup(spec, mpc, intervention_tol, warm_start)
 
     @classmethod
@@ -189,6 +214,7 @@ class SafetyFilterController:
             raise TypeError(f"warm_start must be True or False, got {warm_start!r}")
         self.spec = spec
         self.mpc = mpc
+        self.certified = mpc.terminal is not None
         self.intervention_tol = float(intervention_tol)
         self.warm_start = bool(warm_start)
         self._memory = PlanMemory()
@@ -213,6 +239,25 @@ class SafetyFilterController:
         self.mpc.reset()
         self.last_result = None
 
+    def check_start(self, obs: np.ndarray) -> bool:
+        """Whether the certified problem is feasible at the state ``obs`` describes (the start
+        is *viable*); the plan found becomes the first certified plan.  Always False for a
+        filter that is not certified.
+
+        Solves once, from the certificate's backup maneuver, with the proposal zero (clipped
+        into the input bounds): feasibility does not depend on the proposal.
+        """
+        if not self.certified:
+            return False
+        sys = self.spec.system
+        inputs = self.spec.decoder.decode(obs, self.horizon)
+        w0 = self.mpc.rollout_guess(inputs.x0, self.mpc.terminal.backup)
+        ref = sys.clip_input(np.zeros(sys.n_u))
+        sol = self.mpc.solve(inputs.x0, ref, inputs.barrier_params, warm_start=w0)
+        if sol.success:
+            self._memory.record(sol)
+        return bool(sol.success)
+
     def filter(self, obs: np.ndarray, proposed: np.ndarray) -> FilterResult:
         """The safe action closest to ``proposed`` at the state ``obs`` describes.
 
@@ -233,12 +278,19 @@ class SafetyFilterController:
         inputs = self.spec.decoder.decode(obs, self.horizon)
         mem = self._memory
         w0 = mem.warm_start(self.mpc) if self.warm_start else None
+        if w0 is None and self.certified:
+            # cold start on the backup maneuver: feasible whenever x0 is in the terminal set
+            w0 = self.mpc.rollout_guess(inputs.x0, self.mpc.terminal.backup)
         sol = self.mpc.solve(inputs.x0, u_clip, inputs.barrier_params, warm_start=w0)
         mem.record(sol)
         if sol.success:
             applied, how = sys.clip_input(sol.u0), None
+            certified = self.certified
         else:
-            applied, how = mem.fallback(sol, self.spec, inputs.x0)
+            backup = self.mpc.terminal.backup if self.certified else None
+            applied, how = mem.fallback(sol, self.spec, inputs.x0, backup=backup)
+            # the tail of a certified plan, then the certificate's backup, stay in its set
+            certified = self.certified and mem.plan is not None
         applied = np.asarray(applied, dtype=float)
         sol = sol.annotated(how, applied)
         correction = float(np.linalg.norm(applied - u_clip))
@@ -250,6 +302,7 @@ class SafetyFilterController:
             correction=correction,
             fallback=how,
             solution=sol,
+            certified=certified,
         )
         self.last_result = result
         return result

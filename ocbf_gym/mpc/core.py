@@ -207,6 +207,10 @@ class MPC:
         """Cold-start guess: hold x_0, zero input (clipped into bounds), the form's default."""
         return self._warm.initial(x0)
 
+    def rollout_guess(self, x0: np.ndarray, policy) -> np.ndarray:
+        """Guess that follows ``policy`` (``x -> u``) from ``x0`` over the horizon."""
+        return self._warm.rollout(x0, policy)
+
     def shifted_guess(self, solution: MPCSolution, steps: int = 1) -> np.ndarray:
         """Warm start from ``solution`` shifted by ``steps`` stages (the tail repeats)."""
         return self._warm.shifted(solution, steps)

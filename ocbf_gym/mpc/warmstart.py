@@ -38,6 +38,21 @@ class WarmStart:
             start += t.n_var
         return w
 
+    def rollout(self, x0: np.ndarray, policy) -> np.ndarray:
+        """Guess following ``policy`` (``x -> u``) from x0 over the horizon, the form's default
+        variable: feasible for the safety rows whenever the policy is a certificate's backup
+        and x0 lies in its terminal set."""
+        tr = self.tr
+        w = self.initial(x0)
+        system = tr.spec.system
+        x = np.asarray(x0, dtype=float)
+        for k in range(tr.horizon):
+            u = system.clip_input(policy(x))
+            x = system.step(x, u)
+            w[tr.idx_u[k]] = u
+            w[tr.idx_x[k]] = np.clip(x, *self._x_bounds)
+        return w
+
     def _shift_index(self, steps: int) -> tuple[np.ndarray, np.ndarray]:
         """Gather index of a shift by ``steps`` stages, and the x blocks to extrapolate."""
         cached = self._shift_cache.get(steps)

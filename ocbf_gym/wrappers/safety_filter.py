@@ -14,10 +14,18 @@ from ..forms import CBFForm
 from ..mpc import MPCSettings
 from ..spec import ControlSpec, spec_of
 
-__all__ = ["PENALTY_TYPES", "SafetyFilter", "check_unwrapped_io", "filter_below"]
+__all__ = [
+    "PENALTY_TYPES",
+    "UNVIABLE_START",
+    "SafetyFilter",
+    "check_unwrapped_io",
+    "filter_below",
+]
 
 #: Accepted values of ``SafetyFilter(penalty_type=...)``.
 PENALTY_TYPES = ("correction", "indicator")
+#: Accepted values of ``SafetyFilter(unviable_start=...)``.
+UNVIABLE_START = ("report", "raise")
 
 
 def check_action_bounds(space: spaces.Box, spec: ControlSpec, agent: Any = None) -> None:
@@ -86,10 +94,22 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
     (``gamma``/``S``/``omega``, (n_barriers, N) or None), ``h`` along the plan, and ``fallback``
     (see :meth:`~ocbf_gym.controllers.FilterResult.as_info`).
 
+    **Certified** (the default wherever the task declares a certificate,
+    :mod:`ocbf_gym.certificates`): the problem also confines the last predicted state to a set
+    that the task's backup keeps safe forever, so a feasible filter stays feasible for any
+    proposal.  ``info["safety"]["certified"]`` says, every step, whether the applied action
+    comes with that guarantee (a solved certified problem, the tail of the last certified
+    plan, or the backup after it).  At ``reset`` the filter checks that the start is *viable*
+    (the certified problem is feasible there); ``unviable_start`` says what happens if it is
+    not: ``"report"`` (default: ``info["safety"] = {"certified": False, "viable": False}`` at
+    reset, uncertified steps until the filter finds a certified plan) or ``"raise"``
+    (``ValueError``).  ``certified=False`` gives the paper's filter.
+
     **Fallback**: on a failed solve, the next input of the last successful plan while it lasts,
-    then the spec's backup action (braking for the double integrator); reported in
-    ``info["safety"]["fallback"]``.  ``step`` never raises on a solver failure (a malformed
-    proposed action still raises ``ValueError``, as the base environments do).
+    then the backup action (the certificate's, else the spec's: braking for the double
+    integrator); reported in ``info["safety"]["fallback"]``.  ``step`` never raises on a solver
+    failure (a malformed proposed action still raises ``ValueError``, as the base environments
+    do).
 
     Args:
         env: the environment; its action space must be a ``Box`` in the physical units of its
@@ -113,6 +133,9 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
             ``info["safety"]`` (off by default: wall time differs between two runs with the
             same seed, and everything else in the info is deterministic, as Gymnasium's
             ``check_env`` requires; ``last_result.solution.solve_time`` always has it).
+        certified: True: add the task's certificate (``ValueError`` if it has none); False:
+            the paper's filter; None (default): certified when the task declares one.
+        unviable_start: one of :data:`UNVIABLE_START` (see **Certified**).
 
     Attributes:
         controller: the :class:`~ocbf_gym.controllers.SafetyFilterController` (its ``spec`` is
@@ -139,9 +162,13 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         observe_intervention: bool = False,
         intervention_tol: float = 1e-3,
         report_timing: bool = False,
+        certified: bool | None = None,
+        unviable_start: str = "report",
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(
             self,
+            certified=certified,
+            unviable_start=unviable_start,
             form=form,
             horizon=horizon,
             backend=backend,
@@ -179,6 +206,11 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         ):
             if not isinstance(value, (bool, np.bool_)):
                 raise TypeError(f"{flag} must be True or False, got {value!r}")
+        if unviable_start not in UNVIABLE_START:
+            raise ValueError(
+                f"unviable_start must be one of {UNVIABLE_START}, got {unviable_start!r}"
+            )
+        self.unviable_start = unviable_start
         self.controller = SafetyFilterController(
             spec,
             form,
@@ -186,6 +218,7 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
             backend=backend,
             settings=settings,
             intervention_tol=intervention_tol,
+            certified=certified,
         )
         self.intervention_penalty = float(intervention_penalty)
         self.penalty_type = penalty_type
@@ -216,11 +249,26 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
             extra = np.concatenate([[float(result.intervened)], result.applied - result.proposed])
         return np.concatenate([obs, extra]).astype(self.observation_space.dtype)
 
+    @property
+    def certified(self) -> bool:
+        """Whether the filter solves the certified problem."""
+        return self.controller.certified
+
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
         self.controller.reset()
         self._obs = obs
         self.last_result = None
+        if self.controller.certified:
+            viable = self.controller.check_start(obs)
+            if not viable and self.unviable_start == "raise":
+                raise ValueError(
+                    f"the start state {self.controller.spec.decoder.decode(obs, 1).x0} is not "
+                    "viable: the certified filter has no feasible plan there (no action keeps "
+                    "it safe under the input bounds, as far as the certificate can tell); give "
+                    "another start, or unviable_start='report' to run it uncertified"
+                )
+            info = {**info, "safety": {"certified": viable, "viable": viable}}
         return self._augment(obs, None), info
 
     def action(self, action: Any) -> np.ndarray:
