@@ -204,7 +204,7 @@ class AdaptiveCruise(System):
     """Adaptive cruise control of Eq. (24) (ref. [5]), forward Euler with step dt.
 
     State [x1 position [m], x2 = v speed [m/s], x3 = z gap to the lead vehicle [m]], input u
-    wheel force [N]:
+    wheel force [N]::
 
         x1+ = x1 + dt v
         v+  = v  + dt (u - F_r(v)) / m,      F_r(v) = f0 + f1 v + f2 v^2  [N]
@@ -270,6 +270,8 @@ class AdaptiveCruise(System):
 
 class Unicycle(System):
     """Unicycle of Eq. (25), forward Euler: state (x [m], y [m], theta [rad]), input (v, omega).
+
+    Dynamics::
 
         x+ = x + dt cos(theta) v,   y+ = y + dt sin(theta) v,   theta+ = theta + dt omega
 

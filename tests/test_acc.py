@@ -10,7 +10,7 @@ decay at v0 = 32 for 12 s, both GOCBF controllers at v0 = 32 for the full 30 s (
 about the final h).  12 s suffices for feasibility: the fixed rate's feasibility margin is
 smallest at 3.3-4 s in every run of the full 30 s sweep and grows tenfold by 12 s, and the
 optimal decay's omega is back at 1 by then (both asserted below); the
-other starts and the full 30 s of every run are ``ocbf-gym reproduce acc`` (docs/readme/acc.md,
+other starts and the full 30 s of every run are ``ocbf-gym reproduce acc`` (docs/paper/acc.md,
 0 failed QPs there too).
 """
 

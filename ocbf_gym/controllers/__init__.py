@@ -9,6 +9,8 @@ module                                         what it holds
                                                safe action to a proposed one
 :mod:`~ocbf_gym.controllers.plan`              :class:`PlanMemory`, warm starts and fallbacks
                                                shared by both
+:mod:`~ocbf_gym.controllers.clf_cbf_qp`        ref. [5]'s CLF-CBF-QP controllers for adaptive
+                                               cruise control (Fig. 8)
 =============================================  ===============================================
 """
 

@@ -85,7 +85,7 @@ def _check_dt(dt: Any) -> float:
     return float(dt)
 
 
-#: IPOPT options of the ACC controllers (tight tolerances: the input is O(4000 N)).
+#: The IPOPT options of the ACC controllers (tight tolerances, since the input is O(4000 N)).
 SOLVER_OPTIONS: dict[str, Any] = {
     "ipopt.tol": 1e-8,
     "ipopt.constr_viol_tol": 1e-9,
@@ -93,7 +93,7 @@ SOLVER_OPTIONS: dict[str, Any] = {
     "ipopt.max_iter": 200,
 }
 
-#: Fig. 8's controllers: name -> (kind, parameters).  Rates and weights are ref. [5]'s.
+#: The controllers of Fig. 8, name -> (kind, parameters); rates and weights are ref. [5]'s.
 CONTROLLERS: dict[str, dict[str, Any]] = {
     "cbf": {"kind": "fixed", "gamma": 0.5},
     "odcbf": {"kind": "optimal_decay", "gamma": 0.5, "p_omega": 1e8, "omega0": 1.0},

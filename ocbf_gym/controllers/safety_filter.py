@@ -1,6 +1,6 @@
 """The MPC safety filter as a controller: the closest safe action to a proposed one.
 
-Each call solves (Eq. 6 when N = 1, its multi-step version otherwise)
+Each call solves (Eq. 6 when N = 1, its multi-step version otherwise) ::
 
     min_{u_0..u_{N-1}}  ||u_0 - u_ref||^2 + rho sum_{k>=1} ||u_k||^2   (FilterObjective)
     s.t.  x_{k+1} = f(x_k, u_k),  state and input bounds              (Eq. 7b, 7c)

@@ -51,7 +51,7 @@ class AdaptiveCruiseEnv(FigureMixin, gym.Env):
     The set-up of Sec. 5.2 (2) of the paper and ref. [5] by default.
 
     **Dynamics** (Eq. 24, forward Euler, dt = 0.01 s; :class:`ocbf_gym.systems.AdaptiveCruise`):
-    state x = [x1 position [m], v speed [m/s], z gap to the lead car [m]],
+    state x = [x1 position [m], v speed [m/s], z gap to the lead car [m]], ::
 
         x1+ = x1 + dt v,   v+ = v + dt (u - F_r(v)) / m,   z+ = z + dt (v_l - v),
 
@@ -66,7 +66,7 @@ class AdaptiveCruiseEnv(FigureMixin, gym.Env):
     and the desired speed; ``control_spec().decoder`` reads x0 = obs[:3] and the goal state
     x_ref = [0, v_d, 0]).
 
-    **Reward** (for RL: track v_d, keep the gap):
+    **Reward** (for RL: track v_d, keep the gap)::
 
         r_k = -((v_{k+1} - v_d) / v_d)^2  -  gap_penalty * max(0, -h(x_{k+1})) / (1 m)
 

@@ -29,7 +29,7 @@ __all__ = ["BARRIERS", "START_BOX", "TripleIntegratorEnv"]
 
 #: Accepted values of ``TripleIntegratorEnv(barrier=...)``.
 BARRIERS = ("ball", "half-space")
-#: The box of initial states of Fig. 7 / ref. [4]: (low, high) of [x, v, a].
+#: The box of initial states of Fig. 7 and ref. [4], (low, high) of [x, v, a].
 START_BOX = ((-2.0, 0.0, 0.0), (0.0, 2.0, 2.0))
 DEFAULT_START = (-2.0, 0.0, 0.0)
 DEFAULT_GOAL = (0.0, 0.0, 0.0)

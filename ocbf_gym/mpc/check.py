@@ -1,6 +1,6 @@
 """The independent check of a solver's answer: cost, violation, first-order optimality, h.
 
-One compiled CasADi function evaluates, at a point w with multipliers (lam_x, lam_g),
+One compiled CasADi function evaluates, at a point w with multipliers (lam_x, lam_g), ::
 
     J(w)                       the cost
     viol                       max_i (lo_i - z_i, z_i - hi_i) / max(1, |bound|), over every

@@ -47,8 +47,8 @@ from .warmstart import WarmStart
 
 __all__ = ["MAX_HORIZON", "MPC", "SKIPPED"]
 
-#: Longest horizon accepted: the problem is built symbolically stage by stage and compiled as
-#: C code, both growing linearly with N, so a horizon beyond this is a mistake, not a request.
+#: The longest horizon accepted (the problem is built symbolically stage by stage and compiled
+#: as C code, both growing linearly with N, so a horizon beyond this is a mistake).
 MAX_HORIZON = 1000
 #: ``MPCSolution.primary_status`` of a solve that skipped the fast backend (``backoff_max``).
 SKIPPED = "skipped (fast backend rejected on a recent solve)"

@@ -108,7 +108,7 @@ class MPCSettings:
 
     @property
     def resolved_backend(self) -> str:
-        """The backend that runs: ``backend``, or the rule for None (see the attribute)."""
+        """The backend that runs (``backend``, or the rule for None: see the attribute)."""
         if self.backend is not None:
             return self.backend
         keys = [str(k) for k in self.solver_options]

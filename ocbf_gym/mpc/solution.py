@@ -37,7 +37,8 @@ class MPCSolution:
         primary_status: status of the rejected fast solve when ``fallback_backend`` is set.
         kkt_error: relative first-order optimality error of the fast backend's point
             (stationarity of the Lagrangian and complementarity), NaN when not computed.
-        lam_x, lam_g: the solver's multipliers of the bounds and constraints (CasADi's sign
+        lam_x: the solver's multipliers of the bounds, (n_w,) (CasADi's sign convention).
+        lam_g: the solver's multipliers of the constraints, (n_g,) (CasADi's sign
             convention), shifted with ``w`` to warm-start the next solve's duals.
     """
 

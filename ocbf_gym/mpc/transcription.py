@@ -1,17 +1,17 @@
 """The MPC's nonlinear program (Eqs. 7, 14, 19), transcribed once in CasADi.
 
-Decision variables are laid out stage by stage,
+Decision variables are laid out stage by stage, ::
 
     w = [u_0, v_0, e_0, x_1,  u_1, v_1, e_1, x_2,  ...,  u_{N-1}, v_{N-1}, e_{N-1}, x_N]
 
 where v_k holds the CBF form's variable of stage k for every barrier instance (gamma_k, omega_k
 or S_k; absent for DC/DCBF/GCBF) and e_k the variables of the stage terms (e.g. a CLF slack).
 The measured state x_0, the reference (goal state or proposed action) and the barrier
-parameters at every step of the horizon are CasADi *parameters*,
+parameters at every step of the horizon are CasADi *parameters*, ::
 
     p = [x_0 (n_x), reference (n_ref), barrier parameters (n_barriers, N+1, n_params)],
 
-so the problem is compiled once and each step only sets numbers.  The rows of stage k are
+so the problem is compiled once and each step only sets numbers.  The rows of stage k are ::
 
     x_{k+1} - f(x_k, u_k) = 0                                    (Eq. 7b, the gap)
     form.constraint(k, h(x_0), h(x_k), h(f(x_k, u_k))) >= 0       (Eq. 11/13/14e/17/19e)

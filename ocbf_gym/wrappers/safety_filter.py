@@ -82,7 +82,7 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
 
     Works on any environment whose ``unwrapped`` exposes ``control_spec()``
     (:class:`~ocbf_gym.spec.ControlSpec`); the filter is built from it, and each step its decoder
-    reads x_0 and the barrier parameters off the latest observation.  Each step solves
+    reads x_0 and the barrier parameters off the latest observation.  Each step solves ::
 
         min ||u_0 - u_ref||^2 + rho sum_{k>=1} ||u_k||^2   s.t. dynamics, bounds, CBF form rows
 
