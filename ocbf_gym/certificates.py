@@ -64,14 +64,38 @@ class SymbolicBackup(ABC):
 class TerminalIngredient(ABC):
     """Rows on x_N confining it to a set T that is safe and invariant under :attr:`backup`.
 
+    An ingredient may add decision variables of its own (a slack that lifts a positive part,
+    the normal of a separating line), appended after x_N in the MPC's decision vector and
+    returned in ``MPCSolution.extra["terminal"]``.
+
     Attributes:
         backup: the policy that keeps T invariant (numpy callable ``x -> u``).
     """
 
     backup: Callable[[np.ndarray], np.ndarray]
 
+    def n_var(self, n_barriers: int) -> int:
+        """Number of decision variables the ingredient adds (default none)."""
+        return 0
+
+    def variable_bounds(self) -> tuple[float, float]:
+        """(lower, upper) bound of each of its variables."""
+        return -np.inf, np.inf
+
+    def variable_guess(self) -> float:
+        """Cold-start value of each of its variables."""
+        return 0.0
+
     @abstractmethod
-    def rows(self, system: System, barrier: Barrier, x_N, params: Sequence[Any]) -> list[Row]:
+    def rows(
+        self,
+        system: System,
+        barrier: Barrier,
+        x_N,
+        params: Sequence[Any],
+        variables=None,
+        form=None,
+    ) -> list[Row]:
         """The rows ``(expr, lo, hi)`` on the last predicted state.
 
         Args:
@@ -79,6 +103,9 @@ class TerminalIngredient(ABC):
             barrier: the barrier of one instance.
             x_N: CasADi state (n_x).
             params: the barrier parameters of each instance at step N (CasADi, n_params each).
+            variables: the ingredient's own variables (CasADi, :meth:`n_var`), or None.
+            form: the CBF form of the stage rows (an ingredient may keep the shifted plan
+                feasible for a form with a fixed decay rate), or None.
         """
 
     def margin(self, system: System, barrier: Barrier, x, params) -> float:
@@ -89,6 +116,8 @@ class TerminalIngredient(ABC):
             params: (n_barriers, n_params) barrier parameters.
         """
         params = np.asarray(params, dtype=float).reshape(len(params), barrier.n_params)
+        if self.n_var(len(params)):
+            raise NotImplementedError("margin() of an ingredient with variables of its own")
         xs = ca.SX.sym("x", system.n_x)
         ps = [ca.SX.sym(f"p{i}", barrier.n_params) for i in range(len(params))]
         margins = []
@@ -141,7 +170,7 @@ class BackupTrajectory(TerminalIngredient):
                 raise ValueError(f"bound_steps must lie in 1..{self.steps}, got {js}")
             object.__setattr__(self, "bound_steps", js)
 
-    def rows(self, system, barrier, x_N, params) -> list[Row]:
+    def rows(self, system, barrier, x_N, params, variables=None, form=None) -> list[Row]:
         out: list[Row] = []
         checked = set(self.bound_steps or (self.steps,))
         x = x_N
@@ -173,7 +202,7 @@ class InvariantSet(TerminalIngredient):
     backup: Callable[[np.ndarray], np.ndarray]
     state_rows: Callable[[Any], list[Row]] | None = None
 
-    def rows(self, system, barrier, x_N, params) -> list[Row]:
+    def rows(self, system, barrier, x_N, params, variables=None, form=None) -> list[Row]:
         out: list[Row] = [(self.condition(x_N, p), 0.0, np.inf) for p in params]
         if self.state_rows is not None:
             out += list(self.state_rows(x_N))

@@ -351,7 +351,7 @@ class MPC:
             variable=self.form.variable,
             v=w[tr.idx_v].T.copy(),
             h=h,
-            extra=tr.split_extra(w) if tr.ne else {},
+            extra=tr.split_extra(w) if tr.ne or tr.nt else {},
             success=success,
             status=status,
             iterations=iterations,

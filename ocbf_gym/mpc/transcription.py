@@ -57,6 +57,7 @@ class Transcription:
         hmat: h(x_k) of every barrier instance along the horizon, (n_barriers, N+1) SX.
         idx_u, idx_v, idx_e, idx_x: positions in w of u_k (N, n_u), v_k (N, n_v),
             e_k (N, n_e) and x_{k+1} (N, n_x).
+        idx_t: positions in w of the terminal ingredient's variables (after x_N), (n_t,).
         g_shift: for each row, the row of the next stage (the last stage repeats; terminal
             rows map to themselves), used to shift multipliers; None when stages have
             different numbers of rows.
@@ -143,15 +144,24 @@ class Transcription:
             ng_stage.append(n_rows)
             xs.append(xk1)
             us.append(uk)
-        n_term = 0
+        n_term, self.nt = 0, 0
         if self.terminal is not None:
+            self.nt = int(self.terminal.n_var(nb))
+            tv = ca.SX.sym("t", self.nt)
+            if self.nt:
+                w.append(tv)
+                tlb, tub = self.terminal.variable_bounds()
+                lbw.append(np.full(self.nt, tlb, dtype=float))
+                ubw.append(np.full(self.nt, tub, dtype=float))
             params_N = [self._bparam(bp, i, N) for i in range(nb)]
-            for expr, lo, hi in self.terminal.rows(sys, bar, xs[-1], params_N):
+            rows = self.terminal.rows(sys, bar, xs[-1], params_N, tv if self.nt else None, form)
+            for expr, lo, hi in rows:
                 g.append(expr)
                 lbg.append(np.full(1, lo, dtype=float))
                 ubg.append(np.full(1, hi, dtype=float))
                 n_term += 1
         self.n_terminal = n_term
+        self.idx_t = offset + np.arange(self.nt)
 
         self.J_objective = self.objective.expr(xs, us, ref)
         wv, pv, gv = ca.vertcat(*w), ca.vertcat(x0, ref, bp), ca.vertcat(*g)
@@ -161,7 +171,7 @@ class Transcription:
         self.ubg = np.concatenate(ubg) if ubg else np.zeros(0)
         self.n_w, self.n_p, self.n_g = wv.shape[0], pv.shape[0], gv.shape[0]
         self.structure = OCPStructure(
-            N=N, nx=(0,) + (nx,) * N, nu=(nu + nv + ne,) * N + (0,), ng=(*ng_stage, n_term)
+            N=N, nx=(0,) + (nx,) * N, nu=(nu + nv + ne,) * N + (self.nt,), ng=(*ng_stage, n_term)
         )
         rows_h = [
             ca.horzcat(*[bar.expr(xs[k], self._bparam(bp, i, k)) for k in range(N + 1)])
@@ -264,10 +274,13 @@ class Transcription:
         )
 
     def split_extra(self, w: np.ndarray) -> dict[str, np.ndarray]:
-        """The stage terms' variables of ``w`` by term name, each (N, n_var)."""
+        """The stage terms' variables of ``w`` by term name, each (N, n_var), and the terminal
+        ingredient's as ``"terminal"`` (n_t,)."""
         out, start = {}, 0
         e = w[self.idx_e]
         for i, t in enumerate(self.stage_terms):
             out[getattr(t, "name", f"term{i}")] = e[:, start : start + t.n_var].copy()
             start += t.n_var
+        if self.nt:
+            out["terminal"] = w[self.idx_t].copy()
         return out

@@ -36,6 +36,8 @@ class WarmStart:
         for t in tr.stage_terms:
             w[tr.idx_e[:, start : start + t.n_var]] = t.var_guess()
             start += t.n_var
+        if tr.nt:
+            w[tr.idx_t] = tr.terminal.variable_guess()
         return w
 
     def rollout(self, x0: np.ndarray, policy) -> np.ndarray:
@@ -63,6 +65,7 @@ class WarmStart:
         take = np.minimum(np.arange(N) + steps, N - 1)
         for idx in (tr.idx_u, tr.idx_v, tr.idx_e):
             src[idx] = idx[take]
+        src[tr.idx_t] = tr.idx_t  # the terminal variables stay where they are
         ext = []
         for k in range(N):
             j = k + steps
