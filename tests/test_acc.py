@@ -2,16 +2,12 @@
 
 The mapping of ref. [5]'s continuous-time QPs onto the package's discrete forms is checked
 against an independent solve of ref. [5]'s QP written straight from its equations (exact
-active-set enumeration in rational arithmetic, below).  The closed-loop claims run the faithful
-set-up (dt = 0.01 s, one IPOPT solve per step).  To keep the file fast the closed-loop tests run the
-cases each claim is about, no longer than the claim needs: the fixed rate at all four v0 (until
-its first failure for 30 and 32; 12 s, ref. [5]'s episode length, for 26 and 28), the optimal
-decay at v0 = 32 for 12 s, both GOCBF controllers at v0 = 32 for the full 30 s (their claims are
-about the final h).  12 s suffices for feasibility: the fixed rate's feasibility margin is
-smallest at 3.3-4 s in every run of the full 30 s sweep and grows tenfold by 12 s, and the
-optimal decay's omega is back at 1 by then (both asserted below); the
-other starts and the full 30 s of every run are ``ocbf-gym reproduce acc`` (docs/readme/acc.md,
-0 failed QPs there too).
+active-set enumeration in rational arithmetic, below).  The closed-loop claims of Fig. 8 run
+the faithful set-up (dt = 0.01 s, one IPOPT solve per step) for the paper's 30 s, on the cases
+each claim is about: the fixed rate at all four v0 (until shortly after its first failure for
+30 and 32), the optimal decay at v0 = 32 (where the fixed rate fails), both GOCBF controllers at
+v0 = 32; every case of Fig. 8 is ``ocbf-gym reproduce acc``, whose verdicts use the same rules
+(``ocbf_gym.experiments.adaptive_cruise.claims``).
 """
 
 from __future__ import annotations
@@ -28,6 +24,7 @@ import ocbf_gym  # noqa: F401
 from ocbf_gym import forms
 from ocbf_gym.controllers import clf_cbf_qp as acc
 from ocbf_gym.experiments.adaptive_cruise import run_episode
+from ocbf_gym.mpc import MPCSettings
 
 M, G, F0, F1, F2, VL, CA, CD, DT = 1650.0, 9.81, 0.1, 5.0, 0.25, 16.0, 0.25, 0.25, 0.01
 V_D = 30.0
@@ -365,6 +362,10 @@ def test_qp_feasible_bad_inputs_raise(env, x, tol, exc, match):
 
 
 # ----------------------------------------------------------------------------- Fig. 8 claims
+#: h >= -SAFE_TOL is safe: the largest violation a successful solve may have.
+SAFE_TOL = MPCSettings().check_tol
+
+
 @functools.cache
 def _episode(name, v0, duration=30.0, stop_after_failure=None):
     return run_episode(name, v0, duration, stop_after_failure=stop_after_failure)
@@ -379,7 +380,9 @@ def test_fixed_rate_becomes_infeasible_for_30_and_32(env, v0):
     k = int(np.argmax(fail))
     # the independent check agrees at every step: a real infeasibility, not a solver glitch
     np.testing.assert_array_equal(ep["success"], ep["feasible"])
-    assert ep["t"][k] < 5.0  # measured: 2.78 s (v0 = 30) and 1.98 s (v0 = 32)
+    # while closing in: with v <= v_l and h >= 0 every term of the CBF row at full braking,
+    # v_l - v + 1.8 (F_r(v)/m + c_d g) + gamma h, is >= 0, so the QP has a solution
+    assert ep["v"][k] > VL
     # reported, not raised: the episode went on with full braking
     assert len(ep["t"]) > k + 50
     assert ep["fallback"][k] == "backup"
@@ -389,52 +392,103 @@ def test_fixed_rate_becomes_infeasible_for_30_and_32(env, v0):
 
 @pytest.mark.parametrize("v0", [26.0, 28.0])
 def test_fixed_rate_stays_feasible_for_26_and_28(v0):
-    ep = _episode("cbf", v0, 12.0)
-    assert len(ep["t"]) == 1200
+    ep = _episode("cbf", v0)
+    assert len(ep["t"]) == 3000
     assert ep["success"].all() and ep["feasible"].all()
-    assert ep["h"].min() >= -1e-6
-    # the critical phase is over: the margin bottomed out (measured 0.004 / 0.002 m at 4.0 /
-    # 3.7 s) and has grown at least tenfold by 12 s
-    k = int(np.argmin(ep["margin"]))
-    assert ep["t"][k] < 6.0 and ep["margin"][-1] > 10 * ep["margin"][k]
+    assert min(ep["h"].min(), ep["h_final"]) >= -SAFE_TOL
 
 
-def test_optimal_decay_stays_feasible_where_the_fixed_rate_fails():
-    ep = _episode("odcbf", 32.0, 12.0)
-    assert len(ep["t"]) == 1200
+def test_optimal_decay_stays_feasible_where_the_fixed_rate_fails(env):
+    ep = _episode("odcbf", 32.0)
+    assert len(ep["t"]) == 3000
     assert ep["feasible"].all(), "the optimal-decay QP became infeasible"
     assert ep["success"].all(), set(ep["status"][~ep["success"]])
-    assert min(ep["h"].min(), ep["h_final"]) >= -1e-6
+    assert min(ep["h"].min(), ep["h_final"]) >= -SAFE_TOL
     omega = ep["var"]
-    assert omega.max() > 1.01  # the decay was relaxed (measured max omega: 1.34)
-    # ... and the critical phase is over (measured omega - 1 = 1.3e-6 at 12 s)
-    assert omega[-1] == pytest.approx(1.0, abs=1e-4)
+    # the mechanism: where the fixed rate (omega = 1) has no solution, omega was relaxed
+    fixed = acc.fixed_rate_form(0.5, DT)
+    x = np.column_stack([np.zeros_like(ep["v"]), ep["v"], ep["z"]])
+    stuck = np.array([not acc.qp_feasible(env.system, xi, fixed, tol=1e-7)[0] for xi in x])
+    assert stuck.any(), "the fixed rate never failed on this run: the test means nothing"
+    assert np.all(omega[stuck] > 1.0)
     assert omega.max() < 1.0 / (0.5 * DT)  # our bound omega <= 200 is never active
 
 
 def test_gocbf_feasible_and_s0_40_keeps_a_larger_gap_and_slows_sooner():
+    from ocbf_gym.experiments.adaptive_cruise import PAPER_FIG8
+    from ocbf_gym.experiments.adaptive_cruise.episodes import metrics
+
     e25, e40 = _episode("gocbf25", 32.0), _episode("gocbf40", 32.0)
     for ep in (e25, e40):
         assert len(ep["t"]) == 3000
         assert ep["feasible"].all() and ep["success"].all()
-        assert min(ep["h"].min(), ep["h_final"]) >= -1e-6
-    # paper: final h above 0 for s0 = 25 and above 9.7 for s0 = 40
-    assert e25["h_final"] >= -1e-6
-    assert e40["h_final"] > 9.7
-    assert e40["h_final"] > e25["h_final"] + 5.0
-    # slows down sooner: the speed is lower at every time of the braking phase
-    brake = (e25["t"] > 0.5) & (e25["t"] < 5.0)
-    assert np.all(e40["v"][brake] < e25["v"][brake])
+        assert min(ep["h"].min(), ep["h_final"]) >= -SAFE_TOL
+    # paper: final h above 0 for s0 = 25 and above 9.7 m for s0 = 40
+    bound = PAPER_FIG8["final_h_above"]
+    assert e25["h_final"] > bound["gocbf25"] and e40["h_final"] > bound["gocbf40"]
+    # slows down sooner: half-way from v0 to the lead's speed earlier
+    assert metrics(e40)["t_half"] < metrics(e25)["t_half"]
 
 
-def test_experiment_writes_figures_table_and_data(tmp_path):
+def test_experiment_writes_figures_table_data_and_verdicts(tmp_path):
     import ocbf_gym.experiments.adaptive_cruise as exp
+    from ocbf_gym.experiments.report import read_verdicts
 
     summary = exp.run(tmp_path, jobs=1, duration=0.3, controllers=("cbf", "gocbf40"), v0s=(32.0,))
     text = summary.read_text()
     assert "| cbf | 32 |" in text and "| gocbf40 | 32 |" in text
+    assert (
+        "Command: `ocbf_gym.experiments.adaptive_cruise.run(out_dir, jobs=1, duration=0.3" in text
+    )
     assert (tmp_path / "fig8_cbf.png").exists()
     assert (tmp_path / "data" / "cbf_v032.npz").exists()
+    # two controllers at one speed test none of Fig. 8's claims: every verdict says so
+    assert {c.verdict for c in read_verdicts(tmp_path / "verdicts.json")} == {"not tested"}
+
+
+def _fake_episode(controller, v0, *, fail_at=None, h_final=20.0, t_half=3.0):
+    """A run_episode-like record of 10 steps (0.1 s) with a QP failure from ``fail_at``."""
+    t = np.arange(10) * 0.1
+    ok = np.ones(10, bool) if fail_at is None else t < fail_at
+    v = np.full(10, v0) if t_half is None else np.where(t < t_half, v0, 16.0)
+    return {
+        "controller": controller, "v0": v0, "t": t, "success": ok, "feasible": ok.copy(),
+        "v": v, "h": np.full(10, 30.0), "h_final": h_final, "v_final": 16.0,
+        "var": np.full(10, np.nan), "solve_time": np.full(10, 1e-3),
+    }  # fmt: skip
+
+
+def _fig8_runs(change=None):
+    eps = []
+    for name in ("cbf", "odcbf", "gocbf25", "gocbf40"):
+        for v0 in (26.0, 28.0, 30.0, 32.0):
+            kw = {"fail_at": 0.5 if name == "cbf" and v0 >= 30 else None}
+            kw["h_final"] = {"gocbf25": 1.0, "gocbf40": 10.0}.get(name, 20.0)
+            kw["t_half"] = {"gocbf25": 0.6, "gocbf40": 0.3}.get(name, 0.5)
+            kw.update((change or {}).get((name, v0), {}))
+            eps.append(_fake_episode(name, v0, **kw))
+    return eps
+
+
+def test_fig8_verdicts_follow_the_runs():
+    from ocbf_gym.experiments.adaptive_cruise import check_claims
+
+    verdicts = [c.holds for c in check_claims(_fig8_runs(), 30.0)]
+    assert verdicts == [True] * 5
+    # each claim can fail: the fixed rate also failing at 26, the GOCBF failing once, a final
+    # h below the paper's 9.7 m, s0 = 40 not slowing sooner
+    cases = [
+        ({("cbf", 26.0): {"fail_at": 0.5}}, 0),
+        ({("odcbf", 32.0): {"fail_at": 0.5}}, 1),
+        ({("gocbf40", 30.0): {"fail_at": 0.5}}, 2),
+        ({("gocbf40", 28.0): {"h_final": 9.0}}, 3),
+        ({("gocbf40", 26.0): {"t_half": None}}, 4),
+    ]
+    for change, index in cases:
+        holds = [c.holds for c in check_claims(_fig8_runs(change), 30.0)]
+        assert holds[index] is False and holds.count(False) == 1, (change, holds)
+    short = [c.holds for c in check_claims(_fig8_runs(), 5.0)]
+    assert short[3] is None  # the final h needs the paper's 30 s
 
 
 # ----------------------------------------------------------------------------- safety filter

@@ -172,16 +172,42 @@ def test_generic_over_an_env_with_barrier_parameters():
 
 
 def test_experiment_pipeline(tmp_path, monkeypatch):
-    """``run`` end to end (maps, CSV, figures, summary) on a 3 x 3 x 3 grid to stay fast."""
+    """``run`` end to end (maps, CSV, figures, summary, verdicts) on a 3 x 3 x 3 grid to stay
+    fast; the verdicts are those of the maps, and each can fail."""
+    from types import SimpleNamespace
+
+    from ocbf_gym.experiments.report import read_verdicts
+
     small = fig7.fig7_grid(3)
     monkeypatch.setattr(fig7, "fig7_grid", lambda n=11: small)
     summary = fig7.run(tmp_path, quick=True, jobs=2)
     text = summary.read_text()
     assert "GCBF feasible, OCBF not" in text and "| MPC-OCBF |" in text
+    assert "Command: `ocbf-gym reproduce feasibility --quick --jobs 2`" in text
+    assert "## Verdicts" in text and "UTC" not in text
     for g in GAMMAS:
         assert (tmp_path / f"fig7_gamma_{g:.2f}.png").stat().st_size > 0
     lines = (tmp_path / "points.csv").read_text().splitlines()
     assert len(lines) == 1 + 27 * len(fig7.methods())
+    verdicts = read_verdicts(tmp_path / "verdicts.json")
+    assert [c.statement for c in verdicts] == list(fig7.PAPER_FIG7.values())
+
+    # the rules on made-up maps: both hold, then each fails
+    def maps(gcbf_extra=(), ocbf_moved=()):
+        out = {}
+        for g in GAMMAS:
+            oc = np.array([True, True, False, False])
+            gc = np.array([True, False, False, False])
+            gc[list(gcbf_extra)] = True
+            if g != GAMMAS[0]:
+                oc[list(ocbf_moved)] = ~oc[list(ocbf_moved)]
+            out[f"gcbf@{g:.2f}"] = SimpleNamespace(feasible=gc)
+            out[f"ocbf@{g:.2f}"] = SimpleNamespace(feasible=oc)
+        return out
+
+    assert [c.holds for c in fig7.check_claims(maps())] == [True, True]
+    assert [c.holds for c in fig7.check_claims(maps(gcbf_extra=[3]))] == [False, True]
+    assert [c.holds for c in fig7.check_claims(maps(ocbf_moved=[1]))] == [True, False]
 
 
 def test_half_space_barrier_gcbf_is_not_a_subset_of_ocbf():

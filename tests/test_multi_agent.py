@@ -10,6 +10,7 @@ import pytest
 from ocbf_gym import forms
 from ocbf_gym.evaluation import Method, load_results, sweep
 from ocbf_gym.experiments import get_section, multi_agent
+from ocbf_gym.experiments.report import read_verdicts
 
 
 def test_methods_are_the_papers():
@@ -53,7 +54,11 @@ def test_run_writes_tables_and_resumes(tmp_path):
         rows = list(csv.reader(fh))
     assert rows[0] == ["Metric", "Method", "4"] and len(rows) == 1 + 12
     text = summary.read_text()
-    assert "Table 1 (paper)" in text and "MPC-GOCBF s0=0.05" in text
+    assert "## Verdicts" in text and "Table 1, ours (paper)" in text and "MPC-GOCBF s0=0.05" in text
+    assert "multi_agent.run(out_dir, episodes=2, n_agents=(4,), executor='serial')" in text
+    # one crowd size the paper did not run: none of its claims is tested, and that is said
+    verdicts = read_verdicts(out / "verdicts.json")
+    assert len(verdicts) == 5 and {c.verdict for c in verdicts} == {"not tested"}
     multi_agent.run(out, episodes=2, n_agents=(4,), executor="serial", progress=False)
     assert len(load_results(out / "results.jsonl")) == 8  # nothing ran twice
 
@@ -140,6 +145,63 @@ def test_change_rates_of_fig10(tmp_path):
     paper = multi_agent.paper_change_rates(methods, (20, 30, 50))
     multi_agent.figure10(tmp_path / "fig10.png", rates, paper, (20, 30, 50))
     assert (tmp_path / "fig10.png").stat().st_size > 0
+
+
+SUCCESSES = {  # of 20 episodes, at 20, 30, 40, 50 agents: every claim of Sec. 5.3 holds
+    "MPC-ODCBF gamma=0.1": (12, 11, 10, 9),
+    "MPC-ODCBF gamma=0.9": (18, 16, 14, 12),
+    "MPC-GOCBF s0=0.01": (19, 19, 18, 18),
+    "MPC-GOCBF s0=0.05": (18, 18, 17, 17),
+}
+
+
+def _records(successes=SUCCESSES, distance_offset_at_20=0.0):
+    """20 paired episodes per method and crowd size: times 10 steps apart per method (with
+    unit noise), distances the same for every method at 20 agents (but for the offset) and
+    0.5 m apart at the others."""
+    rng = np.random.default_rng(1)
+    recs = []
+    for i, (m, counts) in enumerate(successes.items()):
+        for n, k in zip(multi_agent.N_AGENTS, counts, strict=True):
+            spread = distance_offset_at_20 * i if n == 20 else 0.5 * i
+            for s in range(20):
+                recs.append(
+                    {"method": m, "n_agents": n, "seed": s, "success": s < k,
+                     "collision": s >= k, "time": float(100 + 10 * i + rng.normal()),
+                     "path_length": 3.0 + 0.01 * s + spread, "infeasible_steps": 0,
+                     "interventions": 0}
+                )  # fmt: skip
+    return recs
+
+
+def _verdicts(recs):
+    from ocbf_gym.evaluation import summarize_by
+
+    methods, sizes = list(multi_agent.METHODS), multi_agent.N_AGENTS
+    summ = summarize_by(recs, ("method", "n_agents"))
+    return [
+        c.holds
+        for c in multi_agent.check_claims(
+            summ,
+            multi_agent.anova_tables(recs, methods, sizes, "time"),
+            multi_agent.anova_tables(recs, methods, sizes, "path_length"),
+            methods,
+            sizes,
+        )
+    ]
+
+
+def test_sec53_verdicts_follow_the_records():
+    pytest.importorskip("scipy")
+    assert _verdicts(_records()) == [True] * 5
+    # each claim can fail
+    flat = {m: (c[0],) * 4 for m, c in SUCCESSES.items()}  # no decrease, no change rates
+    assert _verdicts(_records(flat))[0] is False
+    swapped = {**SUCCESSES, "MPC-GOCBF s0=0.05": (20, 20, 20, 20)}  # stricter S_0 wins
+    assert _verdicts(_records(swapped))[1] is False
+    assert _verdicts(_records(distance_offset_at_20=0.5))[3] is False  # N = 20 differs too
+    unstable = {**SUCCESSES, "MPC-GOCBF s0=0.01": (19, 5, 5, 5)}
+    assert _verdicts(_records(unstable))[4] is False
 
 
 # ------------------------------------------------------------------ safety filters

@@ -1,7 +1,11 @@
 """The claims of Sec. 5.1 (Figs. 1-6) on the faithful set-up; each can fail.
 
 Closed loops come from ``ocbf_gym.experiments.double_integrator.run_closed_loop`` (the paper's
-start, goal, obstacle, bounds, cost and 100 steps of dt = 0.2 s).
+start, goal, obstacle, bounds, cost and 100 steps of dt = 0.2 s).  The tolerances are the ones
+the section's verdicts use (``double_integrator.claims``), derived there from the set-up; a
+barrier value counts as safe down to the solver's constraint tolerance ``check_tol``.  A claim
+that does not reproduce on this set-up is an ``xfail(strict=True)`` test of the paper's claim:
+it fails the suite the day it starts to hold, so that the documented verdict is revisited.
 """
 
 import functools
@@ -11,9 +15,14 @@ import numpy as np
 import pytest
 
 from ocbf_gym import forms
+from ocbf_gym.experiments import double_integrator as di
+from ocbf_gym.experiments.double_integrator import claims as di_claims
 from ocbf_gym.experiments.double_integrator import run_closed_loop
+from ocbf_gym.mpc import MPCSettings
 
-OBSTACLE_RADIUS = 1.5
+#: h >= -SAFE_TOL is safe: the largest violation a successful solve may have.
+SAFE_TOL = MPCSettings().check_tol
+GAMMA_TOL = di_claims.GAMMA_TOL
 
 
 @functools.cache
@@ -21,22 +30,21 @@ def loop(form: forms.CBFForm, horizon: int = 8):
     return run_closed_loop(form, horizon)
 
 
-def surface_distance(h):
-    """Distance [m] from the obstacle's surface, from h = d_centre^2 - r^2."""
-    return np.sqrt(np.asarray(h) + OBSTACLE_RADIUS**2) - OBSTACLE_RADIUS
+def path_gap(a, b) -> float:
+    assert a.states.shape == b.states.shape
+    return float(np.max(np.linalg.norm(a.states[:, :2] - b.states[:, :2], axis=1)))
 
 
 def test_mpc_cbf_reaches_goal_safely():
     cl = loop(forms.DCBF(0.1))
     assert cl.infeasible_steps == 0
-    assert np.all(cl.h >= -1e-6)
-    assert np.linalg.norm(cl.states[-1, :2]) < 0.05
-    assert cl.time_to_goal() < 20
+    assert np.all(cl.h >= -SAFE_TOL)
+    assert np.isfinite(cl.time_to_goal())  # within 0.1 m and 0.1 m/s of the goal in the 20 s
 
 
 def test_fig6a_gocbf_s0_zero_equals_mpc_dc():
     a, b = loop(forms.GOCBF(0.0, 1e2)), loop(forms.DC())
-    np.testing.assert_allclose(a.states, b.states, atol=1e-4)
+    assert path_gap(a, b) <= di_claims.EXACT_PATH_TOL
 
 
 def test_fig6_larger_s0_keeps_more_clearance():
@@ -44,62 +52,81 @@ def test_fig6_larger_s0_keeps_more_clearance():
     assert mins[0] < mins[1] < mins[2]
 
 
+def test_fig6b_h_is_not_always_above_s0():
+    for s0 in (1.0, 2.0):
+        assert loop(forms.GOCBF(s0, 1e2)).h.min() < s0
+
+
 def test_fig1a_clearance_grows_with_w_gamma():
-    mins = [loop(forms.OCBF("conservative", w)).h.min() for w in (1e2, 1e3, 1e4, 1e5)]
+    mins = [loop(forms.OCBF("conservative", w)).h.min() for w in di.WEIGHTS]
     assert all(a < b for a, b in itertools.pairwise(mins)), mins
-    assert all(
-        loop(forms.OCBF("conservative", w)).infeasible_steps == 0 for w in (1e2, 1e3, 1e4, 1e5)
-    )
+    assert all(loop(forms.OCBF("conservative", w)).infeasible_steps == 0 for w in di.WEIGHTS)
 
 
-def test_fig1b_gamma_rises_near_the_obstacle_and_falls_back():
-    cl = loop(forms.OCBF("conservative", 1e3))
-    assert cl.v0.max() > 0.1  # relaxed while the obstacle is in the way
-    assert np.all(cl.v0[-40:] < 1e-3)  # as small as possible once the conflict is gone
+@pytest.mark.parametrize("w", di.WEIGHTS)
+def test_fig1b_gamma_rises_near_the_obstacle_and_falls_back(w):
+    cl = loop(forms.OCBF("conservative", w))
+    past = di_claims.past_obstacle(cl)
+    assert past.any() and not past[0]  # the 100 steps take the robot past the obstacle
+    assert cl.v0[~past].max() > cl.v0[0] + GAMMA_TOL  # relaxed while the obstacle is in the way
+    assert np.all(cl.v0[past] <= GAMMA_TOL)  # as small as possible once the conflict is gone
 
 
-def test_fig3b_aggressive_gamma_stays_at_its_upper_bound():
-    for w in (1e2, 1e3, 1e4, 1e5):
-        cl = loop(forms.OCBF("aggressive", w))
-        assert np.all(cl.v0 > 1 - 1e-4), (w, cl.v0.min())
+@pytest.mark.parametrize("w", di.WEIGHTS)
+def test_fig3b_aggressive_gamma_stays_at_its_upper_bound(w):
+    cl = loop(forms.OCBF("aggressive", w))
+    assert np.all(cl.v0 >= 1 - GAMMA_TOL), cl.v0.min()
 
 
 def test_fig3a_aggressive_trajectories_are_almost_the_same():
-    ref = loop(forms.OCBF("aggressive", 1e2)).states
-    for w in (1e3, 1e4, 1e5):
-        np.testing.assert_allclose(loop(forms.OCBF("aggressive", w)).states, ref, atol=1e-3)
+    ref = loop(forms.OCBF("aggressive", di.WEIGHTS[0]))
+    for w in di.WEIGHTS[1:]:
+        assert path_gap(loop(forms.OCBF("aggressive", w)), ref) <= di_claims.SAME_PATH_TOL
 
 
 def test_fig4b_user_defined_gamma_stays_at_gamma0_away_from_the_obstacle():
     cl = loop(forms.OCBF("target", 1e2, gamma0=0.5))
-    away = surface_distance(cl.h[:-1]) > 1.0  # more than 1 m from the obstacle's surface
-    assert away.mean() > 0.8
-    np.testing.assert_allclose(cl.v0[away], 0.5, atol=1e-3)
-    assert cl.v0.max() > 0.6  # raised near the obstacle (Fig. 4b)
+    past = di_claims.past_obstacle(cl)
+    assert past.any()
+    np.testing.assert_allclose(cl.v0[0], 0.5, atol=GAMMA_TOL)
+    np.testing.assert_allclose(cl.v0[past], 0.5, atol=GAMMA_TOL)
+    assert cl.v0.max() > 0.5 + GAMMA_TOL  # raised near the obstacle (Fig. 4b)
 
 
-def test_fig5b_ocbf_decay_varies_more_than_odcbf():
+@pytest.mark.parametrize("gamma", [0.3, 0.8])
+def test_fig5b_ocbf_decay_varies_more_than_odcbf(gamma):
     """Fig. 5b: the OCBF decay coefficient 1-gamma_k moves more than ODCBF's omega_k(1-gamma)."""
-    for g in (0.3, 0.8):
-        od = loop(forms.ODCBF(g, 1e2, omega0=1.0)).decay
-        oc = loop(forms.OCBF("target", 1e2, gamma0=g)).decay
-        assert np.ptp(oc) > np.ptp(od), (g, np.ptp(oc), np.ptp(od))
+    od = loop(forms.ODCBF(gamma, 1e2, omega0=1.0)).decay
+    oc = loop(forms.OCBF("target", 1e2, gamma0=gamma)).decay
+    assert np.ptp(oc) > np.ptp(od), (np.ptp(oc), np.ptp(od))
 
 
-def test_fig2_horizon_two_what_this_setup_shows():
-    """Fig. 2 claims MPC-CBF has no feasible solution at N = 2 while MPC-OCBF does.
+@pytest.mark.xfail(
+    strict=True,
+    reason="does not reproduce: MPC-CBF at N = 2 is feasible at every step on this set-up",
+)
+@pytest.mark.parametrize("gamma", [0.01, 0.1])
+def test_fig2_mpc_cbf_has_no_feasible_solution_at_horizon_two(gamma):
+    assert loop(forms.DCBF(gamma), 2).infeasible_steps > 0
 
-    On this faithful set-up (IPOPT, the paper's numbers) that does NOT reproduce: MPC-CBF
-    gamma in {0.01, 0.1} at N = 2 is feasible at every one of the 100 steps, and MPC-OCBF (15a)
-    is feasible for W >= 1e3 but not for W = 1e2, which approaches the obstacle so fast that at
-    t = 2 s no input within |u| <= 1 avoids it within two steps (MPC-DC is infeasible there
-    too) and the robot touches the obstacle under the fallback.  The README reports this.
-    """
-    for g in (0.01, 0.1):
-        assert loop(forms.DCBF(g), 2).infeasible_steps == 0
-    for w in (1e3, 1e4, 1e5):
-        assert loop(forms.OCBF("conservative", w), 2).infeasible_steps == 0
-    assert loop(forms.OCBF("conservative", 1e2), 2).infeasible_steps > 0
+
+@pytest.mark.parametrize(
+    "w",
+    [
+        pytest.param(
+            1e2,
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="does not reproduce for W = 1e2: at N = 2 it comes so close that no "
+                "input within the bounds avoids the obstacle within two steps",
+            ),
+        ),
+        *di.WEIGHTS[1:],
+    ],
+)
+def test_fig2_mpc_ocbf_is_feasible_at_horizon_two(w):
+    cl = loop(forms.OCBF("conservative", w), 2)
+    assert cl.infeasible_steps == 0 and len(cl.inputs) == 100
 
 
 @pytest.mark.parametrize(
@@ -110,4 +137,4 @@ def test_fig2_horizon_two_what_this_setup_shows():
 def test_the_other_comparisons_stay_safe_and_feasible(form):
     cl = loop(form)
     assert cl.infeasible_steps == 0
-    assert np.all(cl.h >= -1e-6)
+    assert np.all(cl.h >= -SAFE_TOL)

@@ -24,27 +24,25 @@ Methods, for each gamma in {0.05, 0.10, 0.15, 0.20}:
     extra columns: MPC-DCBF, Eq. (11) at every stage; MPC-ODCBF, Eq. (13), omega weight 10,
     omega0 = 1.
 
-and, gamma-free: ``ocbf-conservative`` (the cost (15a), W = 10, which the issue suggested;
-its problem is literally the same for every gamma, so it is solved once) and ``dc`` (MPC-DC,
+and, gamma-free: ``ocbf-conservative`` (the cost (15a), W = 10: the other reading of "OCBF at
+gamma"; its problem is literally the same for every gamma, so it is solved once) and ``dc`` (MPC-DC,
 h(x_{k+1}) >= 0).  With gamma_k = 1 (OCBF) or omega_k = 0 (ODCBF) the CBF rows reduce to
 h(x_{k+1}) >= 0, so mathematically OCBF, ODCBF and DC have the same feasible set; the map shows
 whether the local solver finds it.
 
 Outputs under ``out_dir``: ``points.csv`` (one row per method, gamma and grid point),
 ``fig7_gamma_<g>.png`` (3D scatter of the feasible, infeasible and failed states of GCBF, OCBF,
-DCBF and ODCBF at one gamma, like Fig. 7 (a)-(d)) and ``summary.md``.
+DCBF and ODCBF at one gamma, like Fig. 7 (a)-(d)), ``summary.md`` (the verdicts of
+:data:`PAPER_FIG7` first) and ``verdicts.json``.
 
 ``barrier="half-space"`` (``python -m ocbf_gym.experiments.feasibility --barrier half-space``)
-maps the same methods with ref. [4]'s h = -x instead.  Findings (docs/readme/feasibility.md):
-with the paper's ball both claims of Fig. 7 hold (GCBF's feasible set is a subset of OCBF's at
-every gamma; OCBF's does not change with gamma); with h = -x the subset claim fails for
-gamma >= 0.10, at states GCBF only "solves" with plans that cross x = 0 after step m.
+maps the same methods with ref. [4]'s h = -x instead of the paper's ball, to show how much the
+claims depend on the barrier; the verdicts are then about that barrier, not the paper's.
 """
 
 from __future__ import annotations
 
 import csv
-import platform
 import time
 from pathlib import Path
 
@@ -63,8 +61,18 @@ from ..feasibility import (
     feasibility_maps,
     grid_points,
 )
+from .report import Claim, claims_markdown, command_line, header, write_verdicts
 
-__all__ = ["GAMMAS", "HORIZON", "OCBF_WEIGHT", "OMEGA_WEIGHT", "methods", "run"]
+__all__ = [
+    "GAMMAS",
+    "HORIZON",
+    "OCBF_WEIGHT",
+    "OMEGA_WEIGHT",
+    "PAPER_FIG7",
+    "check_claims",
+    "methods",
+    "run",
+]
 
 #: The decay rates of Fig. 7 (a)-(d).
 GAMMAS = (0.05, 0.10, 0.15, 0.20)
@@ -76,6 +84,12 @@ GCBF_M = 3
 OMEGA_WEIGHT = 10.0
 #: W of OCBF's Phi(gamma) (chosen equal to the omega weight; see the module docstring).
 OCBF_WEIGHT = 10.0
+#: Sec. 5.2 (1), the text under Fig. 7: its two claims.  The paper draws the regions as
+#: scatter plots and gives no counts of feasible states.
+PAPER_FIG7 = {
+    "subset": "the feasibility region of MPC-GCBF is always a subset of MPC-OCBF's",
+    "independent": "the feasibility region of MPC-OCBF is independent of gamma",
+}
 
 
 def methods(gammas=GAMMAS) -> dict[str, forms.CBFForm]:
@@ -181,8 +195,49 @@ def _write_csv(maps: dict[str, FeasibilityMap], path: Path) -> None:
                 writer.writerow(row)
 
 
+def check_claims(maps: dict[str, FeasibilityMap]) -> list[Claim]:
+    """The verdicts of Fig. 7's two claims, computed from the maps (:data:`PAPER_FIG7`)."""
+    outside = {g: int(np.sum(_gc(maps, g) & ~_oc(maps, g))) for g in GAMMAS}
+    ref = _oc(maps, GAMMAS[0])
+    changed = {g: int(np.sum(_oc(maps, g) != ref)) for g in GAMMAS[1:]}
+    counts = ", ".join(str(int(_oc(maps, g).sum())) for g in GAMMAS)
+    return [
+        Claim(
+            "Fig. 7",
+            PAPER_FIG7["subset"],
+            "at every gamma, no state is feasible for MPC-GCBF and not for MPC-OCBF",
+            "subset at gamma = " + ", ".join(f"{g:.2f}" for g in GAMMAS) + " (no counts)",
+            "GCBF-feasible, OCBF-infeasible states: "
+            + ", ".join(f"{outside[g]} (gamma {g:.2f})" for g in GAMMAS),
+            not any(outside.values()),
+        ),
+        Claim(
+            "Fig. 7",
+            PAPER_FIG7["independent"],
+            "MPC-OCBF (15c, gamma0 = gamma) feasible at exactly the same states at every gamma",
+            "the same region at every gamma (no counts)",
+            f"feasible states {counts}; states differing from gamma {GAMMAS[0]:.2f}: "
+            + ", ".join(f"{changed[g]} (gamma {g:.2f})" for g in GAMMAS[1:]),
+            not any(changed.values()),
+        ),
+    ]
+
+
+def _gc(maps: dict[str, FeasibilityMap], g: float) -> np.ndarray:
+    return maps[f"gcbf@{g:.2f}"].feasible
+
+
+def _oc(maps: dict[str, FeasibilityMap], g: float) -> np.ndarray:
+    return maps[f"ocbf@{g:.2f}"].feasible
+
+
 def summarize(
-    maps: dict[str, FeasibilityMap], n: int, wall: float, jobs: int, barrier: str = "ball"
+    maps: dict[str, FeasibilityMap],
+    n: int,
+    wall: float,
+    jobs: int,
+    barrier: str = "ball",
+    command: str = "ocbf-gym reproduce feasibility",
 ) -> str:
     """The summary.md text."""
     h_text = {"ball": "h = x^2 + v^2 + a^2 - 1", "half-space": "h = -x (ref. [4])"}[barrier]
@@ -190,15 +245,25 @@ def summarize(
     any_map = next(iter(maps.values()))
     n_unsafe = int(any_map.mask(UNSAFE).sum())
     lines = [
-        "# Sec. 5.2 (1), Fig. 7: feasibility regions on the triple integrator",
-        "",
+        *header(
+            "Sec. 5.2 (1), Fig. 7: feasibility regions on the triple integrator",
+            command,
+            jobs=jobs,
+            wall=wall,
+        ),
         f"Grid {n} x {n} x {n} = {n_pts} states over -2 <= x <= 0, 0 <= v <= 2, 0 <= a <= 2; "
         f"{n_unsafe} have h <= 0 (unsafe, not counted), {n_pts - n_unsafe} are counted. "
         f"N = {HORIZON}, Q = 10 I3, R = 1, P = 10 I3, goal the origin, {h_text}, "
         f"GCBF m = {GCBF_M}, OCBF target cost (15c) with gamma0 = gamma and W = {OCBF_WEIGHT:g}, "
-        f"ODCBF omega weight {OMEGA_WEIGHT:g}. Cold start at every point.",
+        f"ODCBF omega weight {OMEGA_WEIGHT:g}. Cold start at every point."
+        + (
+            ""
+            if barrier == "ball"
+            else "  **Not the paper's barrier**: the verdicts are about h = -x."
+        ),
         "",
-        "## Feasible states per method and gamma",
+        claims_markdown(check_claims(maps)),
+        "## Feasible states per method and gamma (the paper gives no counts)",
         "",
         "| method | " + " | ".join(f"gamma = {g:.2f}" for g in GAMMAS) + " |",
         "|---|" + "---:|" * len(GAMMAS),
@@ -211,17 +276,16 @@ def summarize(
         lines.append(f"| {label} (gamma-free) | " + " | ".join([str(c)] * len(GAMMAS)) + " |")
     lines += [
         "",
-        "## GCBF vs OCBF (Fig. 7's claims)",
+        "## GCBF vs OCBF per gamma",
         "",
         "| gamma | GCBF feasible, OCBF not | OCBF feasible, GCBF not | OCBF differs from "
         "OCBF at 0.05 | OCBF differs from DC |",
         "|---:|---:|---:|---:|---:|",
     ]
-    ref = maps[f"ocbf@{GAMMAS[0]:.2f}"].feasible
+    ref = _oc(maps, GAMMAS[0])
     dc = maps["dc"].feasible
     for g in GAMMAS:
-        gc = maps[f"gcbf@{g:.2f}"].feasible
-        oc = maps[f"ocbf@{g:.2f}"].feasible
+        gc, oc = _gc(maps, g), _oc(maps, g)
         lines.append(
             f"| {g:.2f} | {int(np.sum(gc & ~oc))} | {int(np.sum(oc & ~gc))} | "
             f"{int(np.sum(oc != ref))} | {int(np.sum(oc != dc))} |"
@@ -256,11 +320,9 @@ def summarize(
         "",
         "## Timing",
         "",
-        f"{len(maps)} maps, {n_solves} MPC solves (plus the phase-1 cross-checks), wall "
-        f"{wall:.1f} s with {jobs} worker process(es); total solver time {solver_time:.1f} s "
-        f"({1e3 * solver_time / max(n_solves, 1):.2f} ms per solve). Machine: "
-        f"{platform.machine()}, Python {platform.python_version()}, "
-        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}.",
+        f"{len(maps)} maps, {n_solves} MPC solves (plus the phase-1 cross-checks); total "
+        f"solver time {solver_time:.1f} s "
+        f"({1e3 * solver_time / max(n_solves, 1):.2f} ms per solve).",
         "",
         "Figures: " + ", ".join(f"`fig7_gamma_{g:.2f}.png`" for g in GAMMAS) + ".",
         "",
@@ -283,12 +345,19 @@ def run(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     n = 5 if quick else 11
+    given_jobs = jobs
     jobs = default_jobs() if jobs is None else int(jobs)
     maps, wall = compute(n, barrier=barrier, jobs=jobs)
     _write_csv(maps, out_dir / "points.csv")
     _plot(maps, out_dir)
+    if barrier == "ball":
+        command = command_line("feasibility", __name__, quick=quick, jobs=given_jobs)
+    else:
+        command = f"python -m {__name__} --barrier {barrier}" + " --quick" * quick
+        command += f" --jobs {given_jobs}" if given_jobs is not None else ""
+    write_verdicts(out_dir, check_claims(maps))
     summary = out_dir / "summary.md"
-    summary.write_text(summarize(maps, n, wall, jobs, barrier))
+    summary.write_text(summarize(maps, n, wall, jobs, barrier, command))
     return summary
 
 
