@@ -105,7 +105,7 @@ def test_reproduce_quick_section_writes_summary_and_index(tmp_path, capsys):
     assert (tmp_path / "double-integrator" / "summary.md").exists()
     index = (tmp_path / "index.md").read_text()
     assert "## [double-integrator](double-integrator/summary.md)" in index
-    assert "tested claims hold." in index  # the section's verdict paragraph
+    assert "tested claims hold.**" in index  # the section's verdict paragraph
     summary = (tmp_path / "double-integrator" / "summary.md").read_text()
     assert "Command: `ocbf-gym reproduce double-integrator --quick`" in summary
     assert "## Verdicts" in summary
@@ -129,10 +129,10 @@ def test_the_index_gathers_each_sections_verdicts(tmp_path, monkeypatch):
     monkeypatch.setattr(cli, "get_section", lambda name: fake)
     assert cli.main(["reproduce", "acc", "--out", str(tmp_path)]) == 0
     index = (tmp_path / "index.md").read_text()
-    assert "1 of 2 tested claims hold." in index
-    assert "Reproduces: A grows (Fig. 1)." in index
-    assert "Does not reproduce: B fails (Fig. 2; ours: B = 0; paper: fails)." in index
-    assert "Not tested by this run: C at the end (Fig. 3: needs 30 s)." in index
+    assert "**1 of 2 tested claims hold.**" in index
+    assert "**Reproduces:** A grows (Fig. 1)." in index
+    assert "**Does not reproduce:** B fails (Fig. 2; ours: B = 0; paper: fails)." in index
+    assert "**Not tested by this run:** C at the end (Fig. 3: needs 30 s)." in index
 
 
 def test_a_failing_section_is_reported_and_the_others_still_run(tmp_path, monkeypatch, capsys):

@@ -11,8 +11,8 @@ from ocbf_gym.experiments import adaptive_cruise as acc
     "kwargs, match",
     [
         ({"jobs": 0}, "jobs"),
-        ({"jobs": -1}, "jobs"),  # ran with "1 worker(s)" before
-        ({"v0s": []}, "v0s"),  # ran the four default speeds before
+        ({"jobs": -1}, "jobs"),  # a negative count is an error, not "one worker"
+        ({"v0s": []}, "v0s"),  # an empty list is an error, not "the default speeds"
         ({"controllers": []}, "controllers"),
         ({"duration": 0.0}, "duration"),
         ({"duration": -1.0}, "duration"),

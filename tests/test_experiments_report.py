@@ -48,9 +48,9 @@ def test_verdicts_table_counts_and_round_trips(tmp_path):
 
 def test_paragraph_says_what_reproduces_and_what_does_not():
     text = report.verdict_paragraph(CLAIMS)
-    assert text.startswith("1 of 2 tested claims hold. Reproduces: A grows (Fig. 1).")
-    assert "Does not reproduce: B fails (Fig. 2; ours: B = 0; paper: fails)." in text
-    assert "Not tested by this run: C at the end (Fig. 3: needs 30 s)." in text
+    assert text.startswith("**1 of 2 tested claims hold.** **Reproduces:** A grows (Fig. 1).")
+    assert "**Does not reproduce:** B fails (Fig. 2; ours: B = 0; paper: fails)." in text
+    assert "**Not tested by this run:** C at the end (Fig. 3: needs 30 s)." in text
 
 
 def test_md_table_escapes_pipes():

@@ -169,21 +169,23 @@ def verdict_paragraph(claims: Sequence[Claim]) -> str:
     hold = [c for c in claims if c.holds is True]
     fail = [c for c in claims if c.holds is False]
     untested = [c for c in claims if c.holds is None]
-    parts = [f"{len(hold)} of {len(hold) + len(fail)} tested claims hold."]
+    parts = [f"**{len(hold)} of {len(hold) + len(fail)} tested claims hold.**"]
     if hold:
-        parts.append("Reproduces: " + "; ".join(f"{c.statement} ({c.source})" for c in hold) + ".")
-    if fail:
         parts.append(
-            "Does not reproduce: "
-            + "; ".join(
-                f"{c.statement} ({c.source}; ours: {c.ours}; paper: {c.paper})" for c in fail
-            )
-            + "."
+            "**Reproduces:** " + "; ".join(f"{c.statement} ({c.source})" for c in hold) + "."
         )
+    if fail:
+        parts.append("**Does not reproduce:** " + "; ".join(map(_failure, fail)) + ".")
     if untested:
         parts.append(
-            "Not tested by this run: "
+            "**Not tested by this run:** "
             + "; ".join(f"{c.statement} ({c.source}: {c.ours})" for c in untested)
             + "."
         )
     return " ".join(parts)
+
+
+def _failure(c: Claim) -> str:
+    """A claim that does not hold, with our numbers and the paper's where it gives some."""
+    paper = "" if c.paper in ("-", "qualitative") else f"; paper: {c.paper}"
+    return f"{c.statement} ({c.source}; ours: {c.ours}{paper})"

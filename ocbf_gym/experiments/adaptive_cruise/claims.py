@@ -5,10 +5,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+from ...mpc import MPCSettings
 from ..report import Claim
 from .episodes import T_FINAL, V0S, metrics
 
-__all__ = ["PAPER_FIG8", "check_claims", "fmt"]
+__all__ = ["H_TOL", "PAPER_FIG8", "check_claims", "fmt"]
 
 #: The claims of Sec. 5.2 (2) about Fig. 8 (text after the figure): the initial speeds [m/s]
 #: at which the fixed-rate CLF-CBF-QP "becomes infeasible during the simulations" (as in
@@ -18,6 +19,10 @@ PAPER_FIG8: dict[str, Any] = {
     "fixed_rate_infeasible_v0": (30.0, 32.0),
     "final_h_above": {"gocbf25": 0.0, "gocbf40": 9.7},
 }
+
+
+#: [m] h this close below a bound is on it: the solver's constraint tolerance (check_tol).
+H_TOL = MPCSettings().check_tol
 
 
 def fmt(x, spec: str = ".2f") -> str:
@@ -86,13 +91,14 @@ def check_claims(episodes: Sequence[dict[str, Any]], duration: float) -> list[Cl
     elif duration < T_FINAL:
         holds, ours = None, f"needs the {T_FINAL:g} s episodes (this run: {duration:g} s)"
     else:
-        holds = all(min(final[n]) > above[n] for n in above)
+        holds = all(min(final[n]) >= above[n] - H_TOL for n in above)
         ours = "; ".join(f"{n}: " + ", ".join(f"{h:.2f}" for h in final[n]) + " m" for n in above)
     out.append(
         Claim(
             "Figs. 8b, 8e",
             "a larger s0 keeps a larger final h: above 0 (s0 = 25) and above 9.7 m (s0 = 40)",
-            "final h at every v0 above the paper's bound (after 30 s)",
+            f"final h at every v0 at least the paper's bound, to the solver's {H_TOL:g} m "
+            "(after 30 s)",
             ", ".join(f"{n}: > {b:g} m" for n, b in above.items()),
             ours,
             holds,

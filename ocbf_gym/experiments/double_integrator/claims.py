@@ -56,6 +56,11 @@ def _g(x: float) -> str:
     return f"{x:.3g}"
 
 
+def _e(w: float) -> str:
+    """A weight as a power of ten (1e2, not 1e+02)."""
+    return f"1e{np.log10(w):.0f}" if np.log10(w).is_integer() else f"{w:g}"
+
+
 def _pick(loops: _Loops, comparison: str, keep: Callable[[Run], bool]) -> list:
     return [(r, cl) for r, cl in loops[comparison] if keep(r)]
 
@@ -74,7 +79,7 @@ def _increasing(values: Sequence[float]) -> bool:
 
 def _fig1(loops: _Loops) -> list[Claim]:
     ocbf = _pick(loops, "conservative", lambda r: r.form == "ocbf-conservative")
-    ws = ", ".join(f"{r.params['weight']:.0e}" for r, _ in ocbf)
+    ws = ", ".join(_e(r.params["weight"]) for r, _ in ocbf)
     mins = [float(cl.h.min()) for _, cl in ocbf]
     means = [float(np.mean(cl.v0)) for _, cl in ocbf]
     out = [
@@ -98,7 +103,7 @@ def _fig1(loops: _Loops) -> list[Claim]:
     parts, ok, untested = [], True, False
     for r, cl in ocbf:
         past = past_obstacle(cl)
-        w = f"W={r.params['weight']:.0e}"
+        w = f"W={_e(r.params['weight'])}"
         if not past.any():
             parts.append(f"{w}: never past the obstacle in {len(cl.v0)} steps")
             untested = True
@@ -147,8 +152,9 @@ def _fig2(loops: _Loops, steps: int) -> list[Claim]:
     cbf = _pick(loops, "horizon2", lambda r: r.form == "dcbf" and r.horizon == 2)
     ocbf = _pick(loops, "horizon2", lambda r: r.form == "ocbf-conservative")
     ocbf_parts = [
-        f"W={r.params['weight']:.0e}: {cl.infeasible_steps} infeasible of {len(cl.inputs)}"
-        f" steps, min h {_g(cl.h.min())}"
+        f"W={_e(r.params['weight'])}: {cl.infeasible_steps} infeasible steps"
+        + (f", ended at step {len(cl.inputs)} of {steps}" if len(cl.inputs) < steps else "")
+        + f", min h {_g(cl.h.min())}"
         for r, cl in ocbf
     ]
     complete = all(cl.infeasible_steps == 0 and len(cl.inputs) == steps for _, cl in ocbf)
@@ -187,7 +193,7 @@ def _fig3(loops: _Loops) -> list[Claim]:
             "Fig. 3a",
             "with (15b) the trajectories for every W_gamma are almost the same",
             f"every run within {SAME_PATH_TOL:g} m of W_gamma = "
-            f"{ocbf[0][0].params['weight']:.0e}'s at every step",
+            f"{_e(ocbf[0][0].params['weight'])}'s at every step",
             "almost the same",
             "largest gap " + _g(max(gaps)) + " m",
             max(gaps) <= SAME_PATH_TOL,
