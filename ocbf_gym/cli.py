@@ -21,13 +21,35 @@ from pathlib import Path
 from .experiments import SECTIONS, available_sections, get_section
 from .experiments.report import VERDICTS_FILE, read_verdicts, verdict_paragraph
 
-__all__ = ["main"]
+__all__ = ["UsageError", "build_parser", "main", "nonnegative_int", "positive_int"]
 
 # Extra sub-commands living in their own modules: name -> module with ``add_arguments(parser)``
 # and ``run_cli(args) -> int``.  A module that is absent in this install is not offered.
 _EXTRA_COMMANDS: dict[str, tuple[str, str]] = {
-    "train": ("ocbf_gym.training", "train an SB3 agent with or without a safety filter"),
+    "train": ("ocbf_gym.train_command", "train an SB3 agent with or without a safety filter"),
 }
+
+
+class UsageError(SystemExit):
+    """A bad command line: exit code 2 (argparse's), ``str`` the one-line message that went to
+    stderr, so that a caller of :func:`main` in-process can read it too."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(2)
+        self.message = message
+
+    def __str__(self) -> str:
+        return self.message
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse's parser, whose errors (usage on stderr, then one line) raise UsageError."""
+
+    def error(self, message: str):
+        self.print_usage(sys.stderr)
+        line = f"{self.prog}: error: {message}"
+        print(line, file=sys.stderr)
+        raise UsageError(line)
 
 
 def positive_int(text: str) -> int:
@@ -215,7 +237,7 @@ def _cmd_cache(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="ocbf-gym",
         description="Optimizable CBF environments and MPC: reproduce the paper's experiments, "
         "list what is installed, train agents with a safety filter.",
