@@ -1,9 +1,12 @@
 """The paper's experiments, one module per section, each run by ``ocbf-gym reproduce NAME``.
 
 Every section module exposes ``run(out_dir: Path, *, quick: bool = False, jobs: int | None =
-None) -> Path`` which writes its data, figures and a ``summary.md`` under ``out_dir`` and returns
-the summary's path.  ``quick`` is a small version for smoke tests; ``jobs`` bounds the worker
-processes (default: every core).
+None) -> Path`` which writes its data, figures, a ``summary.md`` and a ``verdicts.json`` under
+``out_dir`` and returns the summary's path.  ``quick`` is a small version for smoke tests;
+``jobs`` bounds the worker processes (default: every core).  The summary opens with the
+verdicts: each claim the paper makes in that section, the rule it is tested by, the paper's
+numbers and ours, and whether it holds in this run (:mod:`ocbf_gym.experiments.report`);
+``ocbf-gym reproduce`` gathers them into ``index.md``.
 """
 
 from __future__ import annotations
