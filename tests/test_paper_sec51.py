@@ -101,6 +101,24 @@ def test_fig5b_ocbf_decay_varies_more_than_odcbf(gamma):
     assert np.ptp(oc) > np.ptp(od), (np.ptp(oc), np.ptp(od))
 
 
+@pytest.mark.parametrize(
+    "gamma",
+    [
+        0.3,
+        pytest.param(
+            0.8,
+            marks=pytest.mark.xfail(
+                strict=True, reason="does not reproduce at gamma = 0.8: the paths part by > 0.1 m"
+            ),
+        ),
+    ],
+)
+def test_fig5a_odcbf_and_ocbf_trajectories_are_almost_the_same(gamma):
+    od = loop(forms.ODCBF(gamma, 1e2, omega0=1.0))
+    oc = loop(forms.OCBF("target", 1e2, gamma0=gamma))
+    assert path_gap(od, oc) <= di_claims.SAME_PATH_TOL
+
+
 @pytest.mark.xfail(
     strict=True,
     reason="does not reproduce: MPC-CBF at N = 2 is feasible at every step on this set-up",
@@ -138,3 +156,16 @@ def test_the_other_comparisons_stay_safe_and_feasible(form):
     cl = loop(form)
     assert cl.infeasible_steps == 0
     assert np.all(cl.h >= -SAFE_TOL)
+
+
+def test_the_sections_verdicts_are_these_tests():
+    """``double_integrator.check_claims`` on the same closed loops says what the tests above
+    say (the solve-time claim aside: it depends on the machine)."""
+    loops = {
+        name: [(r, loop(r.make_form(), r.horizon)) for r in runs]
+        for name, (_, runs) in di.COMPARISONS.items()
+    }
+    verdicts = [c for c in di.check_claims(loops, 100) if c.source != "Sec. 5.1 (1)"]
+    failing = {c.source for c in verdicts if not c.holds}
+    assert failing == {"Fig. 2", "Fig. 5a"}  # the xfail tests above
+    assert all(c.holds is not None for c in verdicts)

@@ -114,7 +114,8 @@ def command_line(
 
 def header(title: str, command: str, *, jobs: int | None, wall: float) -> list[str]:
     """The first lines of a ``summary.md``: title, command, machine, workers, wall time."""
-    workers = "every core" if jobs is None else f"{jobs} worker process(es)"
+    workers = f"{os.cpu_count()} worker processes (every core)" if jobs is None else (
+        f"{jobs} worker process(es)")  # fmt: skip
     return [
         f"# {title}",
         "",

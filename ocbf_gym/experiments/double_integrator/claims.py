@@ -131,18 +131,19 @@ def _fig1(loops: _Loops) -> list[Claim]:
     paper = PAPER_SOLVE_TIME_MS
 
     def ms(t: np.ndarray) -> str:
-        return f"{np.mean(t):.3g}/{np.std(t):.2g} ms (median {np.median(t):.3g})"
+        return f"{np.mean(t):.3g}/{np.std(t):.2g} ms (fastest {np.min(t):.3g})"
 
     out.append(
         Claim(
             "Sec. 5.1 (1)",
             "the optimizable gamma adds solve time: MPC-OCBF is slower per step than MPC-CBF",
-            "median per-step solve time pooled over the MPC-OCBF runs of Fig. 1 above that "
-            "of the MPC-CBF runs (machine-dependent; mean/std shown as the paper gives them)",
+            "fastest per-step solve over the MPC-OCBF runs of Fig. 1 slower than over the "
+            "MPC-CBF runs (the fastest is the cost load cannot distort: other processes only "
+            "add time; mean/std shown as the paper gives them)",
             f"CBF {paper['MPC-CBF'][0]}/{paper['MPC-CBF'][1]} ms, OCBF "
             f"{paper['MPC-OCBF'][0]}/{paper['MPC-OCBF'][1]} ms",
             f"CBF {ms(t_cbf)}, OCBF {ms(t_ocbf)}",
-            bool(np.median(t_ocbf) > np.median(t_cbf)),
+            bool(np.min(t_ocbf) > np.min(t_cbf)),
         )
     )
     return out

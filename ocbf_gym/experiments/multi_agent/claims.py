@@ -119,6 +119,8 @@ def check_claims(
     """
     sizes = [n for n in sizes if n in N_AGENTS]
     rates = change_rates(summ, methods, sizes)
+    counts = [summ[(m, n)]["n"] for m in methods for n in sizes if (m, n) in summ]
+    per_cell = f"{min(counts)} episodes per cell: " if counts else ""
     sr = {m: [summ.get((m, n), {}).get("success_rate") for n in sizes] for m in methods}
     paper_sr = {m: [_paper_sr(m, n) for n in N_AGENTS] for m in PAPER_TABLE1}
     several = len(sizes) > 1
@@ -135,7 +137,7 @@ def check_claims(
             "the success rate decreases as the number of agents increases",
             "every method: success rate at the largest crowd below that at the smallest",
             _decreases(paper_sr, N_AGENTS)[1],
-            dec_text,
+            per_cell + dec_text,
             dec,
         ),
         Claim(
@@ -144,7 +146,7 @@ def check_claims(
             "rate of both methods",
             "at every crowd size: ODCBF gamma=0.9 above gamma=0.1, GOCBF s0=0.01 above s0=0.05",
             _relaxed_wins(paper_sr, N_AGENTS)[1],
-            relaxed_text,
+            per_cell + relaxed_text,
             relaxed,
         ),
         Claim(
@@ -169,7 +171,7 @@ def check_claims(
             f"at every N past {sizes[0] if sizes else N_AGENTS[0]}: mean |change rate of the "
             "success rate| of the two GOCBF methods below that of the two ODCBF methods",
             _stable(paper_change_rates(list(PAPER_TABLE1), N_AGENTS), N_AGENTS)[1],
-            stable_text,
+            per_cell + stable_text,
             stable,
         ),
     ]
