@@ -2,7 +2,7 @@
 
 Library use: :func:`train` returns a :class:`TrainResult`; the command line is
 ``ocbf-gym train ENV --algo ppo --filter gocbf --horizon 8 --steps N`` (``--filter none`` for
-no filter).  Needs the ``rl`` extra.
+no filter; :mod:`ocbf_gym.train_command`).  Needs the ``rl`` extra.
 
 The agent acts in [-1, 1] (``RescaleAction`` outside the filter); the filter works in the
 environment's physical units.  A filtered agent is trained and, by default, evaluated *with*
@@ -12,7 +12,6 @@ without it.
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from dataclasses import asdict, dataclass, field
@@ -25,7 +24,7 @@ from . import forms
 from .checks import check_int
 from .forms import CBFForm
 
-__all__ = ["ALGOS", "TrainResult", "add_arguments", "evaluate_agent", "run_cli", "train"]
+__all__ = ["ALGOS", "TrainResult", "evaluate_agent", "train"]
 
 #: Algorithms :func:`train` accepts (continuous actions).
 ALGOS = ("ppo", "sac", "td3", "a2c")
@@ -294,82 +293,3 @@ def train(
         backend=backend,
         form_kwargs=form_kwargs,
     )
-
-
-# ---------------------------------------------------------------------- command line
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``ocbf-gym train``."""
-    parser.add_argument("env", help="Gymnasium id, e.g. ocbf_gym/DoubleIntegrator-v0")
-    parser.add_argument("--algo", default="ppo", choices=ALGOS)
-    parser.add_argument(
-        "--filter", default="gocbf", help="CBF form of the safety filter, or 'none' (default gocbf)"
-    )
-    parser.add_argument(
-        "--form-kwargs",
-        default="{}",
-        help='filter form parameters as JSON, e.g. \'{"s0": 0.05, "weight": 1e4}\' for gocbf',
-    )
-    parser.add_argument("--horizon", type=int, default=8, help="filter horizon N (default 8)")
-    parser.add_argument("--backend", default=None, help="filter MPC backend (default: MPC's)")
-    parser.add_argument("--steps", type=int, default=20_000, help="training steps")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--n-envs", type=int, default=1)
-    parser.add_argument("--subproc", action="store_true", help="use SubprocVecEnv")
-    parser.add_argument(
-        "--env-kwargs",
-        default="{}",
-        help="gym.make keyword arguments as JSON, e.g. '{\"start_noise\": 0.5}'",
-    )
-    parser.add_argument("--eval-episodes", type=int, default=20)
-    parser.add_argument("--out", default=None, help="directory for result.json and the model")
-    parser.add_argument("--tensorboard", default=None, help="TensorBoard log directory")
-
-
-def _json_arg(option: str, text: str) -> dict[str, Any]:
-    """The JSON object given to ``option``; ``SystemExit`` (argparse style) naming it."""
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise SystemExit(f"ocbf-gym train: {option} is not valid JSON ({exc}): {text!r}") from exc
-    if not isinstance(value, dict):
-        raise SystemExit(f"ocbf-gym train: {option} must be a JSON object, got {text!r}")
-    return value
-
-
-def run_cli(args: argparse.Namespace) -> int:
-    """Run ``ocbf-gym train``; prints a summary, writes ``result.json`` under ``--out``."""
-    import ocbf_gym  # noqa: F401  (registers the environments)
-
-    form = None if str(args.filter).lower() in ("none", "off", "") else args.filter
-    form_kwargs = _json_arg("--form-kwargs", args.form_kwargs)  # before anything is written
-    env_kwargs = _json_arg("--env-kwargs", args.env_kwargs)
-    out = Path(args.out) if args.out else None
-    if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-    print(
-        f"training {args.algo} on {args.env} for {args.steps} steps, filter: "
-        f"{form or 'none'}" + (f" (N = {args.horizon})" if form else ""),
-        flush=True,
-    )
-    res = train(
-        args.env,
-        algo=args.algo,
-        form=form,
-        horizon=args.horizon,
-        backend=args.backend,
-        form_kwargs=form_kwargs,
-        steps=args.steps,
-        seed=args.seed,
-        n_envs=args.n_envs,
-        vec_env="subproc" if args.subproc else "dummy",
-        env_kwargs=env_kwargs,
-        eval_episodes=args.eval_episodes,
-        tensorboard_log=args.tensorboard,
-        save_path=out / "model.zip" if out else None,
-    )
-    for key, value in res.summary().items():
-        print(f"  {key}: {value}")
-    if out is not None:
-        (out / "result.json").write_text(res.to_json())
-        print(f"wrote {out / 'result.json'}")
-    return 0
