@@ -50,6 +50,7 @@ def test_an_example_runs_alone_and_prints(code, tmp_path, monkeypatch):
 INTERNAL = {
     "ocbf_gym.checks",
     "ocbf_gym.cli",
+    "ocbf_gym.train_command",
     "ocbf_gym.executors.pool",
     "ocbf_gym.executors.ray_cluster",
 }
