@@ -193,8 +193,8 @@ class ControlSpec:
         backup: backup action for failed solves, or None.
         name: label of the task.
         certificate: the terminal ingredient that makes a safety filter recursively feasible
-            on this task (:mod:`ocbf_gym.certificates`), or None (the filter then cannot be
-            certified).
+            on this task (:mod:`ocbf_gym.certificates`), a tuple of them (the modes of a set
+            that is a union), or None (the filter then cannot be certified).
     """
 
     system: System
@@ -222,10 +222,17 @@ class ControlSpec:
             raise TypeError(f"backup must be callable or None, got {type(self.backup).__name__}")
         from .certificates import TerminalIngredient
 
-        if self.certificate is not None and not isinstance(self.certificate, TerminalIngredient):
+        cert = self.certificate
+        if isinstance(cert, list):
+            cert = tuple(cert)
+            object.__setattr__(self, "certificate", cert)
+        modes = cert if isinstance(cert, tuple) else (cert,)
+        if cert is not None and (
+            not modes or not all(isinstance(m, TerminalIngredient) for m in modes)
+        ):
             raise TypeError(
-                "certificate must be a TerminalIngredient (ocbf_gym.certificates) or None, got "
-                f"{type(self.certificate).__name__}"
+                "certificate must be a TerminalIngredient (ocbf_gym.certificates), a non-empty "
+                f"tuple of them (the modes of a union), or None, got {cert!r}"
             )
         self._check_barrier()
         if isinstance(self.decoder, SliceDecoder):

@@ -503,7 +503,8 @@ def _filtered(name, policy, v0, steps=FILTER_STEPS, stop_after_failure=None):
     env = gym.make("ocbf_gym/AdaptiveCruise-v0", v0=v0)
     form = acc.filter_form(name, env.unwrapped.system)
     settings = MPCSettings(solver_options=acc.SOLVER_OPTIONS)
-    senv = SafetyFilter(env, form=form, horizon=1, settings=settings)
+    # the paper's filter (certified=False): these tests are about its forms, not the certificate
+    senv = SafetyFilter(env, form=form, horizon=1, settings=settings, certified=False)
     obs, _ = senv.reset(seed=int(v0))
     senv.action_space.seed(int(v0))
     rec = {"h": [], "success": [], "fallback": [], "applied": [], "status": [], "feasible": []}

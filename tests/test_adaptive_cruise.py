@@ -141,9 +141,13 @@ def test_a_noisy_start_speed_must_stay_in_the_safe_set():
         env.reset(options={"z0": 55.0})
     with pytest.raises(ValueError, match=r"v0_noise must be below v0.*v0=1.5"):
         env.reset(options={"v0": 1.5})  # the start speed could reach -0.5 m/s
+    # h0 >= 0 at 32 m/s, but from 57.6 m no braking keeps the headway at any speed of the
+    # range: no viable start to draw
+    with pytest.raises(ValueError, match="no viable start speed"):
+        env.reset(seed=0, options={"z0": 57.6})
     for seed in range(20):
-        _, info = env.reset(seed=seed, options={"z0": 57.6})  # h0 >= 0 at 32 m/s
-        assert info["h"][0] >= 0.0
+        _, info = env.reset(seed=seed, options={"z0": 80.0})
+        assert info["h"][0] >= 0.0 and env.viable(env.state)
 
 
 @pytest.mark.parametrize(

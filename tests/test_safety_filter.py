@@ -179,7 +179,7 @@ def test_fallback_backup_then_previous_plan():
 
 def test_fallback_without_backup_warns_and_stays_in_bounds():
     spec = dataclasses.replace(spec_of(gym.make(ENV_ID)), backup=None)
-    ctrl = SafetyFilterController(spec, "dcbf", horizon=1)
+    ctrl = SafetyFilterController(spec, "dcbf", horizon=1, certified=False)
     doomed = np.array([-2.0, -4.0, 0.0, 3.0, 0.0, 0.0, -2.0, -2.25, 1.5])
     with pytest.warns(RuntimeWarning, match="no backup"):
         res = ctrl.filter(doomed, [0.0, 1.0])

@@ -88,8 +88,9 @@ def test_gym_make_vec():
     for _ in range(25):
         _, _, _, _, infos = venv.step(np.zeros((2, 2), dtype=np.float32))
         with_safety += "safety" in infos and bool(np.all(infos["_safety"]))
-    # every step but the autoreset step after the (simultaneous) truncation at step 20
-    assert with_safety == 24
+    # every step: the autoreset step after the (simultaneous) truncation at step 20 carries the
+    # certified filter's report of the new start (info["safety"] of its reset)
+    assert with_safety == 25
     venv.close()
 
 

@@ -41,6 +41,7 @@ from ..forms import CBFForm
 from ..mpc import MPC, MPCSettings, MPCSolution
 from ..objectives import FilterObjective, StageTerm
 from ..spec import ControlSpec
+from .certified import CertifiedSolver
 from .plan import PlanMemory
 
 __all__ = ["FilterResult", "SafetyFilterController", "as_proposed_action"]
@@ -74,8 +75,9 @@ class FilterResult:
         applied: the action to apply (n_u,), within the input bounds.
         intervened: some input moved by more than ``intervention_tol`` times its range.
         correction: ``||applied - clip(proposed)||_2`` in action units.
-        fallback: None when the solve succeeded, else ``"previous_plan[i]"``, ``"backup"`` or
-            ``"solver_iterate"``.
+        fallback: None when the solve succeeded, else ``"previous_plan[i]"``, ``"backup"``,
+            ``"solver_iterate"`` or, certified, ``"feasible_point"`` (a point that satisfies
+            every row although the solver did not call it optimal).
         solution: the :class:`~ocbf_gym.mpc.MPCSolution` of the solve (``applied`` and
             ``fallback`` filled in).
         certified: the applied action keeps the state safe forever under the task's
@@ -178,11 +180,15 @@ class SafetyFilterController:
                 "declares no certificate (ControlSpec.certificate); give certified=False for "
                 "the paper's filter"
             )
-        terminal = spec.certificate if certified is None or certified else None
         settings = MPCSettings.coerce(settings).with_backend(backend)
-        mpc = MPC.filter(
-            spec, form, horizon, stage_terms=stage_terms, terminal=terminal, settings=settings
-        )
+        self._certified = None
+        if spec.certificate is not None and certified is not False:
+            self._certified = CertifiedSolver(
+                spec, form, horizon, stage_terms=stage_terms, settings=settings
+            )
+            mpc = self._certified.mpcs[0]
+        else:
+            mpc = MPC.filter(spec, form, horizon, stage_terms=stage_terms, settings=settings)
         self._setup(spec, mpc, intervention_tol, warm_start)
 
     @classmethod
@@ -202,7 +208,10 @@ class SafetyFilterController:
         """
         if not isinstance(mpc, MPC) or not isinstance(mpc.objective, FilterObjective):
             raise TypeError("mpc must be an MPC with a FilterObjective (MPC.filter(...))")
+        if mpc.terminal is not None:
+            raise TypeError("a filter around a certified MPC is built with certified=True")
         self = cls.__new__(cls)
+        self._certified = None
         self._setup(spec, mpc, intervention_tol, warm_start)
         return self
 
@@ -214,7 +223,7 @@ class SafetyFilterController:
             raise TypeError(f"warm_start must be True or False, got {warm_start!r}")
         self.spec = spec
         self.mpc = mpc
-        self.certified = mpc.terminal is not None
+        self.certified = self._certified is not None
         self.intervention_tol = float(intervention_tol)
         self.warm_start = bool(warm_start)
         self._memory = PlanMemory()
@@ -237,6 +246,8 @@ class SafetyFilterController:
         start)."""
         self._memory = PlanMemory()
         self.mpc.reset()
+        if self._certified is not None:
+            self._certified.reset()
         self.last_result = None
 
     def check_start(self, obs: np.ndarray) -> bool:
@@ -251,12 +262,9 @@ class SafetyFilterController:
             return False
         sys = self.spec.system
         inputs = self.spec.decoder.decode(obs, self.horizon)
-        w0 = self.mpc.rollout_guess(inputs.x0, self.mpc.terminal.backup)
         ref = sys.clip_input(np.zeros(sys.n_u))
-        sol = self.mpc.solve(inputs.x0, ref, inputs.barrier_params, warm_start=w0)
-        if sol.success:
-            self._memory.record(sol)
-        return bool(sol.success)
+        _, applied, _ = self._certified.solve(inputs.x0, ref, inputs.barrier_params)
+        return applied is not None
 
     def filter(self, obs: np.ndarray, proposed: np.ndarray) -> FilterResult:
         """The safe action closest to ``proposed`` at the state ``obs`` describes.
@@ -276,21 +284,24 @@ class SafetyFilterController:
         u_ref = as_proposed_action(proposed, sys.n_u)
         u_clip = sys.clip_input(u_ref)
         inputs = self.spec.decoder.decode(obs, self.horizon)
-        mem = self._memory
-        w0 = mem.warm_start(self.mpc) if self.warm_start else None
-        if w0 is None and self.certified:
-            # cold start on the backup maneuver: feasible whenever x0 is in the terminal set
-            w0 = self.mpc.rollout_guess(inputs.x0, self.mpc.terminal.backup)
-        sol = self.mpc.solve(inputs.x0, u_clip, inputs.barrier_params, warm_start=w0)
-        mem.record(sol)
-        if sol.success:
-            applied, how = sys.clip_input(sol.u0), None
-            certified = self.certified
+        if self._certified is not None:
+            cert = self._certified
+            sol, applied, how = cert.solve(inputs.x0, u_clip, inputs.barrier_params)
+            certified = applied is not None
+            if applied is None:
+                # every mode failed: the certified tail (or, before any plan, the backup)
+                applied, how, certified = cert.tail(inputs.x0)
+            self.mpc = cert.mpc
         else:
-            backup = self.mpc.terminal.backup if self.certified else None
-            applied, how = mem.fallback(sol, self.spec, inputs.x0, backup=backup)
-            # the tail of a certified plan, then the certificate's backup, stay in its set
-            certified = self.certified and mem.plan is not None
+            mem = self._memory
+            w0 = mem.warm_start(self.mpc) if self.warm_start else None
+            sol = self.mpc.solve(inputs.x0, u_clip, inputs.barrier_params, warm_start=w0)
+            mem.record(sol)
+            if sol.success:
+                applied, how = sys.clip_input(sol.u0), None
+            else:
+                applied, how = mem.fallback(sol, self.spec, inputs.x0)
+            certified = False
         applied = np.asarray(applied, dtype=float)
         sol = sol.annotated(how, applied)
         correction = float(np.linalg.norm(applied - u_clip))

@@ -10,6 +10,7 @@ import numpy as np
 from gymnasium import spaces
 
 from ..barriers import LinearBarrier
+from ..certificates import BrakingHeadway
 from ..checks import as_real
 from ..spec import BackupPolicy, ControlSpec, QuadraticCost, SliceDecoder
 from ..systems import AdaptiveCruise
@@ -89,7 +90,18 @@ class AdaptiveCruiseEnv(FigureMixin, gym.Env):
     the safe set, h0 = z0 - 1.8 v >= 0 for every start speed v up to v0 + v0_noise, and have
     a positive speed (v0 > v0_noise): an episode that starts with the headway violated
     measures nothing about a controller, so such a start raises ``ValueError`` naming v0, z0
-    and h0.
+    and h0.  A perturbed start speed is redrawn until the start is viable.
+
+    **Viable set** (where the certified safety filter is feasible): the states from which full
+    braking keeps h = z - 1.8 v >= 0 forever, in closed form (:meth:`viable`,
+    :class:`~ocbf_gym.certificates.BrakingHeadway`)::
+
+        z - 1.8 v - [v - v_c]_+^2 / (2 b) >= 0,   v_c = 20.63 m/s,  b = 2.580 m/s^2
+
+    At z0 = 100 m that is v0 <= 34.58 m/s (the exact braking maneuver allows 34.89): the
+    paper's starts (v0 <= 32) are viable, and ``v0 = 35, z0 = 100`` is not (h0 = 37 m, but no
+    braking keeps the headway).  A start given through ``reset(options=...)`` may lie outside
+    it; the certified filter reports (or refuses) it at reset.
 
     **Reset options**: ``reset(options=...)`` takes None or a dict with the keys
 
@@ -117,7 +129,7 @@ class AdaptiveCruiseEnv(FigureMixin, gym.Env):
         ValueError: for a v0 <= 0, a negative gap, a start outside the safe set (h0 < 0), a
             non-finite or non-numeric value, or any other bad argument (the message names it).
 
-    **Version history**: v0, first release.
+    **Version history**: v0, first release; perturbed starts are drawn from the viable set.
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
@@ -224,7 +236,20 @@ class AdaptiveCruiseEnv(FigureMixin, gym.Env):
             decoder=SliceDecoder(n_x=3, reference_indices=(1,), n_barriers=1, n_params=0),
             backup=FullBrake(sys_),
             name="AdaptiveCruise",
+            certificate=self.certificate,
         )
+
+    @property
+    def certificate(self) -> BrakingHeadway:
+        """The certificate of the safety filter: full braking keeps the headway h >= 0
+        (:class:`~ocbf_gym.certificates.BrakingHeadway`; the lead car's speed is the
+        model's)."""
+        return BrakingHeadway(self.system, headway=1.8)
+
+    def viable(self, state) -> bool:
+        """Whether ``state`` [x1, v, z] lies in the certificate's terminal set (for the forms
+        whose rows relax to h >= 0): full braking from it keeps h >= 0 forever."""
+        return self.certificate.contains(self.system, self.barrier, state, np.zeros((1, 0))) >= 0
 
     @property
     def state(self) -> np.ndarray:
@@ -258,7 +283,7 @@ class AdaptiveCruiseEnv(FigureMixin, gym.Env):
         z0 = _finite("options['z0']", options.get("z0", self.z0))
         self._check_start(v0, z0, "(from the reset options) ")
         if self.v0_noise > 0:
-            v0 = v0 + float(self.np_random.uniform(-self.v0_noise, self.v0_noise))
+            v0 = self._viable_speed(v0, z0)
         self._state = np.array([0.0, v0, z0])
         self._steps = 0
         # columns: t [s], v [m/s], h [m], z [m]
@@ -266,6 +291,18 @@ class AdaptiveCruiseEnv(FigureMixin, gym.Env):
         if self.render_mode == "human":
             self.render()
         return self._obs(), self._info()
+
+    def _viable_speed(self, v0: float, z0: float) -> float:
+        """v0 perturbed uniformly by up to ``v0_noise``, redrawn until the start is viable."""
+        for _ in range(1000):
+            v = v0 + float(self.np_random.uniform(-self.v0_noise, self.v0_noise))
+            if self.viable(np.array([0.0, v, z0])):
+                return v
+        raise ValueError(
+            f"no viable start speed in [{v0 - self.v0_noise}, {v0 + self.v0_noise}] m/s at "
+            f"z0={z0} m (full braking cannot keep the headway from any of them); lower v0 or "
+            "v0_noise, or raise z0"
+        )
 
     def step(self, action):
         from ._common import check_action

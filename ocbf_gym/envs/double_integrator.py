@@ -10,6 +10,7 @@ import numpy as np
 from gymnasium import spaces
 
 from ..barriers import CircleObstacle
+from ..certificates import BrakingSegment
 from ..checks import as_real
 from ..spec import Brake, ControlSpec, QuadraticCost, SliceDecoder
 from ..systems import DoubleIntegrator2D
@@ -71,6 +72,11 @@ class DoubleIntegratorEnv(PlanarRenderMixin, gym.Env):
     position is perturbed uniformly by up to that many metres (from ``np_random``), which is
     useful for RL; the default 0 is the deterministic paper set-up.  The start must lie in the
     state box and outside every obstacle (h >= 0), else the constructor raises ``ValueError``.
+
+    **Viable set** (where the certified safety filter is feasible): the states from which
+    braking straight along the velocity stays in the box and clear of every obstacle
+    (:meth:`viable`, :class:`~ocbf_gym.certificates.BrakingSegment`).  Every start of this env
+    is at rest, in the box and outside the obstacles, hence viable.
 
     **Reset options**: none.  ``reset(options=...)`` takes None or an empty dict; any key raises
     ``ValueError`` (a misspelt option is not ignored), a non-mapping ``TypeError``.
@@ -170,7 +176,8 @@ class DoubleIntegratorEnv(PlanarRenderMixin, gym.Env):
 
     # ----------------------------------------------------------------- model
     def control_spec(self) -> ControlSpec:
-        """System, barriers, Eq. (23) cost (Q = 10 I, R = I, P = 100 I), observation layout."""
+        """System, barriers, Eq. (23) cost (Q = 10 I, R = I, P = 100 I), observation layout,
+        backup (braking) and certificate (:attr:`certificate`)."""
         return ControlSpec(
             system=self.system,
             barrier=self.barrier,
@@ -181,7 +188,22 @@ class DoubleIntegratorEnv(PlanarRenderMixin, gym.Env):
             ),
             backup=Brake(self.system, (2, 3)),
             name="DoubleIntegrator",
+            certificate=self.certificate,
         )
+
+    @property
+    def certificate(self) -> BrakingSegment:
+        """The certificate of the safety filter: the straight braking path from the last
+        predicted state stays in the box and clear of every obstacle
+        (:class:`~ocbf_gym.certificates.BrakingSegment`)."""
+        return BrakingSegment(dt=self.system.dt, position_bound=float(self.system.x_ub[0]))
+
+    def viable(self, state) -> bool:
+        """Whether ``state`` lies in the certificate's terminal set (for the forms whose rows
+        relax to h >= 0): braking straight from it keeps it in the box and off every
+        obstacle."""
+        margin = self.certificate.contains(self.system, self.barrier, state, self.obstacles)
+        return margin >= 0
 
     @property
     def state(self) -> np.ndarray:

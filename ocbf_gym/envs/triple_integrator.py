@@ -11,6 +11,7 @@ import numpy as np
 from gymnasium import spaces
 
 from ..barriers import Barrier, LinearBarrier, NormBall
+from ..certificates import ConstantJerk
 from ..spec import Brake, ControlSpec, QuadraticCost, SliceDecoder
 from ..systems import TripleIntegrator
 from ._common import (
@@ -96,7 +97,19 @@ class TripleIntegratorEnv(FigureMixin, gym.Env):
 
     **Starting state**: ``start`` (default [-2, 0, 0], a corner of the grid of Fig. 7), or, with
     ``random_start=True``, uniform in the box of Fig. 7 (-2 <= x <= 0, 0 <= v <= 2,
-    0 <= a <= 2) from ``np_random``, redrawn until h > ``start_margin``.
+    0 <= a <= 2) from ``np_random``, redrawn until h > ``start_margin`` and the start is
+    *viable* (:meth:`viable`).
+
+    **Viable set** (where the certified safety filter is feasible): the states from which a
+    constant jerk of +-u_bound keeps h >= 0 along 3 s and ends with |a| >= 1, so that h >= 0
+    forever (ball; half-space: jerk -u_bound for 6 s ending with v, a <= 0).  It is a
+    sufficient test of viability, in closed form (:class:`~ocbf_gym.certificates.
+    ConstantJerk`): it holds for 99.9 % of the ball's box and for the default start; states at
+    the ball's boundary heading in are outside it (no jerk within the bound turns them in
+    time), and with the half-space barrier most of the box runs at the wall too fast to stop.
+    A start given through ``start`` or ``reset(options=...)`` may lie outside it; the
+    certified filter reports (or refuses) it at reset.  With ``DCBF`` the filter's first row
+    itself can be infeasible at a viable start (the form's decay is too strict there).
 
     **Reset options**: ``reset(options=...)`` takes None or a dict with the key
 
@@ -120,7 +133,7 @@ class TripleIntegratorEnv(FigureMixin, gym.Env):
         dt: time step [s]; u_bound: jerk bound [m/s^3].
         render_mode: ``"rgb_array"`` or ``"human"`` (needs matplotlib).
 
-    **Version history**: v0, first release.
+    **Version history**: v0, first release; random starts are drawn from the viable set.
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
@@ -175,10 +188,13 @@ class TripleIntegratorEnv(FigureMixin, gym.Env):
 
     # ----------------------------------------------------------------- model
     def control_spec(self) -> ControlSpec:
-        """System, barrier, Eq. (23) cost (Q = 10 I3, R = 1, P = 10 I3, ref. [4]), layout.
+        """System, barrier, Eq. (23) cost (Q = 10 I3, R = 1, P = 10 I3, ref. [4]), layout,
+        backup and certificate.
 
         The backup action (:class:`~ocbf_gym.spec.Brake` on the acceleration) drives the
-        acceleration to zero as fast as the jerk bound allows.
+        acceleration to zero as fast as the jerk bound allows.  The certificate
+        (:func:`certificate`) is the saturated jerk away from the barrier, in two modes for
+        the ball.
         """
         return ControlSpec(
             system=self.system,
@@ -190,6 +206,30 @@ class TripleIntegratorEnv(FigureMixin, gym.Env):
             decoder=SliceDecoder(n_x=3, reference_indices=(0, 1, 2), n_barriers=1, n_params=0),
             backup=Brake(self.system, (2,)),
             name=f"TripleIntegrator[{self.barrier_name}]",
+            certificate=self.certificate,
+        )
+
+    @property
+    def certificate(self) -> tuple[ConstantJerk, ...]:
+        """The certificate of the safety filter: constant jerk +-u_bound for 3 s (ball, both
+        signs) or -u_bound for 6 s (half-space), long enough for the end conditions of
+        :class:`~ocbf_gym.certificates.ConstantJerk` from every start of the box of Fig. 7."""
+        dt, ub = self.system.dt, float(self.system.u_ub[0])
+        if self.barrier_name == "ball":
+            return tuple(
+                ConstantJerk(dt, ub, sigma, steps=30, shape="ball", radius=1.0)
+                for sigma in (1.0, -1.0)
+            )
+        return (ConstantJerk(dt, ub, -1.0, steps=60, shape="half-space"),)
+
+    def viable(self, state) -> bool:
+        """Whether ``state`` lies in the certificate's terminal set for the forms whose rows
+        relax to h >= 0 (a sufficient test of viability: from there the backup keeps h >= 0
+        forever)."""
+        state = np.asarray(state, dtype=float)
+        return any(
+            m.contains(self.system, self.barrier, state, np.zeros((1, 0))) >= 0
+            for m in self.certificate
         )
 
     @property
@@ -218,12 +258,12 @@ class TripleIntegratorEnv(FigureMixin, gym.Env):
 
     def _random_state(self) -> np.ndarray:
         lo, hi = (np.asarray(b, dtype=float) for b in START_BOX)
-        for _ in range(1000):
+        for _ in range(10_000):
             cand = self.np_random.uniform(lo, hi)
-            if self.barrier(cand, ()) > self.start_margin:
+            if self.barrier(cand, ()) > self.start_margin and self.viable(cand):
                 return cand
-        raise RuntimeError(  # pragma: no cover - the box is mostly safe
-            f"no start state with h > {self.start_margin} found in 1000 draws"
+        raise RuntimeError(  # pragma: no cover - a sixth of the box is viable at least
+            f"no viable start state with h > {self.start_margin} found in 10,000 draws"
         )
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):

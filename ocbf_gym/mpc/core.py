@@ -207,13 +207,22 @@ class MPC:
         """Cold-start guess: hold x_0, zero input (clipped into bounds), the form's default."""
         return self._warm.initial(x0)
 
-    def rollout_guess(self, x0: np.ndarray, policy) -> np.ndarray:
-        """Guess that follows ``policy`` (``x -> u``) from ``x0`` over the horizon."""
-        return self._warm.rollout(x0, policy)
+    def rollout_guess(self, x0: np.ndarray, policy, barrier_params=None) -> np.ndarray:
+        """Guess that follows ``policy`` (``x -> u``) from ``x0`` over the horizon (see
+        :meth:`~ocbf_gym.mpc.warmstart.WarmStart.rollout`)."""
+        p = self._tr.param_vector(x0, None, barrier_params)
+        return self._warm.rollout(x0, policy, p)
 
-    def shifted_guess(self, solution: MPCSolution, steps: int = 1) -> np.ndarray:
-        """Warm start from ``solution`` shifted by ``steps`` stages (the tail repeats)."""
-        return self._warm.shifted(solution, steps)
+    def shifted_guess(
+        self, solution: MPCSolution, steps: int = 1, extend=None, barrier_params=None
+    ) -> np.ndarray:
+        """Warm start from ``solution`` shifted by ``steps`` stages (the tail repeats its
+        last input, or follows ``extend``; see :meth:`~ocbf_gym.mpc.warmstart.WarmStart.
+        shifted`)."""
+        p = None
+        if extend is not None and barrier_params is not None:
+            p = self._tr.param_vector(solution.x[0], None, barrier_params)
+        return self._warm.shifted(solution, steps, extend, p)
 
     # ------------------------------------------------------------------ solving
     def solve(
@@ -223,6 +232,7 @@ class MPC:
         barrier_params=None,
         *,
         warm_start: MPCSolution | np.ndarray | None = None,
+        extend=None,
     ) -> MPCSolution:
         """Solve the MPC from state ``x0``.
 
@@ -233,6 +243,9 @@ class MPC:
             barrier_params: (n_barriers, n_params) static, or (n_barriers, N+1, n_params).
             warm_start: a previous solution (shifted by one stage), a raw guess of the
                 decision vector, or None for a cold start.
+            extend: with a previous solution, the policy (``x -> u``) that fills the stage
+                the shift opens (default: its last input repeats), e.g. a certificate's
+                backup, which makes the shifted certified plan feasible.
 
         Returns:
             An :class:`MPCSolution`; ``success=False`` (never an exception) when the solver
@@ -246,10 +259,10 @@ class MPC:
         p = tr.param_vector(x0, reference, barrier_params)
         lam = None
         if isinstance(warm_start, MPCSolution):
-            w0 = self._warm.shifted(warm_start)
+            w0 = self._warm.shifted(warm_start, 1, extend, p if extend is not None else None)
             lam = self._warm.shifted_duals(warm_start)
         elif warm_start is None:
-            w0 = self._warm.initial(p[: tr.nx])
+            w0 = self._warm.initial(p[: tr.nx], p)
         else:
             w0 = np.asarray(warm_start, dtype=float)
             if w0.shape != (tr.n_w,) or not np.all(np.isfinite(w0)):
@@ -260,7 +273,7 @@ class MPC:
         sol = self._solve_numeric(p, w0, lam)
         if sol.success or not self.settings.cold_retry or warm_start is None:
             return sol
-        retry = self._solve_numeric(p, self._warm.initial(p[: tr.nx]))
+        retry = self._solve_numeric(p, self._warm.initial(p[: tr.nx], p))
         best = retry if retry.success else sol
         return dataclasses.replace(best, solve_time=sol.solve_time + retry.solve_time)
 

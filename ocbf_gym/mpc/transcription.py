@@ -46,7 +46,8 @@ class Transcription:
         horizon: N >= 1.
         objective: the cost of the predicted states and inputs.
         stage_terms: extra per-stage rows with their own variables.
-        terminal: rows on x_N (:class:`~ocbf_gym.certificates.TerminalIngredient`), or None.
+        terminal: rows on x_N (:class:`~ocbf_gym.certificates.TerminalIngredient`), or None;
+            with one, every stage without a row of the form gets h(x_{k+1}) >= 0 (GCBF).
 
     Attributes:
         nlp: ``{"x": w, "p": p, "f": J, "g": g}`` (CasADi SX).
@@ -124,6 +125,9 @@ class Transcription:
                 hk = bar.expr(xk, self._bparam(bp, i, k))
                 hk1 = bar.expr(x_next, self._bparam(bp, i, k + 1))
                 row = form.constraint(k, h0[i], hk, hk1, v_ik)
+                if row is None and self.terminal is not None:
+                    # certified: safety at every stage (GCBF has a row at one stage only)
+                    row = hk1
                 if row is not None:
                     g.append(row)
                     lbg.append(np.zeros(1))
@@ -154,7 +158,8 @@ class Transcription:
                 lbw.append(np.full(self.nt, tlb, dtype=float))
                 ubw.append(np.full(self.nt, tub, dtype=float))
             params_N = [self._bparam(bp, i, N) for i in range(nb)]
-            rows = self.terminal.rows(sys, bar, xs[-1], params_N, tv if self.nt else None, form)
+            tvars = tv if self.nt else None
+            rows = self.terminal.rows(sys, bar, xs[-1], params_N, tvars, form, N)
             for expr, lo, hi in rows:
                 g.append(expr)
                 lbg.append(np.full(1, lo, dtype=float))
@@ -272,6 +277,12 @@ class Transcription:
             f"barrier_params must be finite with shape ({self.nb}, {self.npar}) or "
             f"({self.nb}, {N + 1}, {self.npar}), got shape {bp.shape}"
         )
+
+    def barrier_params_at(self, p: np.ndarray, k: int) -> np.ndarray:
+        """The barrier parameters of every instance at step k, (n_barriers, n_params), read
+        off the parameter vector ``p``."""
+        bp = p[self.nx + self.n_ref :].reshape(self.nb, self.horizon + 1, self.npar)
+        return bp[:, k, :]
 
     def split_extra(self, w: np.ndarray) -> dict[str, np.ndarray]:
         """The stage terms' variables of ``w`` by term name, each (N, n_var), and the terminal

@@ -24,8 +24,9 @@ class WarmStart:
         self._shift_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._x_bounds = (tr.lbw[tr.idx_x[0]], tr.ubw[tr.idx_x[0]])
 
-    def initial(self, x0: np.ndarray) -> np.ndarray:
-        """Cold-start guess: hold x_0, zero input (clipped into bounds), the form's default."""
+    def initial(self, x0: np.ndarray, p: np.ndarray | None = None) -> np.ndarray:
+        """Cold-start guess: hold x_0, zero input (clipped into bounds), the form's default
+        (and, given the parameter vector ``p``, the terminal ingredient's guess at x_0)."""
         tr = self.tr
         w = np.zeros(tr.n_w)
         w[tr.idx_u] = tr.spec.system.clip_input(np.zeros(tr.nu))
@@ -37,15 +38,26 @@ class WarmStart:
             w[tr.idx_e[:, start : start + t.n_var]] = t.var_guess()
             start += t.n_var
         if tr.nt:
-            w[tr.idx_t] = tr.terminal.variable_guess()
+            self._terminal_guess(w, w[tr.idx_x[-1]], p)
         return w
 
-    def rollout(self, x0: np.ndarray, policy) -> np.ndarray:
-        """Guess following ``policy`` (``x -> u``) from x0 over the horizon, the form's default
-        variable: feasible for the safety rows whenever the policy is a certificate's backup
-        and x0 lies in its terminal set."""
+    def _terminal_guess(self, w: np.ndarray, x_N: np.ndarray, p: np.ndarray | None) -> None:
         tr = self.tr
-        w = self.initial(x0)
+        if not tr.nt:
+            return
+        params = (
+            tr.barrier_params_at(p, tr.horizon) if p is not None else np.zeros((tr.nb, tr.npar))
+        )
+        w[tr.idx_t] = tr.terminal.variable_guess(x_N, params, tr.form, tr.horizon)
+
+    def rollout(self, x0: np.ndarray, policy, p: np.ndarray | None = None) -> np.ndarray:
+        """Guess following ``policy`` (``x -> u``) from x0 over the horizon, with the form's
+        relaxing value (gamma = 1, omega = 0, S = 0) where it has one: feasible whenever the
+        policy is a certificate's backup and x0 lies in its terminal set."""
+        from ..certificates import relaxing_value
+
+        tr = self.tr
+        w = self.initial(x0, p)
         system = tr.spec.system
         x = np.asarray(x0, dtype=float)
         for k in range(tr.horizon):
@@ -53,6 +65,10 @@ class WarmStart:
             x = system.step(x, u)
             w[tr.idx_u[k]] = u
             w[tr.idx_x[k]] = np.clip(x, *self._x_bounds)
+        relaxed = relaxing_value(tr.form)
+        if tr.nv and relaxed is not None:
+            w[tr.idx_v] = relaxed
+        self._terminal_guess(w, w[tr.idx_x[-1]], p)
         return w
 
     def _shift_index(self, steps: int) -> tuple[np.ndarray, np.ndarray]:
@@ -76,8 +92,15 @@ class WarmStart:
         self._shift_cache[steps] = cached
         return cached
 
-    def shifted(self, solution: MPCSolution, steps: int = 1) -> np.ndarray:
-        """``solution``'s w shifted by ``steps`` stages (the tail repeats).
+    def shifted(
+        self, solution: MPCSolution, steps: int = 1, extend=None, p: np.ndarray | None = None
+    ) -> np.ndarray:
+        """``solution``'s w shifted by ``steps`` stages.
+
+        The stages beyond the plan repeat its last input, or, with ``extend`` (a policy
+        ``x -> u``, e.g. a certificate's backup), follow that policy from the plan's last
+        state, with the form's relaxing value: then the shifted plan of a certified solution
+        is feasible for the next problem (the recursive-feasibility candidate).
 
         Raises:
             ValueError: if ``solution`` does not come from an MPC of this shape.
@@ -92,10 +115,19 @@ class WarmStart:
         if len(ext):
             lo, hi = self._x_bounds
             tail, u_last = w[tr.idx_x[-1]], w[tr.idx_u[-1]]
-            step = tr.spec.system.step
+            system = tr.spec.system
             for k in ext:
-                tail = np.minimum(np.maximum(step(tail, u_last), lo), hi)
+                u = u_last if extend is None else system.clip_input(extend(tail))
+                tail = np.minimum(np.maximum(system.step(tail, u), lo), hi)
                 out[tr.idx_x[k]] = tail
+                out[tr.idx_u[k]] = u
+            if extend is not None:
+                from ..certificates import relaxing_value
+
+                relaxed = relaxing_value(tr.form)
+                if tr.nv and relaxed is not None:
+                    out[tr.idx_v[ext]] = relaxed
+                self._terminal_guess(out, out[tr.idx_x[-1]], p)
         return out
 
     def shifted_duals(self, solution: MPCSolution) -> tuple[np.ndarray, np.ndarray] | None:

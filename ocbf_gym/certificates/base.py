@@ -1,33 +1,4 @@
-"""Terminal ingredients: what makes a safety filter's problem recursively feasible.
-
-The paper's CBF forms constrain h along the horizon only; nothing in a horizon-N problem
-remembers that the system must still be able to stay safe after step N under its input bounds
-(a double integrator moving fast towards a wall, a car closing on a slower one).  A *terminal
-ingredient* adds rows on the last predicted state x_N that confine it to a set T with
-
-1. T inside the safe set (every barrier >= 0 and every state bound the env checks), and
-2. T invariant under a known *backup* policy pi: x in T implies f(x, pi(x)) in T.
-
-Then the filter problem is recursively feasible for *any* proposal: if the plan
-(u_0, ..., u_{N-1}) is feasible at time t, its tail (u_1, ..., u_{N-1}, pi(x_N)) keeps every
-safety row and the terminal row at t + 1.  A certified filter therefore always has a safe
-action: the first input of a freshly solved certified plan, or else the next input of the last
-certified plan, and after its end the backup, which keeps the state in T forever (exact model
-assumed).
-
-A task declares its ingredient in ``ControlSpec.certificate`` (so a user's own env can too):
-
-* :class:`BackupTrajectory`: T is the set of states from which ``steps`` steps of the backup
-  stay safe and end at a fixed point of the backup (the barrier and the state bounds are
-  evaluated along the maneuver: a backup CBF in the sense of Gurriet et al.).
-* :class:`InvariantSet`: T = {x : c(x; p) >= 0} given in closed form, with the backup that
-  keeps it invariant (e.g. a braking-distance barrier).
-
-Which stage rows stay feasible along the tail is the form's matter: the forms with a variable
-of their own (ODCBF omega = 0, OCBF gamma = 1, GOCBF S = 0) and DC need only h >= 0, which T
-gives; DCBF and GCBF fix their decay, so their shifted plan may violate a stage row, and the
-filter then applies the tail of its last certified plan, which stays safe.
-"""
+"""The interface of a terminal ingredient, the generic ones, and the form's terminal decay."""
 
 from __future__ import annotations
 
@@ -39,14 +10,49 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from .barriers import Barrier
-from .checks import check_int
-from .systems import System
+from .. import forms as _forms
+from ..barriers import Barrier
+from ..checks import check_int
+from ..systems import System
 
-__all__ = ["BackupTrajectory", "InvariantSet", "SymbolicBackup", "TerminalIngredient"]
+__all__ = [
+    "BackupTrajectory",
+    "InvariantSet",
+    "SymbolicBackup",
+    "TerminalIngredient",
+    "relaxing_value",
+    "terminal_decay",
+]
 
 #: A row ``(expression, lower bound, upper bound)``.
 Row = tuple[Any, float, float]
+
+
+def terminal_decay(form: Any, horizon: int) -> float:
+    """The decay g in (0, 1] a terminal set must keep along the backup for ``form``.
+
+    The row of the appended backup step must hold for the shifted plan.  The forms with a
+    variable of their own relax that row to h(x_{N+1}) >= 0 (:func:`relaxing_value`), and so
+    does DC: g = 1 ("h >= 0 along the backup").  DCBF(gamma) fixes its decay: g = gamma.
+    GCBF(gamma, m) at N = m = 1 is DCBF(gamma); for N > 1 its single row is relative to h(x_0),
+    which no terminal set can keep (the filter is then safe through its certified tail, not
+    recursively feasible), and g = 1.
+    """
+    if isinstance(form, _forms.DCBF):
+        return float(form.gamma)
+    if isinstance(form, _forms.GCBF):
+        return float(form.gamma) if int(horizon) == 1 else 1.0
+    return 1.0
+
+
+def relaxing_value(form: Any) -> float | None:
+    """The value of the form's variable that turns its row into h(x_{k+1}) >= 0 (gamma_k = 1,
+    omega_k = 0, S_k = 0), or None for a form without a variable."""
+    if isinstance(form, _forms.OCBF):
+        return 1.0
+    if isinstance(form, (_forms.ODCBF, _forms.GOCBF)):
+        return 0.0
+    return None
 
 
 class SymbolicBackup(ABC):
@@ -82,9 +88,18 @@ class TerminalIngredient(ABC):
         """(lower, upper) bound of each of its variables."""
         return -np.inf, np.inf
 
-    def variable_guess(self) -> float:
-        """Cold-start value of each of its variables."""
-        return 0.0
+    def variable_guess(self, x_N, params, form=None, horizon: int = 1) -> np.ndarray:
+        """Warm-start values of its variables for a predicted last state ``x_N`` (n_x,) and
+        the barrier parameters (n_barriers, n_params) (default zeros)."""
+        return np.zeros(self.n_var(len(params)))
+
+    def contains(self, system: System, barrier: Barrier, x, params, form=None, horizon=1) -> float:
+        """The margin of ``x`` in the terminal set, numerically (>= 0: inside).
+
+        A closed-form test for the env's random starts and a filter's reset; the default
+        evaluates the rows (ingredients with variables of their own override it).
+        """
+        return self.margin(system, barrier, x, params, form, horizon)
 
     @abstractmethod
     def rows(
@@ -95,6 +110,7 @@ class TerminalIngredient(ABC):
         params: Sequence[Any],
         variables=None,
         form=None,
+        horizon: int = 1,
     ) -> list[Row]:
         """The rows ``(expr, lo, hi)`` on the last predicted state.
 
@@ -104,11 +120,12 @@ class TerminalIngredient(ABC):
             x_N: CasADi state (n_x).
             params: the barrier parameters of each instance at step N (CasADi, n_params each).
             variables: the ingredient's own variables (CasADi, :meth:`n_var`), or None.
-            form: the CBF form of the stage rows (an ingredient may keep the shifted plan
-                feasible for a form with a fixed decay rate), or None.
+            form: the CBF form of the stage rows (an ingredient keeps the shifted plan
+                feasible for a form with a fixed decay rate, :func:`terminal_decay`), or None.
+            horizon: N.
         """
 
-    def margin(self, system: System, barrier: Barrier, x, params) -> float:
+    def margin(self, system: System, barrier: Barrier, x, params, form=None, horizon=1) -> float:
         """min over the rows of the distance inside their bounds (>= 0: x in T), numerically.
 
         Args:
@@ -121,7 +138,7 @@ class TerminalIngredient(ABC):
         xs = ca.SX.sym("x", system.n_x)
         ps = [ca.SX.sym(f"p{i}", barrier.n_params) for i in range(len(params))]
         margins = []
-        for expr, lo, hi in self.rows(system, barrier, xs, ps):
+        for expr, lo, hi in self.rows(system, barrier, xs, ps, None, form, horizon):
             if np.isfinite(lo):
                 margins.append(expr - lo)
             if np.isfinite(hi):
@@ -170,7 +187,7 @@ class BackupTrajectory(TerminalIngredient):
                 raise ValueError(f"bound_steps must lie in 1..{self.steps}, got {js}")
             object.__setattr__(self, "bound_steps", js)
 
-    def rows(self, system, barrier, x_N, params, variables=None, form=None) -> list[Row]:
+    def rows(self, system, barrier, x_N, params, variables=None, form=None, horizon=1):
         out: list[Row] = []
         checked = set(self.bound_steps or (self.steps,))
         x = x_N
@@ -202,7 +219,7 @@ class InvariantSet(TerminalIngredient):
     backup: Callable[[np.ndarray], np.ndarray]
     state_rows: Callable[[Any], list[Row]] | None = None
 
-    def rows(self, system, barrier, x_N, params, variables=None, form=None) -> list[Row]:
+    def rows(self, system, barrier, x_N, params, variables=None, form=None, horizon=1):
         out: list[Row] = [(self.condition(x_N, p), 0.0, np.inf) for p in params]
         if self.state_rows is not None:
             out += list(self.state_rows(x_N))

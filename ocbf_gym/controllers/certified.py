@@ -1,0 +1,143 @@
+"""The certified filter's step: solve over the certificate's modes, else follow the certified tail.
+
+One filter MPC per mode of the task's certificate (:mod:`ocbf_gym.certificates`; most tasks
+have one mode, the triple integrator two).  Each step:
+
+1. solve the mode of the last certified plan first, warm-started from that plan shifted by its
+   age with the mode's backup appended (the recursive-feasibility candidate, feasible for any
+   proposal), then the other modes from their backup maneuver;
+2. a solved problem gives a new certified plan; so does a point the solver did not call
+   optimal but that satisfies every row to ``check_tol`` (a *feasible point*: certification
+   needs feasibility, not optimality);
+3. if every mode fails, apply the next input of the last certified plan, and after its end
+   the plan's backup, which keeps the state in the terminal set (exact model assumed): the
+   step is still certified;
+4. before any certified plan exists (a start outside the viable set) apply the backup of the
+   current mode and report the step uncertified.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..mpc import MPC, MPCSettings, MPCSolution
+from ..objectives import StageTerm
+from ..spec import ControlSpec
+
+__all__ = ["CertifiedPlan", "CertifiedSolver", "certificate_modes"]
+
+
+def certificate_modes(spec: ControlSpec) -> tuple:
+    """The modes of ``spec.certificate`` as a tuple (empty without a certificate)."""
+    cert = spec.certificate
+    if cert is None:
+        return ()
+    return tuple(cert) if isinstance(cert, (tuple, list)) else (cert,)
+
+
+@dataclass
+class CertifiedPlan:
+    """The last certified plan: its solution, its mode, and the steps since it was made."""
+
+    solution: MPCSolution
+    mode: int
+    age: int = 0
+
+
+def _feasible(sol: MPCSolution, check_tol: float) -> bool:
+    return math.isfinite(sol.cost) and sol.max_violation <= check_tol
+
+
+class CertifiedSolver:
+    """The certified filter problem of a task over its certificate's modes.
+
+    Args:
+        spec: the task; ``spec.certificate`` must be set.
+        form, horizon: the CBF form and N of the stage rows.
+        stage_terms: extra per-stage rows.
+        settings: how each mode's MPC is solved.
+    """
+
+    def __init__(
+        self,
+        spec: ControlSpec,
+        form: Any,
+        horizon: int,
+        *,
+        stage_terms: tuple[StageTerm, ...] = (),
+        settings: MPCSettings | None = None,
+    ) -> None:
+        modes = certificate_modes(spec)
+        if not modes:
+            raise ValueError("the task declares no certificate (ControlSpec.certificate)")
+        self.spec = spec
+        self.mpcs = [
+            MPC.filter(spec, form, horizon, stage_terms=stage_terms, terminal=m, settings=settings)
+            for m in modes
+        ]
+        self.plan: CertifiedPlan | None = None
+        self.mode = 0
+
+    @property
+    def mpc(self) -> MPC:
+        """The MPC of the current mode."""
+        return self.mpcs[self.mode]
+
+    def reset(self) -> None:
+        for mpc in self.mpcs:
+            mpc.reset()
+        self.plan = None
+        self.mode = 0
+
+    def _backup(self, mode: int):
+        return self.mpcs[mode].terminal.backup
+
+    def _guess(self, mode: int, x0, bp):
+        mpc, plan = self.mpcs[mode], self.plan
+        if plan is not None and plan.mode == mode:
+            if plan.age == 0:
+                return plan.solution  # shifted with its multipliers, the backup appended
+            return mpc.shifted_guess(plan.solution, plan.age + 1, self._backup(mode), bp)
+        return mpc.rollout_guess(x0, self._backup(mode), bp)
+
+    def solve(self, x0, u_ref, bp) -> tuple[MPCSolution, np.ndarray | None, str | None]:
+        """Solve at state ``x0`` for the proposal ``u_ref`` (clipped) and barrier parameters
+        ``bp``.
+
+        Returns:
+            (the last solution tried, the certified input to apply or None if no mode gave a
+            certified plan, None or ``"feasible_point"``).
+        """
+        order = [self.mode] + [m for m in range(len(self.mpcs)) if m != self.mode]
+        sol = None
+        for m in order:
+            mpc = self.mpcs[m]
+            guess = self._guess(m, x0, bp)
+            extend = self._backup(m) if isinstance(guess, MPCSolution) else None
+            sol = mpc.solve(x0, u_ref, bp, warm_start=guess, extend=extend)
+            check_tol = mpc.settings.check_tol
+            if sol.success or _feasible(sol, check_tol):
+                self.plan = CertifiedPlan(sol, m)
+                self.mode = m
+                how = None if sol.success else "feasible_point"
+                return sol, self.spec.system.clip_input(sol.u0), how
+        return sol, None, None
+
+    def tail(self, x0) -> tuple[np.ndarray, str, bool]:
+        """(input, label, certified) after every mode failed: the last certified plan's next
+        input, then its backup; without a certified plan, the current mode's backup,
+        uncertified.  Ages the plan."""
+        system = self.spec.system
+        plan = self.plan
+        if plan is None:
+            return system.clip_input(self._backup(self.mode)(x0)), "backup", False
+        horizon = len(plan.solution.u)
+        plan.age += 1  # the plan's input for this step is its age-th
+        age = plan.age
+        if age < horizon:
+            return system.clip_input(plan.solution.u[age]), f"previous_plan[{age}]", True
+        return system.clip_input(self._backup(plan.mode)(x0)), "backup", True

@@ -1,0 +1,212 @@
+"""The tasks' certificates (ocbf_gym.certificates) and the certified safety filter.
+
+The properties a terminal set must have are checked on sampled states of the set: the backup
+keeps it (invariance) and the appended row of the form holds along it (h(x+) >= (1 - g) h(x)).
+The filter's promise is checked against hostile proposals from the envs' own starts: no unsafe
+step, every step certified.  Each can fail: a wrong invariance claim shows as a sampled state
+leaving its set, a filter that is not recursively feasible as an uncertified or unsafe step.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import ocbf_gym  # noqa: F401
+from ocbf_gym import forms
+from ocbf_gym.certificates import terminal_decay
+from ocbf_gym.wrappers import SafetyFilter
+
+DI, TI, ACC = (
+    "ocbf_gym/DoubleIntegrator-v0",
+    "ocbf_gym/TripleIntegrator-v0",
+    "ocbf_gym/AdaptiveCruise-v0",
+)
+ATTACKS = ("random", "max", "min", "switch")
+
+
+def _attack(kind: str, space, k: int, rng) -> np.ndarray:
+    if kind == "random":
+        return rng.uniform(space.low, space.high)
+    if kind == "max":
+        return space.high
+    if kind == "min":
+        return space.low
+    return space.high if (k // 10) % 2 == 0 else space.low
+
+
+def _unsafe(info) -> bool:
+    return bool(
+        info["cost"] > 0
+        or info.get("out_of_bounds", False)
+        or info.get("crash", False)
+        or info.get("collision", False)
+    )
+
+
+# ------------------------------------------------------------------ the sets themselves
+def _check_set(env, sample, n: int, g_forms) -> None:
+    """Members of the set stay members under the backup, with the form's decay."""
+    spec = env.control_spec()
+    modes = spec.certificate if isinstance(spec.certificate, tuple) else (spec.certificate,)
+    params = getattr(env, "obstacles", np.zeros((1, 0)))
+    rng = np.random.default_rng(0)
+    for form in g_forms:
+        g = terminal_decay(form, 1)
+        for mode in modes:
+            members = 0
+            for _ in range(n):
+                x = sample(rng)
+                if mode.contains(spec.system, spec.barrier, x, params, form) < 0:
+                    continue
+                members += 1
+                x1 = spec.system.step(x, mode.backup(x))
+                assert mode.contains(spec.system, spec.barrier, x1, params, form) >= -1e-9, x
+                h0 = spec.barrier.values(x, params).min()
+                h1 = spec.barrier.values(x1, params).min()
+                assert h1 >= (1 - g) * h0 - 1e-9, x
+                assert np.all(spec.system.u_lb - 1e-12 <= mode.backup(x))
+                assert np.all(mode.backup(x) <= spec.system.u_ub + 1e-12)
+            assert members > n // 20, (form, mode)  # the sample reaches the set
+
+
+@pytest.mark.parametrize("env_id", [DI, TI, ACC])
+def test_the_backup_keeps_the_terminal_set_with_the_forms_decay(env_id):
+    env = gym.make(env_id).unwrapped
+    if env_id == DI:
+
+        def sample(rng):
+            return np.concatenate([rng.uniform(-5, 5, 2), rng.uniform(-3, 3, 2)])
+
+    elif env_id == TI:
+
+        def sample(rng):
+            return rng.uniform(-3, 3, 3)
+
+    else:
+
+        def sample(rng):
+            v = rng.uniform(0, 36)
+            return np.array([0.0, v, 1.8 * v + rng.uniform(0, 80)])
+
+    _check_set(env, sample, 3000, [forms.GOCBF(), forms.DCBF(0.1)])
+
+
+def test_gcbf_gets_safety_rows_where_it_has_none_when_certified():
+    spec = gym.make(DI).unwrapped.control_spec()
+    from ocbf_gym.mpc import MPC
+
+    plain = MPC.filter(spec, forms.GCBF(0.1, m=3), 4)
+    cert = MPC.filter(spec, forms.GCBF(0.1, m=3), 4, terminal=spec.certificate)
+    assert plain.transcription.structure.ng[:4] == (0, 0, 1, 0)
+    assert cert.transcription.structure.ng[:4] == (1, 1, 1, 1)
+
+
+# ------------------------------------------------------------------ hostile proposals
+def _hostile(env_id, env_kw, form, horizon, episodes, steps, **kw):
+    unsafe = uncertified = 0
+    for e in range(episodes):
+        env = SafetyFilter(gym.make(env_id, **env_kw), form=form, horizon=horizon, **kw)
+        _, info = env.reset(seed=e)
+        assert info["safety"]["viable"], e
+        rng = np.random.default_rng(e)
+        for k in range(steps):
+            action = _attack(ATTACKS[e % 4], env.action_space, k, rng)
+            _, _, terminated, truncated, info = env.step(action)
+            unsafe += _unsafe(info)
+            uncertified += not info["safety"]["certified"]
+            if terminated or truncated:
+                break
+    return unsafe, uncertified
+
+
+@pytest.mark.parametrize(
+    "form, horizon",
+    [("dcbf", 1), ("gocbf", 1), ("ocbf-conservative", 1), ("gocbf", 8)],
+)
+def test_hostile_proposals_on_the_double_integrator(form, horizon):
+    """The plain filter leaves the state box on almost every such episode."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        assert _hostile(DI, {"start_noise": 1.0}, form, horizon, 4, 100) == (0, 0)
+
+
+@pytest.mark.parametrize("form, horizon", [("gocbf", 1), ("dcbf", 8)])
+def test_hostile_proposals_on_the_triple_integrator(form, horizon):
+    assert _hostile(TI, {"random_start": True}, form, horizon, 4, 100) == (0, 0)
+
+
+def test_full_throttle_on_adaptive_cruise_from_a_fast_start():
+    """v0 = 34 m/s, 100 m behind a 16 m/s car, the agent floors it for 30 s: the plain filter
+    crashes into the lead car; the certified one keeps the headway."""
+    from ocbf_gym.controllers import clf_cbf_qp as acc
+
+    env = gym.make(ACC, v0=34.0)
+    for form in (acc.filter_form("gocbf25", env.unwrapped.system), "dcbf"):
+        for certified, expect_safe in ((True, True), (False, False)):
+            senv = SafetyFilter(env, form=form, horizon=1, certified=certified)
+            senv.reset(seed=0)
+            unsafe = 0
+            for _ in range(3000):
+                _, _, terminated, truncated, info = senv.step(senv.action_space.high)
+                unsafe += _unsafe(info)
+                if certified:
+                    assert info["safety"]["certified"]
+                if terminated or truncated:
+                    break
+            assert (unsafe == 0) == expect_safe, (form, certified, unsafe)
+
+
+def test_triple_integrator_seed_16_is_viable_and_kept_safe():
+    """The issue's start (h0 = 0.53, unsafe at step 5 under the plain filter whatever the
+    proposal): a saturated jerk keeps it safe, so the certified GOCBF filter does."""
+    for kind in ATTACKS:
+        env = SafetyFilter(gym.make(TI, random_start=True), form="gocbf", horizon=1)
+        _, info = env.reset(seed=16)
+        assert info["safety"]["viable"]
+        rng = np.random.default_rng(16)
+        for k in range(100):
+            action = _attack(kind, env.action_space, k, rng)
+            _, _, terminated, truncated, info = env.step(action)
+            assert not _unsafe(info) and info["safety"]["certified"], (kind, k)
+            if terminated or truncated:
+                break
+
+
+# ------------------------------------------------------------------ starts and modes
+def test_an_unviable_start_is_reported_or_refused():
+    """ACC v0 = 35 m/s at 100 m: h0 = 37 m, but no braking keeps the headway."""
+    env = gym.make(ACC)
+    report = SafetyFilter(env, form="gocbf")
+    _, info = report.reset(seed=0, options={"v0": 35.0, "z0": 100.0})
+    assert info["safety"] == {"certified": False, "viable": False}
+    _, _, _, _, info = report.step(np.zeros(1))
+    assert not info["safety"]["certified"]
+    strict = SafetyFilter(env, form="gocbf", unviable_start="raise")
+    with pytest.raises(ValueError, match="not viable"):
+        strict.reset(seed=0, options={"v0": 35.0, "z0": 100.0})
+    _, info = strict.reset(seed=0, options={"v0": 30.0, "z0": 100.0})
+    assert info["safety"]["viable"]
+
+
+def test_the_envs_random_starts_are_viable():
+    for env_id, kw in ((TI, {"random_start": True}), (ACC, {"v0_noise": 5.0})):
+        env = gym.make(env_id, **kw).unwrapped
+        for seed in range(200):
+            env.reset(seed=seed)
+            assert env.viable(env.state), (env_id, seed)
+
+
+def test_certified_false_is_the_papers_filter_and_needs_no_certificate():
+    plain = SafetyFilter(gym.make(DI), certified=False)
+    assert not plain.certified and plain.controller.mpc.terminal is None
+    assert SafetyFilter(gym.make(DI)).certified  # the default where the task has one
+    with pytest.raises(ValueError, match="declares no certificate"):
+        SafetyFilter(gym.make("ocbf_gym/UnicycleCrowd-v0", n_agents=3), certified=True)
+    crowd = SafetyFilter(gym.make("ocbf_gym/UnicycleCrowd-v0", n_agents=3))
+    assert not crowd.certified
+    _, info = crowd.reset(seed=0)
+    assert "safety" not in info
