@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 import ocbf_gym  # noqa: F401  (registers the envs)
-from ocbf_gym import MPCController, forms
+from ocbf_gym import MPCController, backends, forms
 from ocbf_gym.barriers import CircleObstacle
 from ocbf_gym.mpc import BACKENDS, DEFAULT_BACKEND, MPC, REFERENCE_BACKEND, MPCSettings
 from ocbf_gym.objectives import StageTerm
@@ -103,11 +103,26 @@ GENERATED_SUBSET = (
 )
 
 
+def _takes(backend: str, spec, form=forms.DCBF(0.1), horizon: int = 8) -> bool:
+    """Whether ``backend`` solves this problem class itself (a QP backend does not take an NLP:
+    the MPC warns and uses the reference, which the QP tests cover)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return MPC(spec, form, horizon, backend=backend).backend_impl != "unsupported"
+
+
+def _compiles(backend: str) -> bool:
+    """Whether ``backend`` (or the one the default's rule names for the DI) is generated code."""
+    return backends.get(backend).generated or backends.get(backend).dispatch is not None
+
+
 @pytest.mark.parametrize("backend", FAST)
 def test_backend_matches_reference_on_section_5_1(backend):
+    if not _takes(backend, _env().unwrapped.control_spec()):
+        pytest.skip(f"{backend} does not take the DI's nonlinear (circle) barrier rows")
     bad = []
     cases = CASES
-    if backend.endswith("-c"):
+    if _compiles(backend):
         cases = [c for c in CASES if c[0] in GENERATED_SUBSET]
         assert len(cases) == len(GENERATED_SUBSET)
     for label, form, horizon, steps in cases:
@@ -204,6 +219,8 @@ def test_stage_terms_gcbf_and_nonlinear_dynamics(backend):
         (uspec, forms.OCBF("conservative", 1e2), (), x_u, np.array([2.0, 0, 0]), bp_u),
         (uspec, forms.DCBF(0.2), (), x_u, np.array([2.0, 0, 0]), bp_u),
     ]
+    if not _takes(backend, spec):
+        pytest.skip(f"{backend} does not take nonlinear barrier rows")
     for sp, form, terms, x0, ref, bp in problems:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
@@ -482,8 +499,8 @@ def test_sqp_changes_apply_to_the_installed_casadi(monkeypatch):
     seen = []
     real = codegen.generate_source
 
-    def spy(fn, *extra, transform=None):
-        src = real(fn, *extra, transform=transform)
+    def spy(fn, *extra, **kw):
+        src = real(fn, *extra, **kw)
         seen.append(src.text)
         return src
 

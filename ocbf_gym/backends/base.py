@@ -15,8 +15,16 @@ capability             what the MPC does with it
                        ``scale_options`` adapts its tolerances to s
 ``generated``          the solver runs as generated C code, compiled once per machine and
                        cached (:mod:`ocbf_gym.backends.codegen`); ``source_transform``
-                       rewrites the source before it is compiled
+                       rewrites the source before it is compiled, ``compile_flags`` are the
+                       headers and libraries it needs
 ``quiet_build``        building the solver prints a banner, which is kept off stdout
+``stats``              the solver keeps ``nlpsol`` statistics (status, iterations); without
+                       them its return code decides success
+``dual_warm_start``    the solver starts from the given multipliers: a rejected warm-started
+                       answer is retried from zero multipliers (pointless for a solver that
+                       ignores them, e.g. an interior-point method)
+``dispatch``           not a solver but a rule: names the backend for a given problem
+                       (:mod:`ocbf_gym.backends.auto`); the MPC builds that one instead
 =====================  ======================================================================
 """
 
@@ -86,6 +94,13 @@ class Backend:
             generated source (``generated`` only; ``changes`` from
             :attr:`ocbf_gym.mpc.MPCSettings.codegen_changes`).
         quiet_build: building the solver prints to stdout; the build is silenced.
+        compile_flags: extra compiler and linker flags of the generated code (``generated``
+            only), e.g. the include and library paths of a solver shipped with CasADi.
+        stats: the interpreted solver keeps ``nlpsol`` statistics (a QP wrapped as an
+            ``nlpsol``-shaped function does not; its return code then decides success).
+        dual_warm_start: the solver uses the initial multipliers it is given.
+        dispatch: ``(nlp, structure) -> name`` of the backend that solves this problem; a
+            backend with ``dispatch`` only names others (``make`` is never called).
     """
 
     name: str
@@ -98,6 +113,10 @@ class Backend:
     generated: bool = False
     source_transform: Callable[..., str] | None = None
     quiet_build: bool = False
+    compile_flags: tuple[str, ...] = ()
+    stats: bool = True
+    dual_warm_start: bool = True
+    dispatch: Callable[[dict, OCPStructure], str] | None = None
 
     def build(self, nlp: dict, structure: OCPStructure, options: dict) -> ca.Function:
         """The interpreted solver ``Function`` (its banner, if any, kept off stdout).

@@ -25,6 +25,7 @@ class NLPBuffer:
         fn: the solver (interpreted ``nlpsol`` or its ``external`` twin).
         lbx, ubx, lbg, ubg: the constant bounds of the problem.
         has_stats: whether ``fn`` keeps solver statistics (``external`` functions do not).
+        label: the status of a solve without statistics (``label`` or ``label + "_failed"``).
         objective_scale: the factor ``fn``'s objective carries (``fn`` solves
             min s J(w)); the multipliers written to ``lam_x0``/``lam_g0`` and read from
             ``lam_x``/``lam_g``, and ``f``, stay in the units of the unscaled problem.
@@ -40,9 +41,11 @@ class NLPBuffer:
         *,
         has_stats: bool = True,
         objective_scale: float = 1.0,
+        label: str = "generated",
     ) -> None:
         self.fn = fn
         self.has_stats = has_stats
+        self._labels = (label, f"{label}_failed")
         self.objective_scale = float(objective_scale)
         n_w, n_g = len(lbx), len(lbg)
         n_p = fn.nnz_in(1)
@@ -77,7 +80,8 @@ class NLPBuffer:
 
         Returns:
             (solver_ok, status, iterations); without statistics (generated code) the status
-            is ``"generated"`` and iterations -1, and the caller's own checks decide.
+            is ``label`` (``"generated"``) or ``label + "_failed"`` by the return code, and
+            iterations -1; the caller's own checks decide.
         """
         scale = self.objective_scale
         if self._lam0_scaled is None:
@@ -92,7 +96,7 @@ class NLPBuffer:
             self.f /= scale
         if not self.has_stats:
             ok = self._buf.ret() == 0
-            return ok, "generated" if ok else "generated_failed", -1
+            return ok, self._labels[0] if ok else self._labels[1], -1
         st = self._buf.stats()
         status = str(st.get("return_status", "unknown"))
         ok = bool(st.get("success", False)) or status in IPOPT_OK

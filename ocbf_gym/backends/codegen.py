@@ -51,12 +51,14 @@ _LOCK = threading.Lock()  # one compile at a time per process (the machines are 
 
 @dataclass(frozen=True)
 class GeneratedSource:
-    """C source of a solver and its companions, and the cache path of its library."""
+    """C source of a solver and its companions, the cache path of its library, and the flags
+    (beyond :data:`CFLAGS`) it is compiled and linked with."""
 
     name: str
     text: bytes
     lib: Path
     cc: str
+    flags: tuple[str, ...] = ()
 
 
 def find_compiler() -> str | None:
@@ -69,12 +71,17 @@ def find_compiler() -> str | None:
 
 
 def generate_source(
-    fn: ca.Function, *extra: ca.Function, transform: Callable[[str], str] | None = None
+    fn: ca.Function,
+    *extra: ca.Function,
+    transform: Callable[[str], str] | None = None,
+    flags: Sequence[str] = (),
 ) -> GeneratedSource | None:
     """``fn``'s C code and that of ``extra`` (one library), named in the cache by its hash.
 
     ``transform`` rewrites the generated text before it is hashed (e.g. the SQP changes of
-    :mod:`ocbf_gym.backends.sqp_source`).  Returns None when no C compiler is available.
+    :mod:`ocbf_gym.backends.sqp_source`); ``flags`` are extra compiler and linker flags (the
+    headers and libraries of a solver the code calls, e.g. FATROP's), part of the hash.
+    Returns None when no C compiler is available.
     """
     cc = find_compiler()
     if cc is None:
@@ -88,8 +95,9 @@ def generate_source(
         text = (Path(tmp) / f"{name}.c").read_bytes()
     if transform is not None:
         text = transform(text.decode()).encode()
-    digest = hashlib.sha256(text + " ".join((cc, *CFLAGS)).encode()).hexdigest()[:24]
-    return GeneratedSource(name, text, cache.cache_dir() / f"{name}_{digest}.so", cc)
+    flags = tuple(flags)
+    digest = hashlib.sha256(text + " ".join((cc, *CFLAGS, *flags)).encode()).hexdigest()[:24]
+    return GeneratedSource(name, text, cache.cache_dir() / f"{name}_{digest}.so", cc, flags)
 
 
 def compile_source(src: GeneratedSource) -> str | None:
@@ -113,7 +121,7 @@ def compile_source(src: GeneratedSource) -> str | None:
             c_file.write_bytes(src.text)
             try:
                 subprocess.run(
-                    [src.cc, *CFLAGS, str(c_file), "-o", str(part), "-lm"],
+                    [src.cc, *CFLAGS, str(c_file), "-o", str(part), *src.flags, "-lm"],
                     check=True,
                     capture_output=True,
                     timeout=1200,
@@ -186,6 +194,7 @@ def load_generated(
     *,
     owner: object,
     transform: Callable[[str], str] | None = None,
+    flags: Sequence[str] = (),
 ) -> list[ca.Function] | None:
     """``fn`` and ``companions`` as compiled C code, or None (warned) to run interpreted.
 
@@ -198,11 +207,12 @@ def load_generated(
         companions: functions compiled into the same library; their names must differ.
         owner: the object whose lifetime holds the library's memory slots (the MPC).
         transform: rewrite of the generated source before compiling.
+        flags: extra compiler and linker flags (:attr:`GeneratedSource.flags`).
 
     Returns:
         ``[fn, *companions]`` as ``external`` functions, or None.
     """
-    src = generate_source(fn, *companions, transform=transform)
+    src = generate_source(fn, *companions, transform=transform, flags=flags)
     if src is None:
         warnings.warn(
             "no C compiler found (set $CC); the generated backend runs interpreted",

@@ -1,12 +1,46 @@
-"""``"fatrop"``: FATROP, a structure-exploiting interior-point NLP solver (iterations capped)."""
+"""The FATROP backends: a structure-exploiting interior-point NLP solver (Riccati recursion).
+
+``"fatrop-c"`` runs FATROP with the problem's functions as generated C code, linked against the
+FATROP and BLASFEO libraries that CasADi ships (compiled once per machine, cached, like
+``"sqp-qrqp-c"``); ``"fatrop"`` is the same solver with CasADi's interpreted functions.
+
+Why an interior point for some problems: an active-set QP inside an SQP pays a refactorisation
+for every constraint that changes status, and with several nonconvex CBF rows per stage (the
+crowd's six neighbours, each with its S_k >= 0) and nonlinear dynamics it cycles between
+active sets; FATROP's iteration count hardly depends on the number of rows.
+(:mod:`ocbf_gym.backends.auto` says which problems get which backend.)
+
+Options: the objective scaled to unit largest curvature (as the qrqp backends,
+:meth:`ocbf_gym.mpc.transcription.Transcription.objective_scale`), FATROP's tolerance 1e-8 on
+that scaled problem, barrier parameter starting at 1e-2 (the solves are warm-started from the
+shifted plan), at most 50 iterations.  Why scaled: unscaled, the crowd's cost (P = 100) and its
+form weight (W = 1e4) put FATROP's absolute dual tolerance out of reach where the Riccati
+recursion needs its inertia correction for the barriers' negative curvature, and it stalls to
+its iteration cap.  FATROP starts its multipliers itself (it ignores the initial ones).
+"""
 
 from __future__ import annotations
+
+import os
 
 import casadi as ca
 
 from .base import Backend, OCPStructure, merge_options
 
-__all__ = ["BACKEND"]
+__all__ = ["BACKEND", "BACKEND_C", "FATROP_DEFAULTS"]
+
+#: FATROP's own options (the ``"fatrop"`` dict of CasADi's interface).
+FATROP_DEFAULTS = {"print_level": 0, "max_iter": 50, "tol": 1e-8, "mu_init": 1e-2}
+
+_CASADI = os.path.dirname(ca.__file__)
+#: Headers and libraries of the generated code: FATROP and BLASFEO as shipped with CasADi.
+COMPILE_FLAGS = (
+    f"-I{os.path.join(_CASADI, 'include')}",
+    f"-L{_CASADI}",
+    "-lfatrop",
+    "-lblasfeo",
+    f"-Wl,-rpath,{_CASADI}",
+)
 
 
 def _make(nlp: dict, structure: OCPStructure, options: dict) -> ca.Function:
@@ -15,13 +49,24 @@ def _make(nlp: dict, structure: OCPStructure, options: dict) -> ca.Function:
         "expand": True,
         "structure_detection": "manual",
         **structure.options(),
-        "fatrop": {"print_level": 0, "max_iter": 50, "tol": 1e-8},
+        "fatrop": dict(FATROP_DEFAULTS),
     }
     return ca.nlpsol("mpc_fatrop", "fatrop", nlp, merge_options(opts, options))
 
 
 BACKEND = Backend(
     name="fatrop",
-    description="FATROP structure-exploiting interior-point NLP solver",
+    description="FATROP structure-exploiting interior-point NLP solver, interpreted",
     make=_make,
+    objective_scaling=True,
+    dual_warm_start=False,
+)
+BACKEND_C = Backend(
+    name="fatrop-c",
+    description="FATROP interior point, the problem's functions as generated C code, cc -O2",
+    make=_make,
+    objective_scaling=True,
+    generated=True,
+    compile_flags=COMPILE_FLAGS,
+    dual_warm_start=False,
 )

@@ -9,7 +9,8 @@ solver failure: it returns an :class:`~ocbf_gym.mpc.solution.MPCSolution` with
 
 1. the fast solver from the warm start (the last plan shifted, with its shifted multipliers);
 2. if rejected (:func:`~ocbf_gym.mpc.check.accepts`) and it had multipliers, once more from
-   zero multipliers (the shifted ones can mislead an SQP);
+   zero multipliers (the shifted ones can mislead an SQP; skipped for a backend that ignores
+   initial multipliers, ``Backend.dual_warm_start``);
 3. if still rejected, the reference backend (IPOPT) from the same guess
    (``MPCSolution.fallback_backend``, :attr:`MPC.n_backend_fallbacks`), after which the next
    1, 2, 4, ... (at most ``backoff_max``) solves go straight to the reference (failures come
@@ -135,8 +136,9 @@ class MPC:
     # ------------------------------------------------------------------ building
     @property
     def backend(self) -> str:
-        """The backend that runs (``settings.resolved_backend``)."""
-        return self.settings.resolved_backend
+        """The backend that runs: ``settings.resolved_backend``, or the one its rule names for
+        this problem (the default ``"auto"``, :mod:`ocbf_gym.backends.auto`)."""
+        return self._backend_name
 
     def _build(self) -> None:
         self._tr = Transcription(
@@ -148,7 +150,9 @@ class MPC:
         self.n_backend_skips = 0
         self._backoff = 0  # solves to skip after the next rejection (doubles, <= backoff_max)
         self._skip_left = 0
-        backend = _backends.get(self.backend)
+        tr = self._tr
+        backend = _backends.resolve(self.settings.resolved_backend, tr.nlp, tr.structure)
+        self._backend_name = backend.name
         fast = None
         if not backend.reference:
             fast = build_fast(self._tr, backend, self.settings)
@@ -271,7 +275,7 @@ class MPC:
         solver_ok, status, iterations = fast.run(w0)
         check.eval(buf.x, p, buf.lam_x, buf.lam_g)
         ok = accepts(solver_ok, check, s.check_tol, s.kkt_tol)
-        if not ok and lam is not None:
+        if not ok and lam is not None and fast.dual_warm_start:
             buf.x0[:] = w0
             buf.lam_x0[:] = 0.0
             buf.lam_g0[:] = 0.0

@@ -37,12 +37,15 @@ class FastSolver:
         impl: ``"interpreted"`` or ``"generated"`` (compiled C), with the reason in brackets
             when a generated backend runs interpreted.
         objective_scale: the factor the solver's objective carries.
+        dual_warm_start: the solver uses the initial multipliers it is given
+            (``Backend.dual_warm_start``).
     """
 
     buffer: _backends.NLPBuffer
     check: CheckBuffer
     impl: str
     objective_scale: float
+    dual_warm_start: bool = True
 
     def run(self, w0: np.ndarray) -> tuple[bool, str, int]:
         """Solve with the buffer's current inputs: (solver_ok, status, iterations); an
@@ -54,8 +57,26 @@ class FastSolver:
             return False, f"exception: {exc}", -1
 
 
+def active_multipliers(lam: np.ndarray, z: np.ndarray, lb, ub, tol: float) -> np.ndarray:
+    """``lam`` with the multipliers of inactive bounds set to zero.
+
+    A bound is active when ``z`` lies within ``tol`` max(1, |bound|) of it on the side the
+    multiplier's sign says (CasADi's convention: negative at a lower bound).  An interior-point
+    solver leaves every multiplier tiny but nonzero; an active-set QP solver warm-started from
+    them (the next step's fast solve, from this answer's shifted multipliers) would take every
+    bound as active and spend its iterations dropping them one by one.
+    """
+    lo = (lam < 0) & (z - lb <= tol * np.maximum(1.0, np.abs(lb)))
+    hi = (lam > 0) & (ub - z <= tol * np.maximum(1.0, np.abs(ub)))
+    return np.where(lo | hi, lam, 0.0)
+
+
 class ReferenceSolver:
-    """IPOPT on the same NLP, built on first use (most fast solves never need it)."""
+    """IPOPT on the same NLP, built on first use (most fast solves never need it).
+
+    Its multipliers are returned with those of inactive bounds and rows set to zero
+    (:func:`active_multipliers`, at ``settings.check_tol``).
+    """
 
     def __init__(self, tr: Transcription, settings: MPCSettings, *, now: bool = False) -> None:
         self.tr, self.settings = tr, settings
@@ -87,9 +108,15 @@ class ReferenceSolver:
             elapsed = time.perf_counter() - t0
             stats = fn.stats()
             w = np.asarray(res["x"], dtype=float).ravel()
+            g = np.asarray(res["g"], dtype=float).ravel()
+            tol = self.settings.check_tol
             lam = (
-                np.asarray(res["lam_x"], dtype=float).ravel(),
-                np.asarray(res["lam_g"], dtype=float).ravel(),
+                active_multipliers(
+                    np.asarray(res["lam_x"], dtype=float).ravel(), w, tr.lbw, tr.ubw, tol
+                ),
+                active_multipliers(
+                    np.asarray(res["lam_g"], dtype=float).ravel(), g, tr.lbg, tr.ubg, tol
+                ),
             )
             status = str(stats.get("return_status", "unknown"))
             ok = bool(stats.get("success", False)) or status in _backends.IPOPT_OK
@@ -128,7 +155,9 @@ def build_fast(
     try:
         with backend.quiet():
             interp = backend.make(nlp, tr.structure, options)
-            buffer = _backends.NLPBuffer(interp, *bounds, objective_scale=scale)
+            buffer = _backends.NLPBuffer(
+                interp, *bounds, has_stats=backend.stats, objective_scale=scale, label="solved"
+            )
     except RuntimeError as exc:
         name = _option_error(exc)
         if name is not None:  # a typo in solver_options, not a problem the backend rejects
@@ -143,7 +172,9 @@ def build_fast(
         )
         return None
     check_fn = check_function(tr)
-    fast = FastSolver(buffer, CheckBuffer(check_fn, tr), "interpreted", scale)
+    fast = FastSolver(
+        buffer, CheckBuffer(check_fn, tr), "interpreted", scale, backend.dual_warm_start
+    )
     if not backend.generated:
         return fast
     transform = None
@@ -155,7 +186,9 @@ def build_fast(
             options=options,
             changes=settings.codegen_changes,
         )
-    loaded = _codegen.load_generated(interp, [check_fn], owner=fast, transform=transform)
+    loaded = _codegen.load_generated(
+        interp, [check_fn], owner=fast, transform=transform, flags=backend.compile_flags
+    )
     if loaded is None:
         fast.impl = "interpreted (generated code unavailable)"
         return fast

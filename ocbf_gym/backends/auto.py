@@ -1,0 +1,79 @@
+"""``"auto"``, the default backend: a rule that picks the solver from the problem's structure.
+
+=========================================================  ===================================
+the problem (decided symbolically, once, when it is built)  backend
+=========================================================  ===================================
+a convex QP (:func:`~ocbf_gym.backends.qp.qp_form`)         ``"qp-qrqp-c"``: one QP, no SQP
+linear dynamics (the gap rows are affine in w)              ``"sqp-qrqp-c"``: SQP, active set
+nonlinear dynamics                                          ``"fatrop-c"``: interior point
+=========================================================  ===================================
+
+Why.  A QP needs no SQP around its QP solver (no line search, no Hessian of the Lagrangian).
+With linear dynamics the only curvature beside the cost's is the barrier's, the SQP's QPs
+change little from one iteration (and one step) to the next, and the warm-started active-set
+solver needs a few cheap changes per QP: nothing is faster.  With nonlinear dynamics (the
+unicycle's heading enters through cos and sin) the Lagrangian Hessian and the linearised rows
+change at every iteration, and with several CBF rows per stage an active-set QP solver cycles
+between nearly degenerate active sets (each change a refactorisation), while an interior-point
+method's iteration count hardly depends on the rows.  ``benchmarks/crowd.py`` measures both
+choices on both kinds of problem.
+
+The rule depends only on the expressions (never on a task's name), so a problem always gets the
+same backend and the determinism contract of each backend carries over.  Where backends differ
+on a nonconvex problem (different local minima from the same start), choose one explicitly.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+
+from .base import Backend, OCPStructure
+from .qp import qp_form
+
+__all__ = ["BACKEND", "choose", "linear_dynamics"]
+
+#: The backend of each problem class (see the module docstring).
+FOR_QP = "qp-qrqp-c"
+FOR_LINEAR_DYNAMICS = "sqp-qrqp-c"
+FOR_NONLINEAR_DYNAMICS = "fatrop-c"
+
+
+def gap_rows(structure: OCPStructure) -> list[int]:
+    """Indices of the dynamics rows x_{k+1} - f(x_k, u_k) in g (stage k: n_x gap rows, then
+    its ng_k other rows)."""
+    rows, offset = [], 0
+    for k in range(structure.N):
+        n_gap = structure.nx[k + 1]
+        rows.extend(range(offset, offset + n_gap))
+        offset += n_gap + structure.ng[k]
+    return rows
+
+
+def linear_dynamics(nlp: dict, structure: OCPStructure) -> bool:
+    """Whether every dynamics row of ``nlp`` is affine in the decision variables."""
+    rows = gap_rows(structure)
+    if not rows:
+        return True
+    w, g = nlp["x"], nlp["g"]
+    return not ca.depends_on(ca.jacobian(g[rows], w), w)
+
+
+def choose(nlp: dict, structure: OCPStructure) -> str:
+    """The name of the backend that solves ``nlp`` (see the module docstring)."""
+    if qp_form(nlp) is not None:
+        return FOR_QP
+    if linear_dynamics(nlp, structure):
+        return FOR_LINEAR_DYNAMICS
+    return FOR_NONLINEAR_DYNAMICS
+
+
+def _no_solver(nlp: dict, structure: OCPStructure, options: dict) -> ca.Function:
+    raise RuntimeError("'auto' only names a backend (Backend.dispatch); it builds no solver")
+
+
+BACKEND = Backend(
+    name="auto",
+    description="default: qp-qrqp-c for a convex QP, sqp-qrqp-c for linear dynamics, else fatrop-c",
+    make=_no_solver,
+    dispatch=choose,
+)
