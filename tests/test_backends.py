@@ -103,12 +103,12 @@ GENERATED_SUBSET = (
 )
 
 
-def _takes(backend: str, spec, form=forms.DCBF(0.1), horizon: int = 8) -> bool:
+def _takes(backend: str, spec) -> bool:
     """Whether ``backend`` solves this problem class itself (a QP backend does not take an NLP:
     the MPC warns and uses the reference, which the QP tests cover)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        return MPC(spec, form, horizon, backend=backend).backend_impl != "unsupported"
+        return MPC(spec, forms.DCBF(0.1), 8, backend=backend).backend_impl != "unsupported"
 
 
 def _compiles(backend: str) -> bool:

@@ -36,7 +36,7 @@ import numpy as np
 
 from .base import Backend, OCPStructure, merge_options
 
-__all__ = ["QP_DEFAULTS", "QPForm", "QRQP", "QRQP_C", "qp_form"]
+__all__ = ["QP_DEFAULTS", "QRQP", "QRQP_C", "QPForm", "qp_form"]
 
 #: Options of the QP solver (qrqp).  A failed QP is not an error of the call: its point goes to
 #: the MPC's check (violation and KKT error), which accepts it only if it is the QP's optimum
