@@ -65,14 +65,17 @@ def check_function(tr: Transcription) -> ca.Function:
 
 class CheckBuffer:
     """Buffered call of a check function (interpreted or compiled): write inputs, ``eval``,
-    read ``f``, ``viol``, ``kkt`` and ``h`` (arrays reused across calls)."""
+    read ``f``, ``viol``, ``kkt`` and ``h`` (arrays reused across calls).
 
-    def __init__(self, fn: ca.Function, tr: Transcription) -> None:
+    ``inputs`` binds the four input arrays (w, p, lam_x, lam_g) to arrays of the caller's (the
+    fast solver's outputs and parameters): :meth:`eval` given those very arrays copies nothing.
+    """
+
+    def __init__(self, fn: ca.Function, tr: Transcription, inputs=None) -> None:
         self.fn = fn
-        self.w = np.zeros(tr.n_w)
-        self.p = np.zeros(tr.n_p)
-        self.lam_x = np.zeros(tr.n_w)
-        self.lam_g = np.zeros(tr.n_g)
+        if inputs is None:
+            inputs = (np.zeros(tr.n_w), np.zeros(tr.n_p), np.zeros(tr.n_w), np.zeros(tr.n_g))
+        self.w, self.p, self.lam_x, self.lam_g = inputs
         self.f = np.zeros(1)
         self.viol = np.zeros(1)
         self.kkt = np.zeros(1)
@@ -85,12 +88,14 @@ class CheckBuffer:
 
     def eval(self, w, p, lam_x, lam_g) -> None:
         """Evaluate at ``w`` with parameters ``p`` and multipliers (None: zeros)."""
-        self.w[:] = w
-        self.p[:] = p
+        if w is not self.w:
+            self.w[:] = w
+        if p is not self.p:
+            self.p[:] = p
         if lam_x is None:
             self.lam_x[:] = 0.0
             self.lam_g[:] = 0.0
-        else:
+        elif lam_x is not self.lam_x or lam_g is not self.lam_g:
             self.lam_x[:] = lam_x
             self.lam_g[:] = lam_g
         self._eval()

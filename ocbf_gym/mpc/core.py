@@ -273,14 +273,14 @@ class MPC:
             buf.lam_x0[:] = lam[0]
             buf.lam_g0[:] = lam[1]
         solver_ok, status, iterations = fast.run(w0)
-        check.eval(buf.x, p, buf.lam_x, buf.lam_g)
+        check.eval(buf.x, buf.p, buf.lam_x, buf.lam_g)
         ok = accepts(solver_ok, check, s.check_tol, s.kkt_tol)
         if not ok and lam is not None and fast.dual_warm_start:
             buf.x0[:] = w0
             buf.lam_x0[:] = 0.0
             buf.lam_g0[:] = 0.0
             solver_ok, status, iterations = fast.run(w0)
-            check.eval(buf.x, p, buf.lam_x, buf.lam_g)
+            check.eval(buf.x, buf.p, buf.lam_x, buf.lam_g)
             ok = accepts(solver_ok, check, s.check_tol, s.kkt_tol)
         if not ok:
             sol = self._solve_reference(p, w0)
@@ -295,25 +295,21 @@ class MPC:
             )
         self._backoff = 0
         elapsed = time.perf_counter() - t0
-        sol = self._solution(
-            buf.x.copy(), p, status, True, iterations, elapsed, self.backend, float(check.kkt[0])
+        lam_out = (buf.lam_x.copy(), buf.lam_g.copy())
+        kkt = float(check.kkt[0])
+        return self._solution(
+            buf.x.copy(), p, status, True, iterations, elapsed, self.backend, kkt, lam_out
         )
-        object.__setattr__(sol, "lam_x", buf.lam_x.copy())
-        object.__setattr__(sol, "lam_g", buf.lam_g.copy())
-        return sol
 
     def _solve_reference(self, p: np.ndarray, w0: np.ndarray) -> MPCSolution:
         w, lam, status, ok, iterations, elapsed = self._reference.solve(p, w0)
         self._check.eval(w, p, None, None)
-        sol = self._solution(
-            w, p, status, ok, iterations, elapsed, _backends.REFERENCE_BACKEND, float("nan")
-        )
-        object.__setattr__(sol, "lam_x", lam[0])
-        object.__setattr__(sol, "lam_g", lam[1])
-        return sol
+        ref = _backends.REFERENCE_BACKEND
+        return self._solution(w, p, status, ok, iterations, elapsed, ref, float("nan"), lam)
 
-    def _solution(self, w, p, status, solver_ok, iterations, elapsed, backend, kkt):
-        """The :class:`MPCSolution` of ``w``, from the check function's last evaluation."""
+    def _solution(self, w, p, status, solver_ok, iterations, elapsed, backend, kkt, lam):
+        """The :class:`MPCSolution` of ``w`` with multipliers ``lam`` = (lam_x, lam_g), from
+        the check function's last evaluation."""
         tr, check, N = self._tr, self._check, self.horizon
         viol, J = float(check.viol[0]), float(check.f[0])
         finite = math.isfinite(viol) and math.isfinite(J)  # NaN in w makes both NaN
@@ -327,7 +323,7 @@ class MPC:
         xs[0] = p[: tr.nx]
         xs[1:] = w[tr.idx_x]
         us = w[tr.idx_u]
-        return MPCSolution(
+        return MPCSolution.of(
             u0=us[0].copy(),
             x=xs,
             u=us,
@@ -344,6 +340,8 @@ class MPC:
             backend=backend,
             w=w,
             kkt_error=kkt,
+            lam_x=lam[0],
+            lam_g=lam[1],
         )
 
     # ------------------------------------------------------------------ pickling

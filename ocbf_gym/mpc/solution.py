@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -64,6 +65,30 @@ class MPCSolution:
     lam_x: np.ndarray | None = field(default=None, repr=False)  # bound multipliers (n_w,)
     lam_g: np.ndarray | None = field(default=None, repr=False)  # constraint multipliers
 
+    @classmethod
+    def of(cls, **fields) -> MPCSolution:
+        """The solution with ``fields`` (the others at their defaults), built without the
+        generated ``__init__``: a frozen dataclass's sets each of its 23 fields through
+        ``object.__setattr__``, which costs as much as the rest of the solve's Python, and the
+        MPC builds one solution per solve.  No field is checked or converted by ``__init__``,
+        so the result is the same object.
+
+        Raises:
+            TypeError: for a name that is not a field, or a field without default left out.
+        """
+        keys = fields.keys()
+        if not (keys <= _FIELDS and _REQUIRED <= keys):
+            unknown, missing = sorted(keys - _FIELDS), sorted(_REQUIRED - keys)
+            raise TypeError(f"MPCSolution.of: unknown fields {unknown}, missing {missing}")
+        sol = object.__new__(cls)
+        state = sol.__dict__
+        state.update(_DEFAULTS)
+        for name, factory in _FACTORIES:
+            if name not in fields:
+                state[name] = factory()
+        state.update(fields)
+        return sol
+
     def annotated(self, fallback: str | None, applied: np.ndarray) -> MPCSolution:
         """This solution with ``fallback`` and ``applied`` set by the controller that used it.
 
@@ -89,3 +114,12 @@ class MPCSolution:
     def omega(self) -> np.ndarray | None:
         """omega_k of ODCBF, (n_barriers, N), else None."""
         return self.v if self.variable == "omega" else None
+
+
+_ALL = dataclasses.fields(MPCSolution)
+_FIELDS = frozenset(f.name for f in _ALL)
+_DEFAULTS = {f.name: f.default for f in _ALL if f.default is not dataclasses.MISSING}
+_FACTORIES = tuple(
+    (f.name, f.default_factory) for f in _ALL if f.default_factory is not dataclasses.MISSING
+)
+_REQUIRED = _FIELDS - _DEFAULTS.keys() - {name for name, _ in _FACTORIES}

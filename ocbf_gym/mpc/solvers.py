@@ -172,9 +172,8 @@ def build_fast(
         )
         return None
     check_fn = check_function(tr)
-    fast = FastSolver(
-        buffer, CheckBuffer(check_fn, tr), "interpreted", scale, backend.dual_warm_start
-    )
+    check = CheckBuffer(check_fn, tr, inputs=(buffer.x, buffer.p, buffer.lam_x, buffer.lam_g))
+    fast = FastSolver(buffer, check, "interpreted", scale, backend.dual_warm_start)
     if not backend.generated:
         return fast
     transform = None
@@ -193,7 +192,9 @@ def build_fast(
         fast.impl = "interpreted (generated code unavailable)"
         return fast
     ext_solver, ext_check = loaded
-    fast.buffer = _backends.NLPBuffer(ext_solver, *bounds, has_stats=False, objective_scale=scale)
-    fast.check = CheckBuffer(ext_check, tr)
+    fast.buffer = buf = _backends.NLPBuffer(
+        ext_solver, *bounds, has_stats=False, objective_scale=scale
+    )
+    fast.check = CheckBuffer(ext_check, tr, inputs=(buf.x, buf.p, buf.lam_x, buf.lam_g))
     fast.impl = "generated"
     return fast

@@ -67,7 +67,8 @@ class WarmStart:
         tr = self.tr
         if solution.w is None or solution.w.shape != (tr.n_w,):
             raise ValueError("solution does not come from an MPC of this shape")
-        steps = check_int("steps", steps, 0)
+        if type(steps) is not int or steps != 1:  # the receding-horizon call skips the check
+            steps = check_int("steps", steps, 0)
         w = solution.w
         src, ext = self._shift_index(steps)
         out = w[src]
