@@ -10,17 +10,17 @@ forward Euler, the CLF row written at the measured state) or a linear-barrier MP
 system.  :func:`qp_form` decides it symbolically once, when the solver is built: the rule is a
 property of the expressions, never of a task's name.  The QP is
 
-    min_z 1/2 z' (s D H D) z + s (D c(p))' z
-    s.t.  lbg - g0(p) <= A(p) D z <= ubg - g0(p),   lbw / d <= z <= ubw / d,    w = D z,
+    min_z 1/2 z' H z + (H w0 + c(p))' z
+    s.t.  lbg - a(p) <= A(p) z <= ubg - a(p),   lbw - w0 <= z <= ubw - w0,    w = w0 + z,
 
-with c, A, g0 the gradient, Jacobian and rows at w = 0.  ``D = diag(d)`` scales each variable
-by the magnitude of its bounds (d_i = max(1, |finite bounds of w_i|)): the adaptive cruise's
-force is O(4000 N) beside O(1) rates and slacks, and an active-set solver that decides with
-absolute thresholds (qrqp) then stalls; in units of its range every variable is O(1).
-``s = 1 / max(1, max |D H D|)`` makes the largest curvature 1 for the same reason (as
-:meth:`ocbf_gym.mpc.transcription.Transcription.objective_scale` does for the SQP).  The
-solution, cost and multipliers are returned in the problem's own units, through the outputs of
-``nlpsol``, so the MPC's fallback chain and its check treat the QP like any other solver.
+the step from the guess w0 (the shifted plan or the cold guess), with c, A, g0 the gradient,
+Jacobian and rows at w = 0 and a = A w0 + g0 the rows at the guess: exactly the first QP of an
+SQP, whose step from a good guess is small and well scaled even where a variable itself is
+large (the adaptive cruise's optimal-decay omega sits near 2e4 with weight 1e4; solved in w
+itself qrqp loses that variable's digits).  The cost is scaled as the SQP's
+(``Backend.objective_scaling``).  The solution, cost and multipliers are returned in the
+problem's own units, through the outputs of ``nlpsol``, so the MPC's fallback chain and its
+check treat the QP like any other solver.
 
 A problem that is not a QP makes :func:`make` raise ``RuntimeError`` (the MPC then warns and
 uses the reference backend); the ``"auto"`` backend (:mod:`ocbf_gym.backends.auto`) only
@@ -36,7 +36,7 @@ import numpy as np
 
 from .base import Backend, OCPStructure, merge_options
 
-__all__ = ["QP_DEFAULTS", "QRQP", "QRQP_C", "QPForm", "qp_form"]
+__all__ = ["QP_DEFAULTS", "QRQP", "QRQP_C", "RESTARTS", "QPForm", "qp_form"]
 
 #: Options of the QP solver (qrqp).  A failed QP is not an error of the call: its point goes to
 #: the MPC's check (violation and KKT error), which accepts it only if it is the QP's optimum
@@ -49,6 +49,12 @@ QP_DEFAULTS: dict = {
     "max_iter": 100,
 }
 
+#: A QP answer violating a bound or row by more than this is solved again from itself (its
+#: point and multipliers), as an SQP's next iteration would, at most :data:`RESTARTS` times:
+#: qrqp can stop at a nearly singular active set (two rows with nearly parallel gradients at
+#: a degenerate vertex) and call it converged; from there its next start is a different one.
+RESTART_VIOLATION = 1e-9
+RESTARTS = 2
 #: Smallest eigenvalue of the (normalised) Hessian still called positive semidefinite.
 PSD_TOL = 1e-12
 
@@ -88,15 +94,14 @@ def qp_form(nlp: dict) -> QPForm | None:
     return QPForm(H_val, data)
 
 
-def _bound_scale(lb: ca.MX, ub: ca.MX) -> ca.MX:
-    """d_i = max(1, |lb_i| if finite, |ub_i| if finite), elementwise."""
-    lo = ca.if_else(lb > -ca.inf, ca.fabs(lb), 0)
-    hi = ca.if_else(ub < ca.inf, ca.fabs(ub), 0)
-    return ca.fmax(1, ca.fmax(lo, hi))
-
-
 def _make_qrqp(nlp: dict, structure: OCPStructure, options: dict) -> ca.Function:
-    """The QP of ``nlp`` as a function with the inputs and outputs of ``nlpsol``."""
+    """The QP of ``nlp`` solved by qrqp, as a function with the inputs and outputs of
+    ``nlpsol``."""
+    return _make(nlp, "qrqp", merge_options(QP_DEFAULTS, options))
+
+
+def _make(nlp: dict, plugin: str, qp_opts: dict) -> ca.Function:
+    """The QP of ``nlp`` solved by the conic ``plugin``, with ``nlpsol``'s inputs and outputs."""
     form = qp_form(nlp)
     if form is None:
         raise RuntimeError(
@@ -105,41 +110,54 @@ def _make_qrqp(nlp: dict, structure: OCPStructure, options: dict) -> ca.Function
         )
     n_w, n_p, n_g = nlp["x"].shape[0], nlp["p"].shape[0], nlp["g"].shape[0]
     H = form.H
-    A_sp = form.data.sparsity_out(0)
-    qp_opts = merge_options(QP_DEFAULTS, options)
-    solver = ca.conic("mpc_qp_solver", "qrqp", {"h": H.sparsity(), "a": A_sp}, qp_opts)
+    sp = {"h": H.sparsity(), "a": form.data.sparsity_out(0)}
+    solver = ca.conic("mpc_qp_solver", plugin, sp, qp_opts)
     x0, p = ca.MX.sym("x0", n_w), ca.MX.sym("p", n_p)
     lbx, ubx = ca.MX.sym("lbx", n_w), ca.MX.sym("ubx", n_w)
     lbg, ubg = ca.MX.sym("lbg", n_g), ca.MX.sym("ubg", n_g)
     lam_x0, lam_g0 = ca.MX.sym("lam_x0", n_w), ca.MX.sym("lam_g0", n_g)
     A, c, g0, f0 = form.data(p)
-    d = _bound_scale(lbx, ubx)
-    D = ca.diag(d)
-    Hd = ca.mtimes(ca.mtimes(D, ca.MX(H)), D)
-    peak = float(np.max(np.abs(np.asarray(ca.densify(H), dtype=float)), initial=0.0))
-    s = 1.0 / ca.fmax(1, ca.mmax(ca.fabs(Hd))) if peak > 0 else ca.MX(1.0)
-    sol = solver(
-        h=s * Hd,
-        g=s * d * c,
-        a=ca.mtimes(A, D),
-        lba=lbg - g0,
-        uba=ubg - g0,
-        lbx=lbx / d,
-        ubx=ubx / d,
-        x0=x0 / d,
-        lam_x0=s * d * lam_x0,
-        lam_a0=s * lam_g0,
-    )
-    w = d * sol["x"]
+    Hm = ca.MX(H)
+
+    def step(w0, lx, lg):
+        """qrqp in the step z = w - w0 from the guess w0, as an SQP's QP there."""
+        a = ca.mtimes(A, w0) + g0
+        sol = solver(
+            h=Hm,
+            g=ca.mtimes(Hm, w0) + c,
+            a=A,
+            lba=lbg - a,
+            uba=ubg - a,
+            lbx=lbx - w0,
+            ubx=ubx - w0,
+            x0=ca.MX.zeros(n_w),
+            lam_x0=lx,
+            lam_a0=lg,
+        )
+        return w0 + sol["x"], sol["lam_x"], sol["lam_a"]
+
+    # the QP again from its own answer while that violates a row or bound (a short-circuit
+    # branch: an answer that holds costs nothing more)
+    w_s, lx_s, lg_s = ca.MX.sym("w1", n_w), ca.MX.sym("lx1", n_w), ca.MX.sym("lg1", n_g)
+    ins = [p, lbx, ubx, lbg, ubg, w_s, lx_s, lg_s]
+    again = ca.Function("mpc_qp_again", ins, list(step(w_s, lx_s, lg_s)))
+    keep = ca.Function("mpc_qp_keep", ins, [w_s, lx_s, lg_s])
+    branch = ca.Function.conditional("mpc_qp_restart", [keep, again], keep)
+    w, lam_x, lam_a = step(x0, lam_x0, lam_g0)
+    for _ in range(RESTARTS):
+        g = ca.mtimes(A, w) + g0
+        viol = ca.mmax(ca.vertcat(lbx - w, w - ubx, lbg - g, g - ubg, ca.MX(0)))
+        w, lam_x, lam_a = branch(viol > RESTART_VIOLATION, p, lbx, ubx, lbg, ubg, w, lam_x, lam_a)
+    sol = {"lam_x": lam_x, "lam_a": lam_a}
     return ca.Function(
         "mpc_qp",
         [x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0],
         [
             w,
-            sol["cost"] / s + f0,
+            0.5 * ca.bilin(Hm, w, w) + ca.dot(c, w) + f0,
             ca.mtimes(A, w) + g0,
-            sol["lam_x"] / (s * d),
-            sol["lam_a"] / s,
+            sol["lam_x"],
+            sol["lam_a"],
             ca.MX.zeros(n_p),
         ],
         ["x0", "p", "lbx", "ubx", "lbg", "ubg", "lam_x0", "lam_g0"],
@@ -151,6 +169,7 @@ QRQP_C = Backend(
     name="qp-qrqp-c",
     description="a convex QP solved by qrqp once (no SQP), generated C code, cc -O2",
     make=_make_qrqp,
+    objective_scaling=True,
     generated=True,
     stats=False,
 )
@@ -158,5 +177,6 @@ QRQP = Backend(
     name="qp-qrqp",
     description="a convex QP solved by qrqp once (no SQP), interpreted",
     make=_make_qrqp,
+    objective_scaling=True,
     stats=False,
 )

@@ -1,0 +1,233 @@
+"""The QP backends (:mod:`ocbf_gym.backends.qp`) and the default's rule (:mod:`~.auto`).
+
+A problem that is a convex QP is solved as one QP; its answer must be the NLP path's (the SQP)
+and IPOPT's: on Fig. 8's adaptive-cruise QPs and on a linear-barrier MPC of the double
+integrator.  The rule of ``"auto"`` is checked on every problem class the package builds, and
+the QP path's answers are bit-for-bit deterministic (a second run, a pickled copy).
+"""
+
+from __future__ import annotations
+
+import pickle
+import warnings
+
+import casadi as ca
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import ocbf_gym  # noqa: F401  (registers the envs)
+from ocbf_gym import MPCController, backends, forms
+from ocbf_gym.backends import auto, qp
+from ocbf_gym.barriers import LinearBarrier
+from ocbf_gym.controllers import clf_cbf_qp as acc
+from ocbf_gym.mpc import MPC, REFERENCE_BACKEND, MPCSettings
+from ocbf_gym.spec import ControlSpec, SliceDecoder
+
+QP_BACKENDS = ("qp-qrqp", "qp-qrqp-c")
+
+
+def _acc_states(n: int = 120) -> np.ndarray:
+    """States of Fig. 8's odcbf loop from v0 = 30 m/s (IPOPT), every 10th step."""
+    env = gym.make("ocbf_gym/AdaptiveCruise-v0", v0=30)
+    ctrl = acc.make_controller(env, "odcbf")
+    obs, _ = env.reset(seed=0)
+    out = []
+    for k in range(10 * n):
+        if k % 10 == 0:
+            out.append(obs.copy())
+        obs, *_ = env.step(ctrl.predict(obs)[0])
+    return np.array(out)
+
+
+def _acc_mpc(name: str, backend: str) -> MPC:
+    env = gym.make("ocbf_gym/AdaptiveCruise-v0")
+    settings = MPCSettings(backend=backend, solver_options=acc.SOLVER_OPTIONS)
+    return acc.make_controller(env, name, settings=settings).mpc
+
+
+@pytest.mark.parametrize("name", ["cbf", "odcbf", "gocbf25"])
+def test_acc_qp_path_equals_the_nlp_path_and_ipopt(name):
+    """Each QP's answer from the QP solver equals the generated SQP's (the NLP path, where it
+    answers itself) and IPOPT's.
+
+    The QP and the SQP (which takes one QP step on a QP) both stop at an exact active-set
+    solution: forces agree to 1e-9 of the input range, every variable to 1e-7, costs to 1e-10
+    relative.  IPOPT stops at a relative optimality error of 1e-8 with its bounds relaxed by
+    1e-8: on a cost J of O(1), a variable of unit curvature (the CLF slack) is free by
+    sqrt(1e-8 J) ~ 1e-4, and the relaxation lowers IPOPT's cost by up to its multipliers times
+    the relaxed amounts (:func:`_relaxation_cost`); the force agrees to 1e-6 of its range.
+    Every answer must be the solver's own (no fallback) where IPOPT finds the QP feasible."""
+    states = _acc_states()
+    mpcs = {b: _acc_mpc(name, b) for b in (*QP_BACKENDS, "sqp-qrqp-c", REFERENCE_BACKEND)}
+    assert mpcs["qp-qrqp-c"].backend_impl == "generated"
+    system = mpcs["qp-qrqp"].spec.system
+    u_range = float(system.u_ub[0] - system.u_lb[0])
+    for obs in states:
+        inp = mpcs["qp-qrqp"].spec.decoder.decode(obs, 1)
+        for m in mpcs.values():
+            m.reset()  # independent QPs: no backoff carried from an infeasible one
+        sols = {b: m.solve(inp.x0, inp.x_ref, inp.barrier_params) for b, m in mpcs.items()}
+        nlp, ref = sols["sqp-qrqp-c"], sols[REFERENCE_BACKEND]
+        if not ref.success:
+            continue
+        for b in QP_BACKENDS:
+            s = sols[b]
+            assert s.success and s.fallback_backend is None, (b, obs, s.status)
+            if nlp.fallback_backend is not None:
+                continue  # the SQP's answer was rejected: the point is IPOPT's
+            assert abs(s.u0[0] - nlp.u0[0]) <= 1e-9 * u_range, (b, obs, s.u0, nlp.u0)
+            np.testing.assert_allclose(s.w, nlp.w, atol=1e-7, rtol=1e-9)
+            assert abs(s.cost - nlp.cost) <= 1e-10 * (1 + abs(nlp.cost)), (b, s.cost, nlp.cost)
+        for b in (*QP_BACKENDS, "sqp-qrqp-c"):
+            s = sols[b]
+            assert abs(s.u0[0] - ref.u0[0]) <= 1e-6 * u_range, (b, obs, s.u0, ref.u0)
+            np.testing.assert_allclose(s.v, ref.v, atol=1e-6, rtol=1e-6)
+            np.testing.assert_allclose(s.extra["delta"], ref.extra["delta"], atol=1e-4)
+            slack = 1e-6 * (1 + abs(ref.cost)) + _relaxation_cost(ref, mpcs[b].transcription)
+            assert abs(s.cost - ref.cost) <= slack, (b, s.cost, ref.cost)
+
+
+def _relaxation_cost(sol, tr) -> float:
+    """How much IPOPT's bound relaxation (1e-8 max(1, |bound|) per bound) can lower its cost,
+    to first order: sum over bounds and rows of |multiplier| times the relaxation."""
+    total = 0.0
+    for lam, lo, hi in ((sol.lam_x, tr.lbw, tr.ubw), (sol.lam_g, tr.lbg, tr.ubg)):
+        bound = np.where(lam < 0, lo, hi)
+        scale = np.where(np.isfinite(bound), np.maximum(1.0, np.abs(bound)), 0.0)
+        total += float(np.sum(np.abs(lam) * scale))
+    return 1e-8 * total
+
+
+def _linear_spec() -> ControlSpec:
+    """Sec. 5.1's double integrator with a wall p_x + p_y <= 1 (h = 1 - p_x - p_y)."""
+    env = gym.make("ocbf_gym/DoubleIntegrator-v0")
+    spec = env.unwrapped.control_spec()
+    return ControlSpec(
+        system=spec.system,
+        barrier=LinearBarrier([-1.0, -1.0, 0.0, 0.0], 1.0),
+        n_barriers=1,
+        cost=spec.cost,
+        decoder=SliceDecoder(n_x=4, reference_indices=(0, 1), n_barriers=1, n_params=0),
+        backup=spec.backup,
+    )
+
+
+def _linear_loop(backend: str, form, steps: int = 40):
+    spec = _linear_spec()
+    ctrl = MPCController(spec, 8, form, backend=backend)
+    x, goal = np.array([-2.0, -1.5, 0.0, 0.0]), np.array([2.0, 2.0])
+    xs, sols = [x], []
+    for _ in range(steps):
+        u, _ = ctrl.predict(np.concatenate([x, goal]))
+        sols.append(ctrl.last_solution)
+        x = spec.system.step(x, u)
+        xs.append(x)
+    return np.array(xs), sols, ctrl
+
+
+@pytest.mark.parametrize("form", [forms.DCBF(0.1), forms.GOCBF(0.5, 1e2)], ids=["dcbf", "gocbf"])
+def test_linear_barrier_mpc_is_solved_as_a_qp_with_the_nlp_answer(form):
+    """A linear system with a linear barrier is a QP: the default solves it with the QP
+    backend, and its closed loop equals the SQP's and IPOPT's (the tests' 1e-4 of Sec. 5.1).
+    Every step succeeds, most with the QP solver's own answer (qrqp can stop at a degenerate
+    vertex near the wall, where the reference answers: at most a third of the steps)."""
+    xs_ref, _, _ = _linear_loop(REFERENCE_BACKEND, form)
+    for backend in ("auto", *QP_BACKENDS, "sqp-qrqp"):
+        xs, sols, ctrl = _linear_loop(backend, form)
+        if backend == "auto":
+            assert ctrl.mpc.backend == "qp-qrqp-c"
+        assert all(s.success for s in sols), backend
+        assert sum(s.fallback_backend is not None for s in sols) <= len(sols) / 3, backend
+        assert np.max(np.abs(xs - xs_ref)) <= 1e-4, backend
+    assert np.max(xs_ref[:, 0] + xs_ref[:, 1]) <= 1.0 + 1e-6  # the wall holds
+
+
+@pytest.mark.parametrize("backend", QP_BACKENDS)
+def test_qp_path_is_deterministic_and_pickles(backend):
+    """The same inputs give the same bits: a second MPC, and a pickled copy, of the QP."""
+    a = _linear_loop(backend, forms.DCBF(0.1), steps=15)
+    b = _linear_loop(backend, forms.DCBF(0.1), steps=15)
+    np.testing.assert_array_equal(a[0], b[0])
+    mpc = a[2].mpc
+    clone = pickle.loads(pickle.dumps(mpc))
+    assert clone.backend == mpc.backend and clone.backend_impl == mpc.backend_impl
+    x0, ref = np.array([-1.0, -0.5, 0.3, 0.0]), np.array([2.0, 2.0, 0.0, 0.0])
+    s1, s2 = mpc.solve(x0, ref, None), clone.solve(x0, ref, None)
+    np.testing.assert_array_equal(s1.w, s2.w)
+    np.testing.assert_array_equal(s1.lam_g, s2.lam_g)
+
+
+def test_qp_form_rule():
+    """Affine rows and a constant PSD Hessian make a QP; anything else does not."""
+    x, p = ca.SX.sym("x", 2), ca.SX.sym("p", 2)
+
+    def nlp(f, g):
+        return {"x": x, "p": p, "f": f, "g": g}
+
+    assert qp.qp_form(nlp((x[0] - p[0]) ** 2 + x[1] ** 2, p[1] * x[0] + x[1])) is not None
+    assert qp.qp_form(nlp(x[0] ** 2, x[0] * x[1])) is None  # bilinear row
+    assert qp.qp_form(nlp(x[0] ** 4, x[0])) is None  # Hessian depends on x
+    assert qp.qp_form(nlp(p[0] * x[0] ** 2, x[0])) is None  # ... or on p
+    assert qp.qp_form(nlp(x[0] ** 2 - x[1] ** 2, x[0])) is None  # indefinite
+    assert qp.qp_form(nlp(x[0], x[0] + x[1])) is not None  # an LP is a QP with H = 0
+
+
+def test_a_qp_backend_on_an_nlp_uses_the_reference_every_step():
+    spec = gym.make("ocbf_gym/DoubleIntegrator-v0").unwrapped.control_spec()
+    with pytest.warns(RuntimeWarning, match="cannot solve this problem"):
+        mpc = MPC(spec, forms.DCBF(0.1), 4, backend="qp-qrqp")
+    assert mpc.backend_impl == "unsupported"
+    obs, _ = gym.make("ocbf_gym/DoubleIntegrator-v0").reset(seed=0)
+    inp = spec.decoder.decode(obs, 4)
+    sol = mpc.solve(inp.x0, inp.x_ref, inp.barrier_params)
+    assert sol.success and sol.backend == REFERENCE_BACKEND
+
+
+def test_auto_rule_on_the_package_problems():
+    """QP -> qp-qrqp-c, linear dynamics -> sqp-qrqp-c, nonlinear dynamics -> fatrop-c."""
+
+    def chosen(spec, form, horizon=8):
+        tr = MPC(spec, form, horizon, backend=REFERENCE_BACKEND).transcription
+        return auto.choose(tr.nlp, tr.structure)
+
+    di = gym.make("ocbf_gym/DoubleIntegrator-v0").unwrapped.control_spec()
+    crowd = gym.make("ocbf_gym/UnicycleCrowd-v0", n_agents=5).unwrapped.control_spec()
+    cruise = _acc_mpc("odcbf", REFERENCE_BACKEND).transcription
+    assert chosen(di, forms.DCBF(0.1)) == "sqp-qrqp-c"  # circle barrier: not a QP
+    assert chosen(_linear_spec(), forms.DCBF(0.1)) == "qp-qrqp-c"
+    # the aggressive OCBF's -W gamma^2 makes the cost concave: not a (convex) QP
+    assert chosen(_linear_spec(), forms.OCBF("aggressive", 1e2)) == "sqp-qrqp-c"
+    # the OCBF row (1 - gamma_k) h(x_k) is bilinear in gamma_k and x_k beyond the first stage
+    assert chosen(_linear_spec(), forms.OCBF("conservative", 1e2)) == "sqp-qrqp-c"
+    assert chosen(crowd, forms.GOCBF(0.05, 1e4)) == "fatrop-c"
+    assert auto.choose(cruise.nlp, cruise.structure) == "qp-qrqp-c"
+    assert backends.resolve("auto", cruise.nlp, cruise.structure).name == "qp-qrqp-c"
+    assert backends.resolve("ipopt", cruise.nlp, cruise.structure).name == "ipopt"
+
+
+def test_fatrop_skips_the_zero_multiplier_retry_and_pickles():
+    """FATROP ignores initial multipliers, so a rejected warm solve is not repeated from zero
+    multipliers (it would give the same point); a pickled copy gives the same bits."""
+    env = gym.make("ocbf_gym/UnicycleCrowd-v0", n_agents=10)
+    spec = env.unwrapped.control_spec()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mpc = MPC(spec, forms.GOCBF(0.05, 1e4), 8)
+    assert mpc.backend == "fatrop-c" and not mpc._fast.dual_warm_start
+    obs, _ = env.reset(seed=0)
+    inp = spec.decoder.decode(obs, 8)
+    first = mpc.solve(inp.x0, inp.x_ref, inp.barrier_params)
+    runs = []
+    real = mpc._fast.run
+    mpc._fast.run = lambda w0: runs.append(1) or (False, "planted", -1)
+    mpc.solve(inp.x0, inp.x_ref, inp.barrier_params, warm_start=first)
+    assert len(runs) == 1  # no retry from zero multipliers
+    mpc._fast.run = real
+    mpc.reset()  # forget the planted rejection's backoff
+    clone = pickle.loads(pickle.dumps(mpc))
+    a = mpc.solve(inp.x0, inp.x_ref, inp.barrier_params)
+    b = clone.solve(inp.x0, inp.x_ref, inp.barrier_params)
+    assert a.success and a.fallback_backend is None
+    np.testing.assert_array_equal(a.w, b.w)
+    np.testing.assert_array_equal(a.w, first.w)
