@@ -54,6 +54,24 @@ MAX_HORIZON = 1000
 SKIPPED = "skipped (fast backend rejected on a recent solve)"
 
 
+def _stage_blocks(tr: Transcription) -> tuple[int, slice, slice, slice] | None:
+    """(width, u slice, v slice, x slice) when w is N equal stage blocks [u_k, v_k, e_k, x_k+1]
+    (so ``w.reshape(N, width)[:, slice]`` reads them without a gather), else None."""
+    N = tr.horizon
+    width, rem = divmod(tr.n_w, N)
+    if rem:
+        return None
+    cols = np.arange(N)[:, None] * width
+    out = [width]
+    for idx in (tr.idx_u, tr.idx_v, tr.idx_x):
+        start = int(idx[0, 0]) if idx.size else 0
+        sl = slice(start, start + idx.shape[1])
+        if not np.array_equal(idx, cols + np.arange(sl.start, sl.stop)):
+            return None
+        out.append(sl)
+    return tuple(out)  # type: ignore[return-value]
+
+
 class MPC:
     """Finite-horizon optimal control with a CBF form, compiled once.
 
@@ -151,6 +169,7 @@ class MPC:
         self._backoff = 0  # solves to skip after the next rejection (doubles, <= backoff_max)
         self._skip_left = 0
         tr = self._tr
+        self._blocks = _stage_blocks(tr)
         backend = _backends.resolve(self.settings.resolved_backend, tr.nlp, tr.structure)
         self._backend_name = backend.name
         fast = None
@@ -321,14 +340,20 @@ class MPC:
         success = bool(solver_ok) and finite and viol <= self.settings.check_tol
         xs = np.empty((N + 1, tr.nx))
         xs[0] = p[: tr.nx]
-        xs[1:] = w[tr.idx_x]
-        us = w[tr.idx_u]
-        return MPCSolution.of(
+        blocks = self._blocks
+        if blocks is not None:  # stage blocks of one width: strided views, no gathers
+            W = w.reshape(N, blocks[0])
+            xs[1:] = W[:, blocks[3]]
+            us, v = W[:, blocks[1]].copy(), W[:, blocks[2]].T.copy()
+        else:
+            xs[1:] = w[tr.idx_x]
+            us, v = w[tr.idx_u], w[tr.idx_v].T.copy()
+        return MPCSolution._of(
             u0=us[0].copy(),
             x=xs,
             u=us,
             variable=self.form.variable,
-            v=w[tr.idx_v].T.copy(),
+            v=v,
             h=h,
             extra=tr.split_extra(w) if tr.ne else {},
             success=success,

@@ -66,26 +66,18 @@ class MPCSolution:
     lam_g: np.ndarray | None = field(default=None, repr=False)  # constraint multipliers
 
     @classmethod
-    def of(cls, **fields) -> MPCSolution:
-        """The solution with ``fields`` (the others at their defaults), built without the
-        generated ``__init__``: a frozen dataclass's sets each of its 23 fields through
-        ``object.__setattr__``, which costs as much as the rest of the solve's Python, and the
-        MPC builds one solution per solve.  No field is checked or converted by ``__init__``,
-        so the result is the same object.
-
-        Raises:
-            TypeError: for a name that is not a field, or a field without default left out.
-        """
-        keys = fields.keys()
-        if not (keys <= _FIELDS and _REQUIRED <= keys):
-            unknown, missing = sorted(keys - _FIELDS), sorted(_REQUIRED - keys)
-            raise TypeError(f"MPCSolution.of: unknown fields {unknown}, missing {missing}")
+    def _of(cls, **fields) -> MPCSolution:
+        """The solution with ``fields`` (every field without a default given; the others at
+        their defaults), built without the generated ``__init__``: a frozen dataclass's sets
+        each of its 23 fields through ``object.__setattr__``, which costs a good part of a fast
+        solve's Python, and the MPC builds one solution per solve.  ``__init__`` neither checks
+        nor converts a field, so the object is the same.  For the MPC's own use: the names are
+        not checked (``MPCSolution(...)`` is the public constructor)."""
         sol = object.__new__(cls)
         state = sol.__dict__
         state.update(_DEFAULTS)
         for name, factory in _FACTORIES:
-            if name not in fields:
-                state[name] = factory()
+            state[name] = factory()
         state.update(fields)
         return sol
 
@@ -117,9 +109,7 @@ class MPCSolution:
 
 
 _ALL = dataclasses.fields(MPCSolution)
-_FIELDS = frozenset(f.name for f in _ALL)
 _DEFAULTS = {f.name: f.default for f in _ALL if f.default is not dataclasses.MISSING}
 _FACTORIES = tuple(
     (f.name, f.default_factory) for f in _ALL if f.default_factory is not dataclasses.MISSING
 )
-_REQUIRED = _FIELDS - _DEFAULTS.keys() - {name for name, _ in _FACTORIES}
