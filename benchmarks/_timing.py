@@ -3,17 +3,17 @@
 from __future__ import annotations
 
 import argparse
-import datetime
-import os
 import time
 import warnings
 from collections.abc import Callable
 
 import gymnasium as gym
 import numpy as np
+from _report import Report, add_out_argument
 
 import ocbf_gym  # noqa: F401  (registers the envs)
 from ocbf_gym import MPCController, forms
+from ocbf_gym.mpc import MPCSettings
 
 #: The closed loops of the A/B benchmarks: the double integrator of Sec. 5.1 with these forms
 #: at N = 2, 8, 16, 32 (100 steps from the paper's start, no goal termination), and the crowd
@@ -49,16 +49,14 @@ def timed_episode(env, ctrl, seed: int, steps: int) -> list[float]:
     return times
 
 
-def warm_up(env, ctrl, seed: int, steps: int = 10) -> None:
-    """Run the first solves untimed until the generated solver's twin check is over, then
-    zero the MPC's counters (the checked solves cost about twice as much: timing them would
-    charge a set-up for being verified)."""
+def warm_up(env, ctrl, seed: int, steps: int = 3) -> None:
+    """A few untimed solves (the first calls touch memory the later ones reuse), then zero the
+    MPC's counters.  A generated solver is compiled when the MPC is built, so nothing else is
+    left to exclude."""
     mpc = ctrl.mpc
     obs, _ = env.reset(seed=seed)
     ctrl.reset()
     for _ in range(steps):
-        if not mpc.verifying:
-            break
         action, _ = ctrl.predict(obs)
         obs, _, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
@@ -76,8 +74,8 @@ def ab_rows(label: str, setups: dict, seeds, steps: int) -> list[str]:
         steps: most steps per loop.
 
     Returns:
-        One row per set-up: label, name, median and p95 per ``predict`` [ms], total [ms],
-        rejected fast answers (fallbacks) and solves the backoff sent straight to IPOPT.
+        One row (a list) per set-up: label, name, median and p95 per ``predict`` [ms], total
+        [ms], rejected fast answers (fallbacks) and solves the backoff sent straight to IPOPT.
     """
     times = {name: [] for name in setups}
     for env, ctrl in setups.values():
@@ -90,51 +88,53 @@ def ab_rows(label: str, setups: dict, seeds, steps: int) -> list[str]:
         t = np.asarray(times[name]) * 1e3
         m = ctrl.mpc
         impl = "" if m.backend_impl == "generated" else f" ({m.backend_impl})"
-        rows.append(
-            f"| {label} | {name}{impl} | {np.median(t):.3f} | {np.percentile(t, 95):.3f} | "
-            f"{t.sum():.0f} | {m.n_backend_fallbacks} | {m.n_backend_skips} |"
-        )
+        rows.append([
+            label, f"{name}{impl}", f"{np.median(t):.3f}", f"{np.percentile(t, 95):.3f}",
+            f"{t.sum():.0f}", m.n_backend_fallbacks, m.n_backend_skips,
+        ])  # fmt: skip
     return rows
 
 
-def default_controller(env_id: str, env_kwargs: dict, horizon: int, form):
-    """(env, controller) with the default backend, compiled before timing."""
+def sqp_controller(env_id: str, env_kwargs: dict, horizon: int, form, settings=None):
+    """(env, controller) on the generated SQP (``"sqp-qrqp-c"``, compiled when built), the
+    backend the SQP A/B benchmarks are about, with ``settings`` (an ``MPCSettings``)."""
+    settings = (settings or MPCSettings()).with_backend("sqp-qrqp-c")
     env = gym.make(env_id, **env_kwargs)
-    ctrl = MPCController.from_env(env, horizon=horizon, form=form)
-    ctrl.mpc.wait_for_codegen()
-    return env, ctrl
+    return env, MPCController.from_env(env, horizon=horizon, form=form, settings=settings)
 
 
-def ab_main(doc: str, script: str, column: str, setups: Callable, argv=None) -> int:
+def ab_main(doc: str, name: str, column: str, setups: Callable, argv=None) -> int:
     """Command line of an A/B benchmark: every closed loop of ``AB_*``, one row per set-up.
 
     Args:
-        doc: the benchmark's docstring (its first line is the ``--help`` description).
-        script: the benchmark's file name, for the printed command.
+        doc: the benchmark's docstring (its first line is the title and ``--help``).
+        name: the benchmark's name (its results file is ``docs/benchmarks/<name>.md``).
         column: header of the set-up column.
         setups: ``(env_id, env_kwargs, horizon, form) -> {name: (env, controller)}``.
     """
     ap = argparse.ArgumentParser(description=doc.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3, help="closed loops per DI case")
     ap.add_argument("--no-crowd", action="store_true", help="skip the crowd loops")
+    add_out_argument(ap, name)
     args = ap.parse_args(argv)
     warnings.simplefilter("ignore")
-    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    print(f"- date: {stamp}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}")
-    print(f"- command: `python benchmarks/{script}`\n")
-    print(f"| closed loop | {column} | median [ms] | p95 [ms] | total [ms] | rejected | skipped |")
-    print("|---|---|---|---|---|---|---|")
+    rep = Report(doc.splitlines()[0].rstrip("."), args.out)
+    rep.add(doc.split("\n\n", 1)[1].split("\nUsage")[0].strip())
     cases = []
     di = ("ocbf_gym/DoubleIntegrator-v0", {"terminate_on_goal": False})
     for horizon in AB_HORIZONS:
-        for name, form in AB_DI_FORMS:
-            cases.append((f"DI {name}, N={horizon}", *di, horizon, form, [0] * args.repeats, 100))
+        for label, form in AB_DI_FORMS:
+            cases.append((f"DI {label}, N={horizon}", *di, horizon, form, [0] * args.repeats, 100))
     if not args.no_crowd:
-        for n, name, form in AB_CROWD:
+        for n, label, form in AB_CROWD:
             crowd = ("ocbf_gym/UnicycleCrowd-v0", {"n_agents": n})
-            cases.append((f"crowd {n}, {name}, N=8", *crowd, 8, form, (0, 1, 2), 80))
+            cases.append((f"crowd {n}, {label}, N=8", *crowd, 8, form, (0, 1, 2), 80))
+    rows = []
     for label, env_id, env_kwargs, horizon, form, seeds, steps in cases:
-        for row in ab_rows(label, setups(env_id, env_kwargs, horizon, form), seeds, steps):
-            print(row, flush=True)
-    print(f"\n- load average at the end: {os.getloadavg()[0]:.1f}")
+        rows += ab_rows(label, setups(env_id, env_kwargs, horizon, form), seeds, steps)
+    rep.table(
+        ["closed loop", column, "median [ms]", "p95 [ms]", "total [ms]", "rejected", "skipped"],
+        rows,
+    )
+    rep.write()
     return 0

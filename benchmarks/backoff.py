@@ -3,26 +3,29 @@
 Closed loops where the fast backend's answers get rejected in runs: the double integrator of
 Sec. 5.1 with DCBF gamma = 0.1 at N = 16 and with the aggressive OCBF (W = 1e3) at N = 8,
 100 steps each, and the 20-agent crowd with GOCBF s0 = 0.05 (Table 1's), 4 episodes.  The same
-seeds for every set-up, run one after the other in one process.  Printed (Markdown): total
-``predict`` time, median and p95 per call, rejected fast answers and skipped solves.
+seeds for every set-up, the set-ups interleaved case by case in one process.  The default
+backend is ``"auto"`` (the generated SQP on the DI, FATROP on the crowd).  Written to
+``docs/benchmarks/backoff.md`` (``--out``): total ``predict`` time, median and p95 per call,
+rejected fast answers and skipped solves.
 
 Usage::
 
-    python benchmarks/backoff.py
+    python benchmarks/backoff.py [--out -]
 """
 
 from __future__ import annotations
 
-import datetime
-import os
+import argparse
 import warnings
 
 import gymnasium as gym
 import numpy as np
+from _report import Report, add_out_argument
 from _timing import timed_episode, warm_up
 
 import ocbf_gym  # noqa: F401
 from ocbf_gym import MPCController, forms
+from ocbf_gym.mpc import MPCSettings
 
 CASES = [
     (
@@ -62,35 +65,34 @@ SETUPS = [
 
 def run(env_id, kwargs, horizon, form, steps, seeds, backend, backoff):
     env = gym.make(env_id, **kwargs)
-    ctrl = MPCController.from_env(
-        env, horizon=horizon, form=form, backend=backend, backoff_max=backoff
-    )
-    ctrl.mpc.wait_for_codegen()  # time the compiled solver, not its one-off compile
-    warm_up(env, ctrl, seeds[0])  # nor its twin check
+    settings = MPCSettings(backend=backend, backoff_max=backoff)
+    ctrl = MPCController.from_env(env, horizon=horizon, form=form, settings=settings)
+    warm_up(env, ctrl, seeds[0])
     times = [dt for seed in seeds for dt in timed_episode(env, ctrl, seed, steps)]
     t = np.asarray(times) * 1e3
     return t, ctrl.mpc.n_backend_fallbacks, ctrl.mpc.n_backend_skips
 
 
 def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_out_argument(ap, "backoff")
+    args = ap.parse_args()
     warnings.simplefilter("ignore")
-    print(
-        f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC, "
-        f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}"
-    )
-    print("- command: `python benchmarks/backoff.py`\n")
-    print("| closed loop | set-up | total [ms] | median [ms] | p95 [ms] | rejected | skipped |")
-    print("|---|---|---|---|---|---|---|")
+    rep = Report(__doc__.splitlines()[0].rstrip("."), args.out)
+    rep.add(__doc__.split("\n\n", 1)[1].split("\nUsage")[0].strip())
+    rows = []
     for label, env_id, kwargs, horizon, form, steps, seeds in CASES:
         for name, backend, backoff in SETUPS:
             t, rejected, skipped = run(
                 env_id, kwargs, horizon, form, steps, seeds, backend, backoff
             )
-            print(
-                f"| {label} | {name} | {t.sum():.0f} | {np.median(t):.3f} | "
-                f"{np.percentile(t, 95):.2f} | {rejected} | {skipped} |",
-                flush=True,
-            )
+            rows.append([label, name, f"{t.sum():.0f}", f"{np.median(t):.3f}",
+                         f"{np.percentile(t, 95):.2f}", rejected, skipped])  # fmt: skip
+    rep.table(
+        ["closed loop", "set-up", "total [ms]", "median [ms]", "p95 [ms]", "rejected", "skipped"],
+        rows,
+    )
+    rep.write()
     return 0
 
 

@@ -3,6 +3,7 @@
     python benchmarks/feasibility_map.py                 # process pool, 2 workers, then 1 process
     python benchmarks/feasibility_map.py --jobs 2 --no-serial
     python benchmarks/feasibility_map.py --n 5           # the quick grid
+    python benchmarks/feasibility_map.py --out -         # print only
     python benchmarks/feasibility_map.py --also-backend ipopt   # + IPOPT, single process
 
 Reports, per run: the wall time, the number of MPC solves, the mean solver time per solve (the
@@ -15,12 +16,10 @@ invocation, not with numbers from another time.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import resource
-import time
 
 import numpy as np
+from _report import Report, add_out_argument
 
 from ocbf_gym.experiments import feasibility as fig7
 from ocbf_gym.mpc import DEFAULT_BACKEND
@@ -63,43 +62,36 @@ def main() -> None:
         default=None,
         help="also time this MPC backend in a single process (e.g. ipopt), side by side",
     )
+    add_out_argument(ap, "feasibility_map")
     args = ap.parse_args()
-    print(
-        f"# feasibility_map benchmark, {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
-        f"{platform.machine()}, {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}, "
-        f"Python {platform.python_version()}"
-    )
+    rep = Report("Fig. 7 feasibility maps: wall and CPU time", args.out)
     runs = [_run(args.n, args.jobs)]
     if not args.no_serial and args.jobs != 1:
         runs.append(_run(args.n, 1))
     if args.also_backend:
         runs.append(_run(args.n, 1, args.also_backend))
-    print(
-        "| backend | workers | maps | MPC solves | phase-1 solves | wall [s] | solver ms/solve "
-        "| wall ms/solve | CPU [s] |"
-    )
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for r in runs:
-        print(
-            f"| {r['backend']} | {r['jobs']} | {r['maps']} | {r['solves']} | {r['phase1']} | "
-            f"{r['wall']:.1f} | "
-            f"{r['solver_ms']:.2f} | {r['wall_ms_per_solve']:.2f} | {r['cpu']:.1f} |"
-        )
-    if len(runs) >= 2:
+    rows = [
+        [r["backend"], r["jobs"], r["maps"], r["solves"], r["phase1"], f"{r['wall']:.1f}",
+         f"{r['solver_ms']:.2f}", f"{r['wall_ms_per_solve']:.2f}", f"{r['cpu']:.1f}"]
+        for r in runs
+    ]  # fmt: skip
+    rep.table(["backend", "workers", "maps", "MPC solves", "phase-1 solves", "wall [s]",
+               "solver ms/solve", "wall ms/solve", "CPU [s]"], rows)  # fmt: skip
+    if len(runs) >= 2 and runs[1]["jobs"] == 1 and runs[1]["backend"] == runs[0]["backend"]:
         same = runs[0]["feasible"] == runs[1]["feasible"]
-        print(f"\npool speed-up {runs[1]['wall'] / runs[0]['wall']:.2f}x; identical maps: {same}")
+        rep.add(f"pool speed-up {runs[1]['wall'] / runs[0]['wall']:.2f}x; identical maps: {same}")
     if args.also_backend:
-        ref = runs[-1]
+        ref, own = runs[-1], runs[-2]
         diff = {
             k: (v, ref["feasible"][k])
-            for k, v in runs[0]["feasible"].items()
+            for k, v in own["feasible"].items()
             if v != ref["feasible"][k]
         }
-        print(
-            f"{ref['backend']} / default CPU ratio {ref['cpu'] / runs[-2]['cpu']:.2f}x; "
-            f"feasible counts that differ (default, {ref['backend']}): {diff or 'none'}"
+        rep.add(
+            f"{ref['backend']} / default CPU ratio {ref['cpu'] / own['cpu']:.2f}x; feasible "
+            f"counts that differ (default, {ref['backend']}): {diff or 'none'}"
         )
-    print(f"load after: {os.getloadavg()[0]:.1f}")
+    rep.write()
 
 
 if __name__ == "__main__":

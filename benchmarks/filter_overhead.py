@@ -7,23 +7,20 @@ process being descheduled, which the CPU time leaves out.  The proposed actions 
 one of two seeded policies: ``random`` (uniform in the action box) and ``adversarial`` (full
 acceleration at the obstacle, so the filter is active most of the time).
 
-Run:  python benchmarks/filter_overhead.py [--episodes 10] [--out results/filter_overhead]
+Run:  python benchmarks/filter_overhead.py [--episodes 10] [--out -]
       python benchmarks/filter_overhead.py --classify-failures --episodes 20
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import time
-from datetime import datetime, timezone
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+from _report import Report, add_out_argument
 
-import ocbf_gym
+import ocbf_gym  # noqa: F401
 from ocbf_gym import forms
 from ocbf_gym.mpc import DEFAULT_BACKEND
 from ocbf_gym.wrappers import SafetyFilter
@@ -97,9 +94,8 @@ def classify_failures(episodes: int, backend: str | None) -> dict[str, dict[str,
     |x_i| <= 5 (Eq. 7c), not because of the CBF constraint.  Proposed actions: Gaussian with
     mean 0.3 and std 1 per input (a drifting random policy that reaches the walls).
     """
-    from ocbf_gym.safety import SafetyFilterController
-
-    from ocbf_gym.controllers import spec_of
+    from ocbf_gym.controllers.safety_filter import SafetyFilterController
+    from ocbf_gym.spec import spec_of
 
     env = gym.make(ENV_ID, start_noise=0.5)
     spec = spec_of(env)
@@ -134,7 +130,7 @@ def classify_failures(episodes: int, backend: str | None) -> dict[str, dict[str,
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=10)
-    parser.add_argument("--out", default="results/filter_overhead")
+    add_out_argument(parser, "filter_overhead")
     parser.add_argument("--backend", default=None, help="MPC backend (default: the MPC's)")
     parser.add_argument(
         "--classify-failures", action="store_true", help="only classify failed solves (box/CBF)"
@@ -145,38 +141,29 @@ def main(argv: list[str] | None = None) -> int:
         for name, counts in classify_failures(args.episodes, backend).items():
             print(f"{name}: {counts}")
         return 0
+    rep = Report("Safety-filter overhead per env step", args.out)
+    rep.add(
+        f"{ENV_ID} {ENV_KW}, backend `{backend}`, {args.episodes} episodes per policy, the "
+        "set-ups interleaved episode by episode.  Overhead: the median step time minus the "
+        "unfiltered env's."
+    )
     res = measure(args.episodes, backend)
-    meta = {
-        "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-        "machine": f"{platform.processor() or platform.machine()}, {platform.python_version()}",
-        "backend": backend,
-        "ocbf_gym": ocbf_gym.__version__,
-        "episodes": args.episodes,
-        "env_kwargs": ENV_KW,
-    }
-    lines = [
-        f"Filter overhead per env step, {ENV_ID} {ENV_KW}, backend {backend}, "
-        f"{args.episodes} episodes per policy, {meta['date']}",
-        "",
-        "| policy | filter | steps | step median [ms] | step p95 [ms] | overhead (median) [ms] "
-        "| CPU median [ms] | CPU p95 [ms] | intervention rate |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
-    for policy, rows in res.items():
-        for name, r in rows.items():
-            lines.append(
-                f"| {policy} | {name} | {r['steps']} | {r['median_ms']:.3f} | {r['p95_ms']:.3f} "
-                f"| {r['overhead_median_ms']:.3f} | {r['cpu_median_ms']:.3f} | "
-                f"{r['cpu_p95_ms']:.3f} | {r['intervention_rate']:.2f} |"
-            )
-    text = "\n".join(lines)
-    print(text)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    stem = f"filter_overhead_{backend}"
-    (out / f"{stem}.json").write_text(json.dumps({"meta": meta, "results": res}, indent=1))
-    (out / f"{stem}.md").write_text(text + "\n")
-    print(f"wrote {out / stem}.md")
+    rows = [
+        [policy, name, r["steps"], f"{r['median_ms']:.3f}", f"{r['p95_ms']:.3f}",
+         f"{r['overhead_median_ms']:.3f}", f"{r['cpu_median_ms']:.3f}", f"{r['cpu_p95_ms']:.3f}",
+         f"{r['intervention_rate']:.2f}"]
+        for policy, table in res.items()
+        for name, r in table.items()
+    ]  # fmt: skip
+    rep.table(
+        ["policy", "filter", "steps", "step median [ms]", "step p95 [ms]",
+         "overhead (median) [ms]", "CPU median [ms]", "CPU p95 [ms]", "intervention rate"],
+        rows,
+    )  # fmt: skip
+    over = res["random"]["dcbf N=1 (CBF-QP)"]["overhead_median_ms"]
+    rep.target("one-step filter overhead per env.step (median, random proposals)", over, 0.05,
+               unit=" ms", lower=True)  # fmt: skip
+    rep.write()
     return 0
 
 

@@ -1,6 +1,6 @@
 """Per-solve time of every CBF form at N = 8 on the Sec. 5.1 closed loop (issue 2's table).
 
-    python benchmarks/forms_n8.py [--backend NAME] [--repeats 3]
+    python benchmarks/forms_n8.py [--backend NAME] [--repeats 3] [--out -]
 
 Each form runs the paper's 100-step closed loop ``repeats`` times, interleaved form by form so
 that machine noise hits every form alike; the time is that of ``MPCController.predict`` as a
@@ -10,11 +10,11 @@ user calls it (Python overhead included) and, separately, the solver's own wall 
 from __future__ import annotations
 
 import argparse
-import platform
 import time
 
 import gymnasium as gym
 import numpy as np
+from _report import Report, add_out_argument
 
 import ocbf_gym  # noqa: F401
 from ocbf_gym import MPCController, forms
@@ -53,6 +53,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--backend", default=None)
     ap.add_argument("--repeats", type=int, default=3)
+    add_out_argument(ap, "forms_n8")
     args = ap.parse_args()
     env = gym.make("ocbf_gym/DoubleIntegrator-v0")
     ctrls = {k: MPCController.from_env(env, 8, f, backend=args.backend) for k, f in FORMS.items()}
@@ -62,17 +63,20 @@ def main() -> None:
             w, s, f = closed_loop(c)
             data[k] = (data[k][0] + w, data[k][1] + s, data[k][2] + f)
     backend = args.backend or DEFAULT_BACKEND
-    print(
-        f"# backend {backend}; {platform.processor() or platform.machine()}, "
-        f"{time.strftime('%Y-%m-%d')}; {args.repeats} x 100-step closed loops, N = 8"
+    rep = Report("Per-solve time of every CBF form at N = 8 (Sec. 5.1 closed loop)", args.out)
+    rep.add(
+        f"Backend `{backend}`; {args.repeats} x 100-step closed loops per form, interleaved form "
+        "by form."
     )
-    print("| form | predict median [ms] | predict p95 [ms] | solver median [ms] | failed |")
-    print("|---|---|---|---|---|")
+    rows = []
     for k, (w, s, f) in data.items():
         w, s = 1e3 * np.array(w), 1e3 * np.array(s)
-        print(
-            f"| {k} | {np.median(w):.3f} | {np.percentile(w, 95):.3f} | {np.median(s):.3f} | {f} |"
-        )
+        impl = f"{ctrls[k].mpc.backend} ({ctrls[k].mpc.backend_impl})"
+        rows.append([k, impl, f"{np.median(w):.3f}", f"{np.percentile(w, 95):.3f}",
+                     f"{np.median(s):.3f}", f])  # fmt: skip
+    rep.table(["form", "backend", "predict median [ms]", "predict p95 [ms]",
+               "solver median [ms]", "failed"], rows)  # fmt: skip
+    rep.write()
 
 
 if __name__ == "__main__":

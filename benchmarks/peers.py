@@ -87,20 +87,20 @@ class DoMPC:
         mpc.set_nl_cons("dcbf", (1 - gamma) * h(x) - h(sys_.step_expr(x, u)), ub=0)
         with _quiet():
             mpc.setup()
-        self.mpc, self.n_x = mpc, sys_.n_x
+        self._dompc, self.n_x = mpc, sys_.n_x
         self._started = False
 
     def reset(self) -> None:
-        self.mpc.reset_history()
+        self._dompc.reset_history()
         self._started = False
 
     def predict(self, obs, state=None, episode_start=None, deterministic=True):
         x0 = np.asarray(obs[: self.n_x], dtype=float).reshape(-1, 1)
         if not self._started:
-            self.mpc.x0 = x0
-            self.mpc.set_initial_guess()
+            self._dompc.x0 = x0
+            self._dompc.set_initial_guess()
             self._started = True
-        u = self.mpc.make_step(x0)
+        u = self._dompc.make_step(x0)
         return np.asarray(u, dtype=np.float32).ravel(), state
 
 

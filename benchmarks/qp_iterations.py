@@ -3,15 +3,15 @@
 Diagnostic for issue 3 (the DCBF p95).  Drives the Sec. 5.1 closed loop (DI, N = 8, the
 paper's start, 100 steps) with the interpreted ``"sqp-qrqp"`` backend, records what every
 solve was given (parameters, primal guess, shifted multipliers), then replays each solve with
-a Python copy of CasADi's ``sqpmethod`` as configured by ``ocbf_gym.backends.SQP_DEFAULTS``
+a Python copy of CasADi's ``sqpmethod`` as configured by ``ocbf_gym.backends.sqp.SQP_DEFAULTS``
 (exact Hessian, l1-merit Armijo line search: 3 trials, factor 0.8, c1 = 1e-4; duals blended
 ``lam = (1 - t) lam + t lam_QP``) around CasADi's own ``qrqp``, and prints the QP iteration
 count of every SQP iteration for the steps that need more than ``--min`` QP iterations in all.
 A step's solve time is close to proportional to that total (~20 us per qrqp iteration here).
 
 ``--first-hessian`` builds the first QP of each solve without the inequality multipliers, as
-the generated ``"sqp-qrqp-c"`` does (``ocbf_gym.sqp_source``).  ``--warm-start last`` starts
-every QP after the first from the previous QP's multipliers instead of the blended ones (the
+the generated ``"sqp-qrqp-c"`` does (``ocbf_gym.backends.sqp_source``).  ``--warm-start last``
+starts every QP after the first from the previous QP's multipliers instead of the blended ones (the
 blend marks the union of two active sets as active, which makes qrqp start from a singular KKT
 matrix); ``--log STEP,ITER`` prints qrqp's own iteration log of one QP (its "Enforced ... /
 Dropped ... for regularity" notes show the cycling).
@@ -32,17 +32,18 @@ import warnings
 import casadi as ca
 import gymnasium as gym
 import numpy as np
+from _report import Report, add_out_argument
 
 import ocbf_gym  # noqa: F401
 from ocbf_gym import MPCController, forms
-from ocbf_gym.backends import SQP_DEFAULTS
+from ocbf_gym.backends.sqp import SQP_DEFAULTS
 
 FORMS = {
     "dcbf": forms.DCBF(0.1),
     "ocbf": forms.OCBF("conservative", 1e3),
     "gocbf": forms.GOCBF(1.0, 1e2),
 }
-QRQP_MAX_ITER = 25  # as in ocbf_gym.backends.make_solver
+QRQP_MAX_ITER = 25  # as in ocbf_gym.backends.sqp
 
 
 def record(form, steps: int):
@@ -72,9 +73,10 @@ class Replica:
     def __init__(
         self, mpc, warm_start: str, scaled: bool = True, first_hessian: bool = False
     ) -> None:
-        nlp = mpc._nlp
-        # the objective scaling of the qrqp backends (ocbf_gym.mpc._objective_scale)
-        self.scale = mpc._fast.objective_scale if scaled else 1.0
+        tr = mpc.transcription
+        nlp = tr.nlp
+        # the objective scaling of the qrqp backends (Transcription.objective_scale)
+        self.scale = mpc.objective_scale if scaled else 1.0
         x, p, f, g = nlp["x"], nlp["p"], self.scale * nlp["f"], nlp["g"]
         self.nx, ng = x.shape[0], g.shape[0]
         lam_g = ca.SX.sym("lam_g", ng)
@@ -86,13 +88,13 @@ class Replica:
         opts = {"print_header": False, "error_on_fail": False, "max_iter": QRQP_MAX_ITER}
         self.qp = ca.conic("qp", "qrqp", qp, {**opts, "print_iter": False})
         self.qp_log = ca.conic("qp_log", "qrqp", qp, {**opts, "print_iter": True})
-        self.lbz = np.concatenate([mpc._lbw, mpc._lbg])
-        self.ubz = np.concatenate([mpc._ubw, mpc._ubg])
+        self.lbz = np.concatenate([tr.lbw, tr.lbg])
+        self.ubz = np.concatenate([tr.ubw, tr.ubg])
         self.warm_start = warm_start
-        # the first QP without the inequality multipliers (ocbf_gym.sqp_source)
+        # the first QP without the inequality multipliers (ocbf_gym.backends.sqp_source)
         self.hess_mask = np.ones(ng)
         if first_hessian:
-            self.hess_mask = (mpc._lbg == mpc._ubg).astype(float)
+            self.hess_mask = (tr.lbg == tr.ubg).astype(float)
         self.tol = (SQP_DEFAULTS["tol_pr"], SQP_DEFAULTS["tol_du"] * self.scale)
         self.max_iter = SQP_DEFAULTS["max_iter"]
 
@@ -166,7 +168,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--min", type=int, default=15, help="print steps with more QP iterations")
     ap.add_argument("--log", default=None, help="STEP,ITER: print qrqp's log of that QP")
+    add_out_argument(ap, "qp_iterations")
     args = ap.parse_args(argv)
+    rep = Report("QP iterations per SQP iteration (DI closed loop, N = 8)", args.out)
     log = tuple(int(v) for v in args.log.split(",")) if args.log else None
     warnings.simplefilter("ignore")
     mpc, inputs = record(FORMS[args.form], args.steps)
@@ -174,20 +178,23 @@ def main(argv: list[str] | None = None) -> int:
         mpc, args.warm_start, scaled=not args.unscaled, first_hessian=args.first_hessian
     )
     total, failed, solves = 0, 0, 0
-    print(
-        f"{args.form}, objective scale {replica.scale:g}, warm start of the QPs: {args.warm_start}"
-    )
-    print("step  converged  QP iterations per SQP iteration")
+    lines = [
+        f"{args.form}, objective scale {replica.scale:g}, warm start of the QPs: "
+        f"{args.warm_start}, first Hessian without inequality multipliers: {args.first_hessian}",
+        "step  converged  QP iterations per SQP iteration",
+    ]
     for step, (p, w0, lam0) in enumerate(inputs):
         ok, counts = replica.solve(p, w0, lam0, log[1] if log and log[0] == step else None)
         total += sum(counts)
         solves += 1
         failed += not ok
         if sum(counts) > args.min:
-            print(f"{step:4d}  {ok!s:9s}  {counts}")
+            lines.append(f"{step:4d}  {ok!s:9s}  {counts}")
         if log and log[0] == step:
             break
-    print(f"total QP iterations {total} over {solves} solves, {failed} not converged")
+    lines.append(f"total QP iterations {total} over {solves} solves, {failed} not converged")
+    rep.add("```\n" + "\n".join(lines) + "\n```")
+    rep.write()
     return 0
 
 

@@ -4,37 +4,37 @@ Every method drives its own copy of the same closed loop (``DoubleIntegrator-v0`
 no goal termination, the paper's start, 100 steps, warm-started); the methods are
 **interleaved step by step in one process**, so a load change on the (shared) machine hits all
 of them alike.  The time is that of ``predict(obs)`` as a user calls it (Python overhead
-included).  The baseline is :class:`ocbf_gym.baseline.OptiBaseline` (``casadi.Opti`` + IPOPT at
-default options, primal warm start).
+included).  The baseline is :class:`baseline.OptiBaseline` (``casadi.Opti`` + IPOPT at default
+options, primal warm start); do-mpc's MPC of the same problem (:class:`peers.DoMPC`) runs beside
+it when do-mpc is installed.
 
-Printed (Markdown): per form and method the median / p95 / max time [ms], the ratio of the
-baseline's median to the method's, mean / max solver iterations, failed solves, fallbacks to
-IPOPT (rejected fast answers; "+k skipped": solves the MPC's backoff sent straight to IPOPT
-after them), and the largest deviation of the closed-loop states from the baseline's; then a horizon
-sweep N in {2, 4, 8, 16, 32}; then, if ``UnicycleCrowd-v0`` exists, the crowd MPC with 20 and
-50 agents.
+Written to ``docs/benchmarks/solve_time.md`` (``--out``): per form and method the median / p95 /
+max time [ms], the ratio of the baseline's median to the method's, mean / max solver
+iterations, failed solves, fallbacks to IPOPT (rejected fast answers; "+k skipped": solves the
+MPC's backoff sent straight to IPOPT after them), and the largest deviation of the closed-loop
+states from the baseline's; then a horizon sweep N in {2, 4, 8, 16, 32}.  The crowd MPC is
+``benchmarks/crowd.py``'s.
 
 Usage::
 
     python benchmarks/solve_time.py                 # everything (a few minutes)
     python benchmarks/solve_time.py --quick         # 1 repeat, short sweeps
-    python benchmarks/solve_time.py --backends sqp-qrqp-c,ipopt --repeats 5
+    python benchmarks/solve_time.py --backends sqp-qrqp-c,ipopt --repeats 5 --out -
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
-import os
-import platform
 import sys
 import time
 import warnings
 
 import gymnasium as gym
 import numpy as np
+from _report import Report, add_out_argument
 from _timing import warm_up
 from baseline import OptiBaseline
+from peers import DoMPC, available
 
 import ocbf_gym  # noqa: F401
 from ocbf_gym import MPCController, forms
@@ -48,17 +48,6 @@ FORMS = {
 ENV_ID = "ocbf_gym/DoubleIntegrator-v0"
 
 
-_REPORT: list[str] = []  # path of the --out file, if any
-
-
-def emit(text: str) -> None:
-    """Print a block of the report (and append it to the --out file)."""
-    print(text, flush=True)
-    if _REPORT:
-        with open(_REPORT[0], "a") as fh:
-            fh.write(text + "\n")
-
-
 class _Run:
     """One method's closed loop: its env, controller, and what it measured."""
 
@@ -68,11 +57,8 @@ class _Run:
         self.ctrl = make_ctrl(self.env)
         mpc = getattr(self.ctrl, "mpc", None)
         if mpc is not None:
-            # "-c" backends: time the compiled solver (its one-off compile is not a solve)
-            mpc.wait_for_codegen()
-            warm_up(self.env, self.ctrl, seed)  # the generated solver's twin check, untimed
-            if mpc.backend_impl != "interpreted":
-                self.name = f"{name} ({mpc.backend_impl})"
+            warm_up(self.env, self.ctrl, seed)  # a few untimed first solves
+            self.name = f"{name} ({mpc.backend}, {mpc.backend_impl})"
         self.seed = seed
         self.times: list[float] = []
         self.iters: list[int] = []
@@ -97,6 +83,8 @@ class _Run:
         if isinstance(self.ctrl, OptiBaseline):
             self.iters.append(self.ctrl.last_iterations)
             self.failures += not self.ctrl.last_success
+        elif not hasattr(self.ctrl, "last_solution"):  # a peer (do-mpc)
+            self.iters.append(-1)
         else:
             sol = self.ctrl.last_solution
             self.iters.append(sol.iterations)
@@ -135,17 +123,6 @@ class _Probe:
         self.times.append(time.perf_counter() - t0)
 
 
-def _cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def _state_of(env, obs) -> np.ndarray:
     state = getattr(env.unwrapped, "state", None)
     return np.array(state if isinstance(state, np.ndarray) else obs, dtype=float)
@@ -154,6 +131,8 @@ def _state_of(env, obs) -> np.ndarray:
 def _controller(backend: str, horizon: int, form):
     if backend == "baseline":
         return lambda env: OptiBaseline.from_env(env, horizon=horizon, form=form)
+    if backend == "do-mpc":
+        return lambda env: DoMPC(env, horizon=horizon, gamma=form.gamma)
     return lambda env: MPCController.from_env(env, horizon=horizon, form=form, backend=backend)
 
 
@@ -205,145 +184,105 @@ def _fallbacks(run) -> str:
     return f"{run.fallbacks}" + (f" (+{run.skips} skipped)" if run.skips else "")
 
 
-def _table(runs: list[_Run], header: str) -> list[str]:
+def _table(runs: list[_Run]) -> tuple[list[list], dict]:
     base = next((r for r in runs if r.name == "baseline"), None)
     base_med = float(np.median(base.times)) if base else float("nan")
-    lines = [
-        f"| {header} | method | median [ms] | p95 [ms] | max [ms] | baseline / method | "
-        "iterations mean / max | failed | fallbacks | max dev. from baseline |",
-        "|---|---|---|---|---|---|---|---|---|---|",
-    ]
+    rows, summary = [], {}
     for r in runs:
         t = np.asarray(r.times) * 1e3
         med = float(np.median(t))
         it = np.asarray(r.iters)
-        it_txt = f"{it.mean():.2f} / {it.max()}" if (it >= 0).all() else "n/a (generated)"
+        it_txt = f"{it.mean():.2f} / {it.max()}" if (it >= 0).all() else "n/a"
+        dev = float("nan")
         if base is not None and r.states:
             n = min(len(base.states), len(r.states))
             dev = float(np.max(np.abs(np.asarray(r.states[:n]) - np.asarray(base.states[:n]))))
-            dev_txt = f"{dev:.1e}"
-        else:
-            dev_txt = "-"
-        lines.append(
-            f"| | {r.name} | {med:.3f} | {np.percentile(t, 95):.3f} | {t.max():.2f} | "
-            f"{base_med * 1e3 / med:.1f}x | {it_txt} | {r.failures} | {_fallbacks(r)} | {dev_txt} |"
-        )
-    return lines
+        summary[r.name] = {"median": med, "p95": float(np.percentile(t, 95)), "dev": dev}
+        rows.append([
+            r.name, f"{med:.3f}", f"{np.percentile(t, 95):.3f}", f"{t.max():.2f}",
+            f"{base_med * 1e3 / med:.1f}x", it_txt, r.failures, _fallbacks(r),
+            "-" if np.isnan(dev) else f"{dev:.1e}",
+        ])  # fmt: skip
+    return rows, summary
+
+
+HEADER = ["method", "median [ms]", "p95 [ms]", "max [ms]", "baseline / method",
+          "iterations mean / max", "failed", "fallbacks", "max dev. from baseline"]  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument(
         "--backends",
-        default=",".join(BACKENDS),
-        help="comma-separated MPC backends to time next to the baseline",
+        default="auto,ipopt,sqp-qrqp,fatrop-c",
+        help=f"comma-separated MPC backends to time next to the baseline, of {BACKENDS}",
     )
     ap.add_argument("--repeats", type=int, default=3, help="closed loops per method and form")
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--quick", action="store_true", help="1 repeat, short sweeps")
-    ap.add_argument("--no-sweep", action="store_true", help="skip the horizon and crowd sweeps")
+    ap.add_argument("--no-sweep", action="store_true", help="skip the horizon sweep")
     ap.add_argument(
         "--interleave",
         choices=("loop", "step"),
         default="loop",
         help="alternate the methods loop by loop (default) or step by step",
     )
-    ap.add_argument(
-        "--out", default=None, help="also write the report here (qpOASES prints a banner to stdout)"
-    )
+    add_out_argument(ap, "solve_time")
     args = ap.parse_args(argv)
     backends = [b.strip() for b in args.backends.split(",") if b.strip()]
     for b in backends:
         if b not in BACKENDS:
             ap.error(f"unknown backend {b!r}; expected one of {BACKENDS}")
     repeats = 1 if args.quick else args.repeats
-    methods = ["baseline", *backends]
-    if args.out:
-        open(args.out, "w").close()
-        _REPORT[:] = [args.out]
-
-    out = [
-        "# Solve time per `predict` call",
-        "",
-        f"- date: {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC",
-        f"- machine: {_cpu_name()}, {os.cpu_count()} cores, Python {platform.python_version()}, "
-        f"load average {os.getloadavg()[0]:.1f} at start",
-        f"- command: `python benchmarks/solve_time.py {' '.join(argv or sys.argv[1:])}`",
-        f"- default backend: `{DEFAULT_BACKEND}`",
-        f"- closed loops: {ENV_ID}, N = 8, {args.steps} steps, {repeats} repeat(s), "
-        f"methods interleaved {args.interleave} by {args.interleave}",
-        "",
-    ]
-    emit("\n".join(out))
+    peers = ["do-mpc"] if available("do_mpc") else []
+    methods = ["baseline", *peers, *backends]
+    rep = Report("Solve time per `predict` call (DI, Sec. 5.1)", args.out)
+    rep.add(
+        f"Closed loops: {ENV_ID}, N = 8, {args.steps} steps, {repeats} repeat(s), methods "
+        f"interleaved {args.interleave} by {args.interleave}; default backend "
+        f"`{DEFAULT_BACKEND}`." + ("" if peers else "  (do-mpc not installed: skipped.)")
+    )
     for label, form in FORMS.items():
+        # do-mpc is given the DCBF row (peers.DoMPC); the other forms run without it
+        here = methods if isinstance(form, forms.DCBF) else [m for m in methods if m not in peers]
         runs = run_interleaved(
-            methods, form, 8, args.steps, repeats, probe=True, interleave=args.interleave
+            here, form, 8, args.steps, repeats, probe=True, interleave=args.interleave
         )
-        lines = [*_table(runs, label), ""]
-        emit("\n".join(lines))
+        rows, summary = _table(runs)
+        rep.add(f"## {label}")
+        rep.table(HEADER, rows)
+        if label == "DCBF gamma=0.1":
+            default = next(v for k, v in summary.items() if k.startswith(f"{DEFAULT_BACKEND} "))
+            base = summary["baseline"]
+            rep.target("DI predict median", default["median"], 0.10, unit=" ms", lower=True)
+            rep.target("DI predict p95", default["p95"], 0.35, unit=" ms", lower=True)
+            rep.target("DI: Opti + IPOPT / default (median)", base["median"] / default["median"],
+                       40)  # fmt: skip
+            if "do-mpc" in summary:
+                rep.target("DI: do-mpc / default (median)",
+                           summary["do-mpc"]["median"] / default["median"], 50)  # fmt: skip
+            rep.target("DI: deviation from the baseline", default["dev"], 1e-4, unit="",
+                       lower=True)  # fmt: skip
 
     if not args.no_sweep:
-        keep = ("ipopt", DEFAULT_BACKEND, "sqp-qrqp-c", "sqp-qrqp")
-        sweep = ["baseline", *[b for b in keep if b in backends]]
-        sweep = list(dict.fromkeys(sweep))
-        emit("## Horizon sweep (DCBF gamma = 0.1, OCBF conservative W = 1e3)\n")
+        keep = ("ipopt", DEFAULT_BACKEND, "sqp-qrqp")
+        sweep = list(dict.fromkeys(["baseline", *[b for b in keep if b in backends]]))
+        rep.add("## Horizon sweep (DCBF gamma = 0.1, OCBF conservative W = 1e3)")
         for label in ("DCBF gamma=0.1", "OCBF conservative W=1e3"):
-            lines = [
-                f"| {label}: N | method | median [ms] | p95 [ms] | baseline / method | "
-                "failed | fallbacks |",
-                "|---|---|---|---|---|---|---|",
-            ]
+            rows = []
             for N in (2, 4, 8, 16, 32):
-                runs = run_interleaved(
-                    sweep,
-                    FORMS[label],
-                    N,
-                    40 if args.quick else 100,
-                    1,
-                    interleave=args.interleave,
-                )
+                steps = 40 if args.quick else 100
+                runs = run_interleaved(sweep, FORMS[label], N, steps, 1, interleave=args.interleave)
                 base_med = float(np.median(runs[0].times))
                 for r in runs:
                     t = np.asarray(r.times) * 1e3
-                    lines.append(
-                        f"| {N} | {r.name} | {np.median(t):.3f} | {np.percentile(t, 95):.3f} | "
-                        f"{base_med * 1e3 / np.median(t):.1f}x | {r.failures} | {_fallbacks(r)} |"
-                    )
-            emit("\n".join([*lines, ""]))
-        crowd_sweep(sweep, quick=args.quick)
-    emit(f"- load average at the end: {os.getloadavg()[0]:.1f}")
+                    rows.append([N, r.name, f"{np.median(t):.3f}", f"{np.percentile(t, 95):.3f}",
+                                 f"{base_med * 1e3 / np.median(t):.1f}x", r.failures,
+                                 _fallbacks(r)])  # fmt: skip
+            rep.table([f"{label}: N", "method", "median [ms]", "p95 [ms]", "baseline / method",
+                       "failed", "fallbacks"], rows)  # fmt: skip
+    rep.write()
     return 0
-
-
-def crowd_sweep(methods: list[str], quick: bool = False) -> None:
-    """The crowd MPC (``UnicycleCrowd-v0``) with 20 and 50 agents, if that env exists."""
-    env_id = "ocbf_gym/UnicycleCrowd-v0"
-    try:
-        gym.make(env_id, n_agents=20)
-    except Exception as exc:  # the env is another helper's; absent or broken -> skip
-        emit(f"(crowd sweep skipped: {env_id} not available: {exc})\n")
-        return
-    form = forms.DCBF(0.1)
-    emit(
-        "## Crowd MPC (UnicycleCrowd-v0, DCBF gamma = 0.1, N = 8, seed 0, "
-        f"{30 if quick else 80} steps)\n"
-    )
-    lines = [
-        "| agents | method | median [ms] | p95 [ms] | baseline / method | failed | fallbacks |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    for n in (20, 50):
-        runs = run_interleaved(
-            methods, form, 8, 30 if quick else 80, 1, env_id=env_id, env_kwargs={"n_agents": n}
-        )
-        base_med = float(np.median(runs[0].times))
-        for r in runs:
-            t = np.asarray(r.times) * 1e3
-            lines.append(
-                f"| {n} | {r.name} | {np.median(t):.3f} | {np.percentile(t, 95):.3f} | "
-                f"{base_med * 1e3 / np.median(t):.1f}x | {r.failures} | {_fallbacks(r)} |"
-            )
-    emit("\n".join([*lines, ""]))
 
 
 if __name__ == "__main__":

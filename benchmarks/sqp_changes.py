@@ -1,28 +1,30 @@
-"""The generated SQP's changes (``ocbf_gym.sqp_source``) against CasADi's own generated SQP.
+"""The generated SQP's changes (``ocbf_gym.backends.sqp_source``) against CasADi's own SQP.
 
-Three set-ups of the default backend (``"sqp-qrqp-c"``, compiled before timing) drive the same
-closed loops, alternated loop by loop in one process: CasADi's generated ``sqpmethod`` as it is
+Three set-ups of the generated SQP (``"sqp-qrqp-c"``, compiled when built; the changes are
+``MPCSettings.codegen_changes``) drive the same closed loops, alternated loop by loop in one
+process: CasADi's generated ``sqpmethod`` as it is
 ("casadi"), with the default change ("first_hessian": the first QP of a solve without the
 inequality multipliers), and with both changes ("+ qp_warm_start_last").  Closed loops: the
 double integrator of Sec. 5.1 (the paper's start, 100 steps, no goal termination) with DCBF
 gamma = 0.1, OCBF conservative W = 1e3 and GOCBF s0 = 1, W = 1e2 at N = 2, 8, 16, 32, and the
-crowd (``UnicycleCrowd-v0``, 80 steps, seeds 0-2) with 20 and 50 agents.  Printed (Markdown):
+crowd (``UnicycleCrowd-v0``, 80 steps, seeds 0-2) with 20 and 50 agents.  Written to
+``docs/benchmarks/sqp_changes.md`` (``--out``):
 median and p95 per ``predict`` call, the total time of the loops, rejected fast answers
 (fallbacks) and solves the backoff sent straight to IPOPT.
 
 Usage::
 
     python benchmarks/sqp_changes.py                 # 3 repeats of every DI loop (~8 min)
-    python benchmarks/sqp_changes.py --repeats 1 --no-crowd
+    python benchmarks/sqp_changes.py --repeats 1 --no-crowd --out -
 """
 
 from __future__ import annotations
 
 import sys
 
-from _timing import ab_main, default_controller
+from _timing import ab_main, sqp_controller
 
-from ocbf_gym import sqp_source
+from ocbf_gym.mpc import MPCSettings
 
 SETUPS = {
     "casadi": (),
@@ -33,16 +35,13 @@ SETUPS = {
 
 def setups(env_id: str, env_kwargs: dict, horizon: int, form) -> dict:
     """One controller per entry of SETUPS, its generated SQP carrying those changes."""
-    out = {}
-    default = sqp_source.SQP_CHANGES
-    for name, changes in SETUPS.items():
-        sqp_source.SQP_CHANGES = changes
-        try:
-            out[name] = default_controller(env_id, env_kwargs, horizon, form)
-        finally:
-            sqp_source.SQP_CHANGES = default
-    return out
+    return {
+        name: sqp_controller(
+            env_id, env_kwargs, horizon, form, MPCSettings(codegen_changes=changes)
+        )
+        for name, changes in SETUPS.items()
+    }
 
 
 if __name__ == "__main__":
-    sys.exit(ab_main(__doc__, "sqp_changes.py", "generated SQP", setups))
+    sys.exit(ab_main(__doc__, "sqp_changes", "generated SQP", setups))

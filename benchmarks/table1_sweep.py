@@ -1,11 +1,13 @@
 """Time the Table 1 sweep (Sec. 5.3) and the per-solve time of the crowd MPC.
 
-    python benchmarks/table1_sweep.py sweep --out /tmp/table1 --jobs 2 [--episodes 100]
+    python benchmarks/table1_sweep.py sweep --data /tmp/table1 --jobs 2 [--episodes 100]
     python benchmarks/table1_sweep.py solves --n-agents 50 --episodes 5 [--backend ipopt]
-    python benchmarks/table1_sweep.py filter --out /tmp/filter --episodes 100 --jobs 2
+    python benchmarks/table1_sweep.py filter --data /tmp/filter --episodes 100 --jobs 2
 
-``sweep`` runs ``ocbf_gym.experiments.multi_agent.run`` (resumable: the same ``--out`` skips
-recorded episodes; pass a fresh directory to time the whole sweep) and prints its wall time.
+Each writes ``docs/benchmarks/table1_<what>.md`` (``--out``; ``solves``: ``table1_sweep.md``).
+``sweep`` runs ``ocbf_gym.experiments.multi_agent.run`` (resumable: the same ``--data`` skips
+recorded episodes; pass a fresh directory to time the whole sweep) and reports its wall time;
+``--backend auto`` runs it on the default backend (the experiment's own default is IPOPT).
 ``solves`` runs a few episodes of every Table 1 method at one crowd size in this process and
 prints the median and 95th percentile of the per-solve wall time.
 ``filter`` counts collisions of random (and, for the swarm, goal-greedy) proposals with and
@@ -21,14 +23,15 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _report import Report, add_out_argument
 
 
-def _sweep(args: argparse.Namespace) -> None:
+def _sweep(args: argparse.Namespace, rep: Report) -> None:
     from ocbf_gym.experiments import multi_agent
 
     t0 = time.perf_counter()
     summary = multi_agent.run(
-        Path(args.out),
+        Path(args.data),
         jobs=args.jobs,
         episodes=args.episodes,
         n_agents=args.n_agents,
@@ -36,10 +39,10 @@ def _sweep(args: argparse.Namespace) -> None:
         **({"backend": args.backend} if args.backend else {}),
     )
     wall = time.perf_counter() - t0
-    print(f"wall time {wall:.1f} s ({wall / 60:.1f} min) -> {summary}")
+    rep.add(f"wall time {wall:.1f} s ({wall / 60:.1f} min) -> {summary}")
 
 
-def _solves(args: argparse.Namespace) -> None:
+def _solves(args: argparse.Namespace, rep: Report) -> None:
     import gymnasium as gym
 
     from ocbf_gym.experiments.multi_agent import ENV_ID, METHODS
@@ -69,12 +72,12 @@ def _solves(args: argparse.Namespace) -> None:
             total_wall += wall
             n_episodes += args.episodes
             t = 1e3 * np.asarray(times)
-            print(
+            rep.add(
                 f"{label:22s} n_agents={n}: {len(t)} solves, median {np.median(t):.2f} ms, "
                 f"p95 {np.percentile(t, 95):.2f} ms, max {t.max():.1f} ms, failed {fails}; "
                 f"CPU {1e3 * cpu / len(t):.2f} ms/step, wall {1e3 * wall / len(t):.2f} ms/step"
             )
-    print(
+    rep.add(
         f"{n_episodes} episodes: CPU {total_cpu:.1f} s, wall {total_wall:.1f} s "
         f"(CPU share {total_cpu / total_wall:.2f}); CPU per episode "
         f"{total_cpu / n_episodes:.2f} s -> 1,600 episodes on 2 idle cores ~ "
@@ -130,11 +133,11 @@ def swarm_episode(item: tuple[int, str, bool, int]) -> dict:
     }
 
 
-def _filter(args: argparse.Namespace) -> None:
+def _filter(args: argparse.Namespace, rep: Report) -> None:
     from ocbf_gym.evaluation import Method, summarize_by, sweep
     from ocbf_gym.executors import run_tasks
 
-    out = Path(args.out)
+    out = Path(args.data)
     out.mkdir(parents=True, exist_ok=True)
     n_ep = args.episodes or 100
     methods = [
@@ -156,10 +159,10 @@ def _filter(args: argparse.Namespace) -> None:
         out=out / "crowd.jsonl",
         jobs=args.jobs,
     )
-    print(f"crowd ({n_ep} episodes per method, 30 agents): {time.perf_counter() - t0:.0f} s")
+    rep.add(f"crowd ({n_ep} episodes per method, 30 agents): {time.perf_counter() - t0:.0f} s")
     for (m,), s in summarize_by(res.records, ("method",)).items():
         n_coll = sum(r["collision"] for r in res.records if r["method"] == m)
-        print(
+        rep.add(
             f"  {m:36s} collisions {n_coll}/{s['n']}, goal {s['success_rate']:.0%}, "
             f"interventions/episode {s['interventions_mean']:.1f}, "
             f"infeasible steps/episode {s['infeasible_steps_mean']:.2f}"
@@ -168,7 +171,7 @@ def _filter(args: argparse.Namespace) -> None:
     items = [(s, p, f, 6) for p in ("random", "greedy") for f in (False, True) for s in range(n_sw)]
     t0 = time.perf_counter()
     rows = [r for _, r in run_tasks(swarm_episode, items, jobs=args.jobs, desc="swarm")]
-    print(f"swarm ({n_sw} episodes per case, 6 agents): {time.perf_counter() - t0:.0f} s")
+    rep.add(f"swarm ({n_sw} episodes per case, 6 agents): {time.perf_counter() - t0:.0f} s")
     for p in ("random", "greedy"):
         for f in (False, True):
             rs = [
@@ -176,7 +179,7 @@ def _filter(args: argparse.Namespace) -> None:
                 for r in rows
                 if isinstance(r, dict) and r["proposals"] == p and r["filtered"] == f
             ]
-            print(
+            rep.add(
                 f"  {p:6s} {'+ ParallelSafetyFilter' if f else '(no filter)':24s} "
                 f"episodes with a collision {sum(r['episode_collision'] for r in rs)}/"
                 f"{len(rs)}, collided agents {sum(r['collided_agents'] for r in rs)}/"
@@ -187,7 +190,8 @@ def _filter(args: argparse.Namespace) -> None:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("what", choices=("sweep", "solves", "filter"))
-    p.add_argument("--out", default="results/multi-agent")
+    p.add_argument("--data", default="results/multi-agent", help="the sweeps' results folder")
+    add_out_argument(p, "table1_sweep")
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--episodes", type=int, default=None)
     p.add_argument("--n-agents", type=int, nargs="*", default=None)
@@ -195,13 +199,19 @@ def main() -> None:
     p.add_argument("--swarm-episodes", type=int, default=20)
     p.add_argument("--backend", default=None, help="MPC backend (default: the package's)")
     args = p.parse_args()
+    if args.out == "docs/benchmarks/table1_sweep.md" and args.what != "solves":
+        args.out = f"docs/benchmarks/table1_{args.what}.md"
+    rep = Report(f"Table 1 ({args.what})", args.out)
     if args.what == "sweep":
-        _sweep(args)
+        _sweep(args, rep)
     elif args.what == "filter":
-        _filter(args)
+        _filter(args, rep)
     else:
         args.episodes = args.episodes or 5
-        _solves(args)
+        rep.add("```")
+        _solves(args, rep)
+        rep.add("```")
+    rep.write()
 
 
 if __name__ == "__main__":
