@@ -231,3 +231,28 @@ def test_fatrop_skips_the_zero_multiplier_retry_and_pickles():
     assert a.success and a.fallback_backend is None
     np.testing.assert_array_equal(a.w, b.w)
     np.testing.assert_array_equal(a.w, first.w)
+
+
+def test_fatrop_crossover_finishes_what_fatrop_left_short():
+    """FATROP capped at 3 iterations cannot converge from a cold start; the crossover (the
+    generated SQP, from its answer and active multipliers) then answers, IPOPT's point to the
+    tests' 1e-4, and no solve goes to the reference."""
+    env = gym.make("ocbf_gym/UnicycleCrowd-v0", n_agents=10)
+    spec = env.unwrapped.control_spec()
+    form = forms.GOCBF(0.05, 1e4)
+    settings = MPCSettings(backend="fatrop-c", solver_options={"fatrop": {"max_iter": 3}})
+    mpc = MPC(spec, form, 8, settings=settings)
+    ref = MPC(spec, form, 8, backend=REFERENCE_BACKEND)
+    obs, _ = env.reset(seed=0)
+    sol = sol_ref = None
+    by = []
+    for _ in range(5):
+        inp = spec.decoder.decode(obs, 8)
+        sol = mpc.solve(inp.x0, inp.x_ref, inp.barrier_params, warm_start=sol)
+        sol_ref = ref.solve(inp.x0, inp.x_ref, inp.barrier_params, warm_start=sol_ref)
+        assert sol.success and sol.fallback_backend is None
+        assert np.max(np.abs(sol.x - sol_ref.x)) <= 1e-4
+        by.append(sol.backend)
+        obs, *_ = env.step(sol.u0)
+    assert by[0] == "sqp-qrqp-c" and set(by) <= {"sqp-qrqp-c", "fatrop-c"}
+    assert mpc.n_backend_fallbacks == 0

@@ -23,6 +23,10 @@ capability             what the MPC does with it
 ``dual_warm_start``    the solver starts from the given multipliers: a rejected warm-started
                        answer is retried from zero multipliers (pointless for a solver that
                        ignores them, e.g. an interior-point method)
+``crossover``          the fast backend that continues from this one's rejected answer (its
+                       point and the multipliers of its active bounds) before the reference
+                       answers: an active-set SQP finishes what an interior point left a
+                       little short of the MPC's KKT test
 ``dispatch``           not a solver but a rule: names the backend for a given problem
                        (:mod:`ocbf_gym.backends.auto`); the MPC builds that one instead
 =====================  ======================================================================
@@ -99,6 +103,7 @@ class Backend:
         stats: the interpreted solver keeps ``nlpsol`` statistics (a QP wrapped as an
             ``nlpsol``-shaped function does not; its return code then decides success).
         dual_warm_start: the solver uses the initial multipliers it is given.
+        crossover: name of the fast backend to continue from a rejected answer (None: none).
         dispatch: ``(nlp, structure) -> name`` of the backend that solves this problem; a
             backend with ``dispatch`` only names others (``make`` is never called).
     """
@@ -116,6 +121,7 @@ class Backend:
     compile_flags: tuple[str, ...] = ()
     stats: bool = True
     dual_warm_start: bool = True
+    crossover: str | None = None
     dispatch: Callable[[dict, OCPStructure], str] | None = None
 
     def build(self, nlp: dict, structure: OCPStructure, options: dict) -> ca.Function:

@@ -13,10 +13,16 @@ active sets; FATROP's iteration count hardly depends on the number of rows.
 Options: the objective scaled to unit largest curvature (as the qrqp backends,
 :meth:`ocbf_gym.mpc.transcription.Transcription.objective_scale`), FATROP's tolerance 1e-8 on
 that scaled problem, barrier parameter starting at 1e-2 (the solves are warm-started from the
-shifted plan), at most 50 iterations.  Why scaled: unscaled, the crowd's cost (P = 100) and its
-form weight (W = 1e4) put FATROP's absolute dual tolerance out of reach where the Riccati
+shifted plan), at most 30 iterations (a converged solve from the shifted plan needs fewer; a
+stall is cut short and left to the crossover).  Why scaled: unscaled, the crowd's cost (P = 100) and
+its form weight (W = 1e4) put FATROP's absolute dual tolerance out of reach where the Riccati
 recursion needs its inertia correction for the barriers' negative curvature, and it stalls to
 its iteration cap.  FATROP starts its multipliers itself (it ignores the initial ones).
+
+**Crossover.**  Where FATROP stalls a little short of the MPC's KKT test (the inertia
+correction again), the generated SQP continues from its answer and the multipliers of its
+active bounds and rows (``Backend.crossover``): at a point that close, with the active set
+known, the SQP's Newton steps converge in one or two QPs, where IPOPT would start over.
 """
 
 from __future__ import annotations
@@ -30,7 +36,7 @@ from .base import Backend, OCPStructure, merge_options
 __all__ = ["BACKEND", "BACKEND_C", "FATROP_DEFAULTS"]
 
 #: FATROP's own options (the ``"fatrop"`` dict of CasADi's interface).
-FATROP_DEFAULTS = {"print_level": 0, "max_iter": 50, "tol": 1e-8, "mu_init": 1e-2}
+FATROP_DEFAULTS = {"print_level": 0, "max_iter": 30, "tol": 1e-8, "mu_init": 1e-2}
 
 _CASADI = os.path.dirname(ca.__file__)
 #: Headers and libraries of the generated code: FATROP and BLASFEO as shipped with CasADi.
@@ -60,6 +66,7 @@ BACKEND = Backend(
     make=_make,
     objective_scaling=True,
     dual_warm_start=False,
+    crossover="sqp-qrqp",
 )
 BACKEND_C = Backend(
     name="fatrop-c",
@@ -69,4 +76,5 @@ BACKEND_C = Backend(
     generated=True,
     compile_flags=COMPILE_FLAGS,
     dual_warm_start=False,
+    crossover="sqp-qrqp-c",
 )

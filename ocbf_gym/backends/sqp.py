@@ -5,7 +5,8 @@ solver.
 backend            QP solver
 =================  ===========================================================================
 ``"sqp-qrqp-c"``   qrqp (active set), the SQP as generated C code with the changes of
-                   :mod:`ocbf_gym.backends.sqp_source`, compiled once per machine (the default)
+                   :mod:`ocbf_gym.backends.sqp_source`, compiled once per machine (the
+                   default ``"auto"``'s choice for linear dynamics)
 ``"sqp-qrqp"``     qrqp, interpreted
 ``"sqp-hpipm"``    HPIPM (structure-exploiting interior point)
 ``"sqp-qpoases"``  qpOASES (dense active set)

@@ -11,11 +11,13 @@ solver failure: it returns an :class:`~ocbf_gym.mpc.solution.MPCSolution` with
 2. if rejected (:func:`~ocbf_gym.mpc.check.accepts`) and it had multipliers, once more from
    zero multipliers (the shifted ones can mislead an SQP; skipped for a backend that ignores
    initial multipliers, ``Backend.dual_warm_start``);
-3. if still rejected, the reference backend (IPOPT) from the same guess
+3. if still rejected and the backend names a ``crossover`` (FATROP: the generated SQP), that
+   backend from the rejected answer and its active multipliers;
+4. if still rejected, the reference backend (IPOPT) from the same guess
    (``MPCSolution.fallback_backend``, :attr:`MPC.n_backend_fallbacks`), after which the next
    1, 2, 4, ... (at most ``backoff_max``) solves go straight to the reference (failures come
    in runs, and a failing fast attempt costs several reference solves);
-4. with ``cold_retry``, a failed warm-started solve is repeated from the cold guess.
+5. with ``cold_retry``, a failed warm-started solve is repeated from the cold guess.
 
 **Determinism.**  The same inputs give the same outputs bit for bit: the backend's
 implementation is fixed when the MPC is built (a generated solver is compiled, or loaded from
@@ -176,6 +178,10 @@ class MPC:
         if not backend.reference:
             fast = build_fast(self._tr, backend, self.settings)
         self._fast: FastSolver | None = fast
+        self._crossover = None
+        if fast is not None and backend.crossover is not None:  # with its own defaults
+            own = self.settings.replace(solver_options=self.settings.reference_options())
+            self._crossover = build_fast(tr, _backends.get(backend.crossover), own)
         # build IPOPT now when it is the backend, or when its options are given (a bad option
         # fails here, not at the first fallback)
         now = backend.reference or bool(self.settings.reference_options())
@@ -301,6 +307,12 @@ class MPC:
             solver_ok, status, iterations = fast.run(w0)
             check.eval(buf.x, buf.p, buf.lam_x, buf.lam_g)
             ok = accepts(solver_ok, check, s.check_tol, s.kkt_tol)
+        by, cross = self.backend, self._crossover
+        if not ok and cross is not None:
+            solver_ok, status, iterations = cross.start_from(fast, s.check_tol)
+            ok = accepts(solver_ok, cross.check, s.check_tol, s.kkt_tol)
+            if ok:
+                buf, check, by = cross.buffer, cross.check, cross.name
         if not ok:
             sol = self._solve_reference(p, w0)
             self.n_backend_fallbacks += 1
@@ -317,7 +329,7 @@ class MPC:
         lam_out = (buf.lam_x.copy(), buf.lam_g.copy())
         kkt = float(check.kkt[0])
         return self._solution(
-            buf.x.copy(), p, status, True, iterations, elapsed, self.backend, kkt, lam_out
+            buf.x.copy(), p, status, True, iterations, elapsed, by, kkt, lam_out, check
         )
 
     def _solve_reference(self, p: np.ndarray, w0: np.ndarray) -> MPCSolution:
@@ -326,10 +338,13 @@ class MPC:
         ref = _backends.REFERENCE_BACKEND
         return self._solution(w, p, status, ok, iterations, elapsed, ref, float("nan"), lam)
 
-    def _solution(self, w, p, status, solver_ok, iterations, elapsed, backend, kkt, lam):
+    def _solution(
+        self, w, p, status, solver_ok, iterations, elapsed, backend, kkt, lam, check=None
+    ):
         """The :class:`MPCSolution` of ``w`` with multipliers ``lam`` = (lam_x, lam_g), from
-        the check function's last evaluation."""
-        tr, check, N = self._tr, self._check, self.horizon
+        the last evaluation of ``check`` (default the MPC's)."""
+        tr, N = self._tr, self.horizon
+        check = self._check if check is None else check
         viol, J = float(check.viol[0]), float(check.f[0])
         finite = math.isfinite(viol) and math.isfinite(J)  # NaN in w makes both NaN
         if finite:

@@ -45,7 +45,9 @@ class MPCSettings:
     Attributes:
         backend: solver backend, a key of :data:`ocbf_gym.backends.REGISTRY`; None selects
             ``"ipopt"`` when every key of ``solver_options`` is an IPOPT option
-            (``"ipopt.*"``) and the default backend otherwise (see :attr:`resolved_backend`).
+            (``"ipopt.*"``) and the default backend (``"auto"``, which names a solver for
+            the problem, :mod:`ocbf_gym.backends.auto`) otherwise (see
+            :attr:`resolved_backend`).
         solver_options: options of the backend's solver, merged over its defaults
             (``nlpsol`` options; for the SQP backends e.g. ``{"max_iter": 5}`` or
             ``{"qpsol_options": {...}}``).  Keys ``"ipopt.*"`` configure IPOPT, also when it

@@ -46,6 +46,23 @@ class FastSolver:
     impl: str
     objective_scale: float
     dual_warm_start: bool = True
+    name: str = ""
+    bounds: tuple = ()
+
+    def start_from(self, src: FastSolver, tol: float) -> tuple[bool, str, int]:
+        """Solve from ``src``'s last answer and check it (the crossover): its point, and its
+        multipliers of the bounds and rows active at ``tol`` (:func:`active_multipliers`; an
+        interior point's others are tiny but nonzero, which an active-set solver would take
+        for active)."""
+        b, a = self.buffer, src.buffer
+        lbw, ubw, lbg, ubg = self.bounds
+        b.x0[:] = a.x
+        b.p[:] = a.p
+        b.lam_x0[:] = active_multipliers(a.lam_x, a.x, lbw, ubw, tol)
+        b.lam_g0[:] = active_multipliers(a.lam_g, a.g, lbg, ubg, tol)
+        result = self.run(b.x0.copy())
+        self.check.eval(b.x, b.p, b.lam_x, b.lam_g)
+        return result
 
     def run(self, w0: np.ndarray) -> tuple[bool, str, int]:
         """Solve with the buffer's current inputs: (solver_ok, status, iterations); an
@@ -173,7 +190,9 @@ def build_fast(
         return None
     check_fn = check_function(tr)
     check = CheckBuffer(check_fn, tr, inputs=(buffer.x, buffer.p, buffer.lam_x, buffer.lam_g))
-    fast = FastSolver(buffer, check, "interpreted", scale, backend.dual_warm_start)
+    fast = FastSolver(
+        buffer, check, "interpreted", scale, backend.dual_warm_start, backend.name, bounds
+    )
     if not backend.generated:
         return fast
     transform = None
