@@ -4,7 +4,7 @@
     python benchmarks/table1_sweep.py solves --n-agents 50 --episodes 5 [--backend ipopt]
     python benchmarks/table1_sweep.py filter --data /tmp/filter --episodes 100 --jobs 2
 
-Each writes ``docs/benchmarks/table1_<what>.md`` (``--out``; ``solves``: ``table1_sweep.md``).
+Each writes ``docs/benchmarks/table1_<what>.md`` (``--out``).
 ``sweep`` runs ``ocbf_gym.experiments.multi_agent.run`` (resumable: the same ``--data`` skips
 recorded episodes; pass a fresh directory to time the whole sweep) and reports its wall time;
 ``--backend auto`` runs it on the default backend (the experiment's own default is IPOPT).
@@ -199,7 +199,7 @@ def main() -> None:
     p.add_argument("--swarm-episodes", type=int, default=20)
     p.add_argument("--backend", default=None, help="MPC backend (default: the package's)")
     args = p.parse_args()
-    if args.out == "docs/benchmarks/table1_sweep.md" and args.what != "solves":
+    if args.out == "docs/benchmarks/table1_sweep.md":  # the default: one file per mode
         args.out = f"docs/benchmarks/table1_{args.what}.md"
     rep = Report(f"Table 1 ({args.what})", args.out)
     if args.what == "sweep":
