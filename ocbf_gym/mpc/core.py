@@ -9,12 +9,15 @@ solver failure: it returns an :class:`~ocbf_gym.mpc.solution.MPCSolution` with
 
 1. the fast solver from the warm start (the last plan shifted, with its shifted multipliers);
 2. if rejected (:func:`~ocbf_gym.mpc.check.accepts`) and it had multipliers, once more from
-   zero multipliers (the shifted ones can mislead an SQP);
-3. if still rejected, the reference backend (IPOPT) from the same guess
+   zero multipliers (the shifted ones can mislead an SQP; skipped for a backend that ignores
+   initial multipliers, ``Backend.dual_warm_start``);
+3. if still rejected and the backend names a ``crossover`` (FATROP: the generated SQP), that
+   backend from the rejected answer and its active multipliers;
+4. if still rejected, the reference backend (IPOPT) from the same guess
    (``MPCSolution.fallback_backend``, :attr:`MPC.n_backend_fallbacks`), after which the next
    1, 2, 4, ... (at most ``backoff_max``) solves go straight to the reference (failures come
    in runs, and a failing fast attempt costs several reference solves);
-4. with ``cold_retry``, a failed warm-started solve is repeated from the cold guess.
+5. with ``cold_retry``, a failed warm-started solve is repeated from the cold guess.
 
 **Determinism.**  The same inputs give the same outputs bit for bit: the backend's
 implementation is fixed when the MPC is built (a generated solver is compiled, or loaded from
@@ -52,6 +55,24 @@ __all__ = ["MAX_HORIZON", "MPC", "SKIPPED"]
 MAX_HORIZON = 1000
 #: ``MPCSolution.primary_status`` of a solve that skipped the fast backend (``backoff_max``).
 SKIPPED = "skipped (fast backend rejected on a recent solve)"
+
+
+def _stage_blocks(tr: Transcription) -> tuple[int, slice, slice, slice] | None:
+    """(width, u slice, v slice, x slice) when w is N equal stage blocks [u_k, v_k, e_k, x_k+1]
+    (so ``w.reshape(N, width)[:, slice]`` reads them without a gather), else None."""
+    N = tr.horizon
+    width, rem = divmod(tr.n_w, N)
+    if rem:
+        return None
+    cols = np.arange(N)[:, None] * width
+    out = [width]
+    for idx in (tr.idx_u, tr.idx_v, tr.idx_x):
+        start = int(idx[0, 0]) if idx.size else 0
+        sl = slice(start, start + idx.shape[1])
+        if not np.array_equal(idx, cols + np.arange(sl.start, sl.stop)):
+            return None
+        out.append(sl)
+    return tuple(out)  # type: ignore[return-value]
 
 
 class MPC:
@@ -152,8 +173,9 @@ class MPC:
     # ------------------------------------------------------------------ building
     @property
     def backend(self) -> str:
-        """The backend that runs (``settings.resolved_backend``)."""
-        return self.settings.resolved_backend
+        """The backend that runs: ``settings.resolved_backend``, or the one its rule names for
+        this problem (the default ``"auto"``, :mod:`ocbf_gym.backends.auto`)."""
+        return self._backend_name
 
     def _build(self) -> None:
         self._tr = Transcription(
@@ -165,11 +187,18 @@ class MPC:
         self.n_backend_skips = 0
         self._backoff = 0  # solves to skip after the next rejection (doubles, <= backoff_max)
         self._skip_left = 0
-        backend = _backends.get(self.backend)
+        tr = self._tr
+        self._blocks = _stage_blocks(tr)
+        backend = _backends.resolve(self.settings.resolved_backend, tr.nlp, tr.structure)
+        self._backend_name = backend.name
         fast = None
         if not backend.reference:
             fast = build_fast(self._tr, backend, self.settings)
         self._fast: FastSolver | None = fast
+        self._crossover = None
+        if fast is not None and backend.crossover is not None:  # with its own defaults
+            own = self.settings.replace(solver_options=self.settings.reference_options())
+            self._crossover = build_fast(tr, _backends.get(backend.crossover), own)
         # build IPOPT now when it is the backend, or when its options are given (a bad option
         # fails here, not at the first fallback)
         now = backend.reference or bool(self.settings.reference_options())
@@ -303,15 +332,21 @@ class MPC:
             buf.lam_x0[:] = lam[0]
             buf.lam_g0[:] = lam[1]
         solver_ok, status, iterations = fast.run(w0)
-        check.eval(buf.x, p, buf.lam_x, buf.lam_g)
+        check.eval(buf.x, buf.p, buf.lam_x, buf.lam_g)
         ok = accepts(solver_ok, check, s.check_tol, s.kkt_tol)
-        if not ok and lam is not None:
+        if not ok and lam is not None and fast.dual_warm_start:
             buf.x0[:] = w0
             buf.lam_x0[:] = 0.0
             buf.lam_g0[:] = 0.0
             solver_ok, status, iterations = fast.run(w0)
-            check.eval(buf.x, p, buf.lam_x, buf.lam_g)
+            check.eval(buf.x, buf.p, buf.lam_x, buf.lam_g)
             ok = accepts(solver_ok, check, s.check_tol, s.kkt_tol)
+        by, cross = self.backend, self._crossover
+        if not ok and cross is not None:
+            solver_ok, status, iterations = cross.start_from(fast, s.check_tol)
+            ok = accepts(solver_ok, cross.check, s.check_tol, s.kkt_tol)
+            if ok:
+                buf, check, by = cross.buffer, cross.check, cross.name
         if not ok:
             sol = self._solve_reference(p, w0)
             self.n_backend_fallbacks += 1
@@ -325,26 +360,25 @@ class MPC:
             )
         self._backoff = 0
         elapsed = time.perf_counter() - t0
-        sol = self._solution(
-            buf.x.copy(), p, status, True, iterations, elapsed, self.backend, float(check.kkt[0])
+        lam_out = (buf.lam_x.copy(), buf.lam_g.copy())
+        kkt = float(check.kkt[0])
+        return self._solution(
+            buf.x.copy(), p, status, True, iterations, elapsed, by, kkt, lam_out, check
         )
-        object.__setattr__(sol, "lam_x", buf.lam_x.copy())
-        object.__setattr__(sol, "lam_g", buf.lam_g.copy())
-        return sol
 
     def _solve_reference(self, p: np.ndarray, w0: np.ndarray) -> MPCSolution:
         w, lam, status, ok, iterations, elapsed = self._reference.solve(p, w0)
         self._check.eval(w, p, None, None)
-        sol = self._solution(
-            w, p, status, ok, iterations, elapsed, _backends.REFERENCE_BACKEND, float("nan")
-        )
-        object.__setattr__(sol, "lam_x", lam[0])
-        object.__setattr__(sol, "lam_g", lam[1])
-        return sol
+        ref = _backends.REFERENCE_BACKEND
+        return self._solution(w, p, status, ok, iterations, elapsed, ref, float("nan"), lam)
 
-    def _solution(self, w, p, status, solver_ok, iterations, elapsed, backend, kkt):
-        """The :class:`MPCSolution` of ``w``, from the check function's last evaluation."""
-        tr, check, N = self._tr, self._check, self.horizon
+    def _solution(
+        self, w, p, status, solver_ok, iterations, elapsed, backend, kkt, lam, check=None
+    ):
+        """The :class:`MPCSolution` of ``w`` with multipliers ``lam`` = (lam_x, lam_g), from
+        the last evaluation of ``check`` (default the MPC's)."""
+        tr, N = self._tr, self.horizon
+        check = self._check if check is None else check
         viol, J = float(check.viol[0]), float(check.f[0])
         finite = math.isfinite(viol) and math.isfinite(J)  # NaN in w makes both NaN
         if finite:
@@ -355,14 +389,20 @@ class MPC:
         success = bool(solver_ok) and finite and viol <= self.settings.check_tol
         xs = np.empty((N + 1, tr.nx))
         xs[0] = p[: tr.nx]
-        xs[1:] = w[tr.idx_x]
-        us = w[tr.idx_u]
-        return MPCSolution(
+        blocks = self._blocks
+        if blocks is not None:  # stage blocks of one width: strided views, no gathers
+            W = w.reshape(N, blocks[0])
+            xs[1:] = W[:, blocks[3]]
+            us, v = W[:, blocks[1]].copy(), W[:, blocks[2]].T.copy()
+        else:
+            xs[1:] = w[tr.idx_x]
+            us, v = w[tr.idx_u], w[tr.idx_v].T.copy()
+        return MPCSolution._of(
             u0=us[0].copy(),
             x=xs,
             u=us,
             variable=self.form.variable,
-            v=w[tr.idx_v].T.copy(),
+            v=v,
             h=h,
             extra=tr.split_extra(w) if tr.ne or tr.nt else {},
             success=success,
@@ -374,6 +414,8 @@ class MPC:
             backend=backend,
             w=w,
             kkt_error=kkt,
+            lam_x=lam[0],
+            lam_g=lam[1],
         )
 
     # ------------------------------------------------------------------ pickling

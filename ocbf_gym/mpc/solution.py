@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -65,6 +66,22 @@ class MPCSolution:
     lam_x: np.ndarray | None = field(default=None, repr=False)  # bound multipliers (n_w,)
     lam_g: np.ndarray | None = field(default=None, repr=False)  # constraint multipliers
 
+    @classmethod
+    def _of(cls, **fields) -> MPCSolution:
+        """The solution with ``fields`` (every field without a default given; the others at
+        their defaults), built without the generated ``__init__``: a frozen dataclass's sets
+        each of its 23 fields through ``object.__setattr__``, which costs a good part of a fast
+        solve's Python, and the MPC builds one solution per solve.  ``__init__`` neither checks
+        nor converts a field, so the object is the same.  For the MPC's own use: the names are
+        not checked (``MPCSolution(...)`` is the public constructor)."""
+        sol = object.__new__(cls)
+        state = sol.__dict__
+        state.update(_DEFAULTS)
+        for name, factory in _FACTORIES:
+            state[name] = factory()
+        state.update(fields)
+        return sol
+
     def annotated(self, fallback: str | None, applied: np.ndarray) -> MPCSolution:
         """This solution with ``fallback`` and ``applied`` set by the controller that used it.
 
@@ -90,3 +107,10 @@ class MPCSolution:
     def omega(self) -> np.ndarray | None:
         """omega_k of ODCBF, (n_barriers, N), else None."""
         return self.v if self.variable == "omega" else None
+
+
+_ALL = dataclasses.fields(MPCSolution)
+_DEFAULTS = {f.name: f.default for f in _ALL if f.default is not dataclasses.MISSING}
+_FACTORIES = tuple(
+    (f.name, f.default_factory) for f in _ALL if f.default_factory is not dataclasses.MISSING
+)
