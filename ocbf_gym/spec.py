@@ -195,6 +195,9 @@ class ControlSpec:
         certificate: the terminal ingredient that makes a safety filter recursively feasible
             on this task (:mod:`ocbf_gym.certificates`), a tuple of them (the modes of a set
             that is a union), or None (the filter then cannot be certified).
+        shield: an evasive look-ahead check for a task that cannot be certified
+            (:class:`~ocbf_gym.controllers.shield.PredictiveShield`, obstacles whose motion
+            the decoder predicts), or None.
     """
 
     system: System
@@ -205,6 +208,7 @@ class ControlSpec:
     backup: BackupPolicy | None = None
     name: str = ""
     certificate: Any = None
+    shield: Any = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "n_barriers", check_int("n_barriers", self.n_barriers, 0))
@@ -222,6 +226,14 @@ class ControlSpec:
             raise TypeError(f"backup must be callable or None, got {type(self.backup).__name__}")
         from .certificates import TerminalIngredient
 
+        if self.shield is not None:
+            from .controllers.shield import PredictiveShield
+
+            if not isinstance(self.shield, PredictiveShield):
+                raise TypeError(
+                    f"shield must be a PredictiveShield or None, got {type(self.shield).__name__}"
+                )
+            self.shield.check_spec(self)
         cert = self.certificate
         if isinstance(cert, list):
             cert = tuple(cert)

@@ -7,6 +7,10 @@ module                                         what it holds
                                                (stable-baselines3's ``predict`` protocol)
 :mod:`~ocbf_gym.controllers.safety_filter`     :class:`SafetyFilterController`, the closest
                                                safe action to a proposed one
+:mod:`~ocbf_gym.controllers.certified`         the certified filter's step over the modes of
+                                               a task's certificate
+:mod:`~ocbf_gym.controllers.shield`            the evasive look-ahead check where no
+                                               certificate exists (the crowd)
 :mod:`~ocbf_gym.controllers.plan`              :class:`PlanMemory`, warm starts and fallbacks
                                                shared by both
 :mod:`~ocbf_gym.controllers.clf_cbf_qp`        ref. [5]'s CLF-CBF-QP controllers for adaptive

@@ -26,10 +26,12 @@ ref. [5]'s QP does not have; the experiment reports the range omega_c takes.
 The GOCBF-CLF-QP (Eqs. 18-19 at N = 1) is already discrete (``forms.GOCBF``).  The CLF row is
 kept in ref. [5]'s continuous form at x_k (V is not linear, so its Euler step is not exact).
 
-**Solving.**  u is O(4000 N), the other variables O(1): IPOPT with :data:`SOLVER_OPTIONS`
-(tight constraint tolerance, adaptive barrier) and a cold-start retry when a warm-started
-solve fails.  A safety filter's cost is in N^2 rather than (m/s^2)^2, so :func:`filter_form`
-multiplies the form weights by m^2.
+**Solving.**  Each step is a QP (its rows are affine in the decision variables once the state
+is a parameter), which the default backend detects and solves as one; IPOPT with
+:data:`SOLVER_OPTIONS` (tight constraint tolerance for a force of O(4000 N), adaptive barrier)
+answers a rejected solve, and a failed warm-started solve is retried from the cold guess.  A
+safety filter's cost is in N^2 rather than (m/s^2)^2, so :func:`filter_form` multiplies the
+form weights by m^2.
 
 **Infeasibility.**  The CLF has a free slack, so the QP is infeasible exactly when the CBF row
 cannot be met inside the input bounds; L_g h < 0 makes full braking the least restrictive
@@ -255,11 +257,13 @@ def make_controller(
         name: ``"cbf"`` (fixed rate 0.5), ``"odcbf"`` (optimal decay, p_omega = 1e8,
             omega0 = 1), ``"gocbf25"`` / ``"gocbf40"`` (GOCBF, W_S = 1e4, s0 = 25 / 40).
         clf_rate, clf_weight: the CLF's rate c and slack weight p (ref. [5]: 1 and 1).
-        backend: MPC backend, shorthand for ``settings.backend`` (None: IPOPT, the
-            reference, with :data:`SOLVER_OPTIONS`).
-        settings: how the QP is solved (:class:`~ocbf_gym.mpc.MPCSettings`); with IPOPT
-            its ``solver_options`` are merged over :data:`SOLVER_OPTIONS`, and ``cold_retry``
-            is always on.
+        backend: MPC backend, shorthand for ``settings.backend`` (None: ``"auto"``, which
+            solves these QPs with the generated QP backend; IPOPT with :data:`SOLVER_OPTIONS`
+            answers a rejected solve).
+        settings: how the QP is solved (:class:`~ocbf_gym.mpc.MPCSettings`); its
+            ``solver_options`` are merged over :data:`SOLVER_OPTIONS` (whose ``ipopt.*`` keys
+            configure IPOPT, as the backend or as the fallback), and ``cold_retry`` is always
+            on.
 
     Returns:
         An :class:`~ocbf_gym.controllers.MPCController` with ``fallback="backup"`` (full
@@ -271,8 +275,9 @@ def make_controller(
     system = spec.system
     _require_acc("make_controller's env (its control_spec().system)", system)
     settings = MPCSettings.coerce(settings).with_backend(backend)
-    ipopt = settings.backend in (None, "ipopt")
-    options = {**(SOLVER_OPTIONS if ipopt else {}), **settings.solver_options}
+    if settings.backend is None:  # the QP path; IPOPT (with SOLVER_OPTIONS) is its fallback
+        settings = settings.replace(backend="auto")
+    options = {**SOLVER_OPTIONS, **settings.solver_options}
     settings = settings.replace(solver_options=options, cold_retry=True)
     return MPCController(
         spec,

@@ -43,6 +43,7 @@ from ..objectives import FilterObjective, StageTerm
 from ..spec import ControlSpec
 from .certified import CertifiedSolver
 from .plan import PlanMemory
+from .shield import ShieldMemory
 
 __all__ = ["FilterResult", "SafetyFilterController", "as_proposed_action"]
 
@@ -76,13 +77,17 @@ class FilterResult:
         intervened: some input moved by more than ``intervention_tol`` times its range.
         correction: ``||applied - clip(proposed)||_2`` in action units.
         fallback: None when the solve succeeded, else ``"previous_plan[i]"``, ``"backup"``,
-            ``"solver_iterate"`` or, certified, ``"feasible_point"`` (a point that satisfies
-            every row although the solver did not call it optimal).
+            ``"solver_iterate"``, certified ``"feasible_point"`` (a point that satisfies
+            every row although the solver did not call it optimal), or with a shield
+            ``"evasive"``, ``"evasive_plan"``, ``"stop"`` (see
+            :meth:`~ocbf_gym.controllers.shield.PredictiveShield.correct`).
         solution: the :class:`~ocbf_gym.mpc.MPCSolution` of the solve (``applied`` and
             ``fallback`` filled in).
         certified: the applied action keeps the state safe forever under the task's
             certificate: it is the first input of a solved certified problem, the next input
             of the last certified plan, or (after that plan's end) the certificate's backup.
+        lookahead_safe: on a task with a shield (:mod:`ocbf_gym.controllers.shield`), whether
+            the applied action keeps an escape open over the shield's look-ahead; else None.
     """
 
     proposed: np.ndarray
@@ -92,6 +97,7 @@ class FilterResult:
     fallback: str | None
     solution: MPCSolution
     certified: bool = False
+    lookahead_safe: bool | None = None
 
     def as_info(self, timing: bool = False) -> dict[str, Any]:
         """The ``info["safety"]`` dictionary of the wrappers.
@@ -104,7 +110,8 @@ class FilterResult:
         and ``gamma`` / ``S`` / ``omega`` (n_barriers, N) for the form that has it, else None;
         ``h`` (n_barriers, N+1) barrier values along the filter's plan; ``h0`` (n_barriers,)
         at the current state; ``fallback`` (None or which fallback); ``fallback_used`` (bool);
-        ``certified`` (bool, see :attr:`certified`).
+        ``certified`` (bool, see :attr:`certified`); ``lookahead_safe`` (bool, or None on a
+        task without a shield).
         """
         sol = self.solution
         info = {
@@ -126,6 +133,7 @@ class FilterResult:
             "fallback": self.fallback,
             "fallback_used": self.fallback is not None,
             "certified": self.certified,
+            "lookahead_safe": self.lookahead_safe,
         }
         if not timing:
             del info["solve_time"]
@@ -227,6 +235,7 @@ class SafetyFilterController:
         self.intervention_tol = float(intervention_tol)
         self.warm_start = bool(warm_start)
         self._memory = PlanMemory()
+        self._shield = ShieldMemory()
         self.last_result: FilterResult | None = None
 
     @property
@@ -245,6 +254,7 @@ class SafetyFilterController:
         """Forget plans, warm starts and the MPC's solve history (call at every episode
         start)."""
         self._memory = PlanMemory()
+        self._shield = ShieldMemory()
         self.mpc.reset()
         if self._certified is not None:
             self._certified.reset()
@@ -302,6 +312,12 @@ class SafetyFilterController:
             else:
                 applied, how = mem.fallback(sol, self.spec, inputs.x0)
             certified = False
+        lookahead = None
+        if self.spec.shield is not None and not certified:
+            applied, evasion, lookahead = self.spec.shield.correct(
+                self.spec, self._shield, obs, np.asarray(applied, dtype=float), u_clip
+            )
+            how = evasion or how
         applied = np.asarray(applied, dtype=float)
         sol = sol.annotated(how, applied)
         correction = float(np.linalg.norm(applied - u_clip))
@@ -314,6 +330,7 @@ class SafetyFilterController:
             fallback=how,
             solution=sol,
             certified=certified,
+            lookahead_safe=lookahead,
         )
         self.last_result = result
         return result
@@ -321,6 +338,7 @@ class SafetyFilterController:
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         state["_memory"] = PlanMemory()
+        state["_shield"] = ShieldMemory()
         state["last_result"] = None
         return state
 

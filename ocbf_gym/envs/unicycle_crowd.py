@@ -186,14 +186,20 @@ class UnicycleCrowdEnv(PlanarRenderMixin, gym.Env):
     # ----------------------------------------------------------------- model
     def control_spec(self) -> ControlSpec:
         """Eq. (23) cost tracking x_ref = (goal centre, bearing to it): Q = diag(10, 10, 1),
-        R = diag(1, 0.1), P = diag(100, 100, 1); K circle barriers; backup: stop.
+        R = diag(1, 0.1), P = diag(100, 100, 1); K circle barriers; backup: stop; an evasive
+        shield for the safety filter (:class:`~ocbf_gym.controllers.shield.PredictiveShield`:
+        no certificate exists when the others do not react).
 
         The small heading weight keeps the MPC off the stationary point it has when the goal
         lies behind the agent (see :class:`~ocbf_gym.envs.unicycle_world.CrowdDecoder`)."""
         cost = QuadraticCost(
             Q=np.diag([10.0, 10.0, 1.0]), R=np.diag([1.0, 0.1]), P=np.diag([100.0, 100.0, 1.0])
         )
-        return self.world.control_spec(cost, name="UnicycleCrowd")
+        from ..controllers.shield import PredictiveShield
+
+        # the others keep their input: their predicted motion is exact, and a 3 s look-ahead
+        # with evasive primitives keeps an escape open where no invariant set exists
+        return self.world.control_spec(cost, name="UnicycleCrowd", shield=PredictiveShield())
 
     @property
     def ego_state(self) -> np.ndarray:

@@ -263,8 +263,11 @@ class UnicycleWorld:
             raise ValueError(f"{name} position {p[:2]} lies outside the arena [-{a}, {a}]^2")
         return p
 
-    def control_spec(self, cost: QuadraticCost, name: str = "UnicycleCrowd") -> ControlSpec:
-        """ControlSpec with K circle barriers of radius d_safe and the :class:`CrowdDecoder`."""
+    def control_spec(
+        self, cost: QuadraticCost, name: str = "UnicycleCrowd", shield=None
+    ) -> ControlSpec:
+        """ControlSpec with K circle barriers of radius d_safe and the :class:`CrowdDecoder`
+        (and ``shield``, an evasive look-ahead check, where the others do not react)."""
         return ControlSpec(
             system=self.system,
             barrier=self.barrier,
@@ -273,6 +276,7 @@ class UnicycleWorld:
             decoder=self.decoder,
             backup=Stop(self.system),
             name=name,
+            shield=shield,
         )
 
     def sample_poses(

@@ -39,7 +39,7 @@ def run(
     n_agents: Sequence[int] | None = None,
     executor: str = "process",
     progress: bool = True,
-    backend: str | None = "ipopt",
+    backend: str | None = None,
     retry_errors: bool = True,
 ) -> Path:
     """Run the Table 1 sweep; write the tables, figures, ``summary.md`` and ``verdicts.json``.
@@ -52,12 +52,11 @@ def run(
         n_agents: crowd sizes (overrides the default).
         executor: ``"process"`` (default), ``"serial"`` or ``"ray"``.
         progress: show a progress bar.
-        backend: MPC backend of the four controllers (None: the package default).  IPOPT by
-            default: the paper's solver, and one that needs no warm start on this nonlinear
-            problem with six moving barriers, where the generated SQP backends' warm-started
-            iterations suit it less (``benchmarks/table1_sweep.py solves`` times both).
-            Episodes already in ``results.jsonl`` are not re-run whatever their backend; each
-            record says which one it used.
+        backend: MPC backend of the four controllers (None: the package default, which picks
+            the generated FATROP for this nonlinear problem; ``benchmarks/crowd.py`` compares
+            it with IPOPT).  The problems are nonconvex, so another backend may reach other
+            local minima and other episode outcomes.  Episodes already in ``results.jsonl`` are
+            not re-run whatever their backend; each record says which one it used.
         retry_errors: run again the episodes ``results.jsonl`` records with an error (an
             interrupted or broken earlier run must not poison the tables).
 
@@ -69,7 +68,7 @@ def run(
             the first error); some errored episodes only warn.
     """
     library = {"n_agents": n_agents, "executor": None if executor == "process" else executor}
-    library |= {"backend": backend} if backend != "ipopt" else {}
+    library |= {"backend": backend} if backend is not None else {}
     library |= {"retry_errors": False} if not retry_errors else {}
     command = command_line(
         "multi-agent", __package__, quick=quick, jobs=jobs, flags={"episodes": episodes},
