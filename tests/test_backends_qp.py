@@ -185,7 +185,7 @@ def test_a_qp_backend_on_an_nlp_uses_the_reference_every_step():
 
 
 def test_auto_rule_on_the_package_problems():
-    """QP -> qp-qrqp-c, linear dynamics -> sqp-qrqp-c, nonlinear dynamics -> fatrop-c."""
+    """QP -> qp-qrqp-c, linear dynamics and polynomial rows -> sqp-qrqp-c, else fatrop-c."""
 
     def chosen(spec, form, horizon=8):
         tr = MPC(spec, form, horizon, backend=REFERENCE_BACKEND).transcription
@@ -201,6 +201,12 @@ def test_auto_rule_on_the_package_problems():
     # the OCBF row (1 - gamma_k) h(x_k) is bilinear in gamma_k and x_k beyond the first stage
     assert chosen(_linear_spec(), forms.OCBF("conservative", 1e2)) == "sqp-qrqp-c"
     assert chosen(crowd, forms.GOCBF(0.05, 1e4)) == "fatrop-c"
+    # the certified filter's terminal rows on the DI (a separating line: cos, sin, sqrt)
+    ipopt = MPCSettings(backend="ipopt")
+    certified = MPC.filter(di, forms.DCBF(0.1), 1, terminal=di.certificate, settings=ipopt)
+    tr = certified.transcription
+    assert auto.choose(tr.nlp, tr.structure) == "fatrop-c"
+    assert auto.polynomial_rows(MPC(di, forms.OCBF("conservative", 1e2), 8).transcription.nlp)
     assert auto.choose(cruise.nlp, cruise.structure) == "qp-qrqp-c"
     assert backends.resolve("auto", cruise.nlp, cruise.structure).name == "qp-qrqp-c"
     assert backends.resolve("ipopt", cruise.nlp, cruise.structure).name == "ipopt"

@@ -4,18 +4,20 @@
 the problem (decided symbolically, once, when it is built)  backend
 =========================================================  ===================================
 a convex QP (:func:`~ocbf_gym.backends.qp.qp_form`)         ``"qp-qrqp-c"``: one QP, no SQP
-linear dynamics (the gap rows are affine in w)              ``"sqp-qrqp-c"``: SQP, active set
-nonlinear dynamics                                          ``"fatrop-c"``: interior point
+linear dynamics and polynomial rows                         ``"sqp-qrqp-c"``: SQP, active set
+anything else (nonlinear dynamics; sqrt, cos, ... in a row)  ``"fatrop-c"``: interior point
 =========================================================  ===================================
 
 Why.  A QP needs no SQP around its QP solver (no line search, no Hessian of the Lagrangian).
-With linear dynamics the only curvature beside the cost's is the barrier's, the SQP's QPs
-change little from one iteration (and one step) to the next, and the warm-started active-set
-solver needs a few cheap changes per QP: nothing is faster.  With nonlinear dynamics (the
-unicycle's heading enters through cos and sin) the Lagrangian Hessian and the linearised rows
-change at every iteration, and with several CBF rows per stage an active-set QP solver cycles
-between nearly degenerate active sets (each change a refactorisation), while an interior-point
-method's iteration count hardly depends on the rows.  ``benchmarks/crowd.py`` measures both
+With linear dynamics and polynomial rows (the barriers of the paper, the forms' products)
+the curvature is the barrier's and changes slowly, the SQP's QPs change little from one
+iteration (and one step) to the next, and the warm-started active-set solver needs a few cheap
+changes per QP: nothing is faster.  With
+nonlinear dynamics (the unicycle's heading enters through cos and sin), or rows of other
+curvature (a certificate's separating line, a square root), the Lagrangian Hessian and the
+linearised rows change at every iteration, and an active-set QP solver cycles between nearly
+degenerate active sets (each change a refactorisation), while an interior-point method's
+iteration count hardly depends on the rows.  ``benchmarks/crowd.py`` measures both
 choices on both kinds of problem.
 
 The rule depends only on the expressions (never on a task's name), so a problem always gets the
@@ -30,7 +32,7 @@ import casadi as ca
 from .base import Backend, OCPStructure
 from .qp import qp_form
 
-__all__ = ["BACKEND", "choose", "linear_dynamics"]
+__all__ = ["BACKEND", "choose", "linear_dynamics", "polynomial_rows"]
 
 #: The backend of each problem class (see the module docstring).
 FOR_QP = "qp-qrqp-c"
@@ -58,11 +60,29 @@ def linear_dynamics(nlp: dict, structure: OCPStructure) -> bool:
     return not ca.depends_on(ca.jacobian(g[rows], w), w)
 
 
+#: CasADi operations of a polynomial (division included: the rows divide by constants).
+_POLYNOMIAL_OPS = frozenset(
+    getattr(ca, name)
+    for name in (
+        "OP_ADD", "OP_SUB", "OP_MUL", "OP_DIV", "OP_NEG", "OP_SQ", "OP_TWICE", "OP_CONST",
+        "OP_INPUT", "OP_OUTPUT", "OP_ASSIGN", "OP_PARAMETER",
+    )
+    if hasattr(ca, name)
+)  # fmt: skip
+
+
+def polynomial_rows(nlp: dict) -> bool:
+    """Whether every constraint row of ``nlp`` is built from +, -, *, / and squares only (no
+    square root, trigonometric function, min/max or absolute value)."""
+    fn = ca.Function("rows", [nlp["x"], nlp["p"]], [nlp["g"]])
+    return all(fn.instruction_id(k) in _POLYNOMIAL_OPS for k in range(fn.n_instructions()))
+
+
 def choose(nlp: dict, structure: OCPStructure) -> str:
     """The name of the backend that solves ``nlp`` (see the module docstring)."""
     if qp_form(nlp) is not None:
         return FOR_QP
-    if linear_dynamics(nlp, structure):
+    if linear_dynamics(nlp, structure) and polynomial_rows(nlp):
         return FOR_LINEAR_DYNAMICS
     return FOR_NONLINEAR_DYNAMICS
 
@@ -73,7 +93,10 @@ def _no_solver(nlp: dict, structure: OCPStructure, options: dict) -> ca.Function
 
 BACKEND = Backend(
     name="auto",
-    description="default: qp-qrqp-c for a convex QP, sqp-qrqp-c for linear dynamics, else fatrop-c",
+    description=(
+        "default: qp-qrqp-c for a convex QP, sqp-qrqp-c for linear dynamics with polynomial "
+        "rows, else fatrop-c"
+    ),
     make=_no_solver,
     dispatch=choose,
 )

@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from .. import forms
 from ..barriers import LinearBarrier
 from ..certificates import BrakingHeadway
 from ..checks import as_real
@@ -246,10 +247,13 @@ class AdaptiveCruiseEnv(FigureMixin, gym.Env):
         model's)."""
         return BrakingHeadway(self.system, headway=1.8)
 
-    def viable(self, state) -> bool:
-        """Whether ``state`` [x1, v, z] lies in the certificate's terminal set (for the forms
-        whose rows relax to h >= 0): full braking from it keeps h >= 0 forever."""
-        return self.certificate.contains(self.system, self.barrier, state, np.zeros((1, 0))) >= 0
+    def viable(self, state, form=None) -> bool:
+        """Whether ``state`` [x1, v, z] lies in the certificate's terminal set for ``form``
+        (default the safety filter's default, ``DCBF(0.1)``, whose set lies within that of
+        every form with a variable of its own): full braking from it keeps the form's rows."""
+        form = forms.DCBF() if form is None else form
+        params = np.zeros((1, 0))
+        return self.certificate.contains(self.system, self.barrier, state, params, form) >= 0
 
     @property
     def state(self) -> np.ndarray:

@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from .. import forms
 from ..barriers import CircleObstacle
 from ..certificates import BrakingSegment
 from ..checks import as_real
@@ -198,12 +199,13 @@ class DoubleIntegratorEnv(PlanarRenderMixin, gym.Env):
         (:class:`~ocbf_gym.certificates.BrakingSegment`)."""
         return BrakingSegment(dt=self.system.dt, position_bound=float(self.system.x_ub[0]))
 
-    def viable(self, state) -> bool:
-        """Whether ``state`` lies in the certificate's terminal set (for the forms whose rows
-        relax to h >= 0): braking straight from it keeps it in the box and off every
-        obstacle."""
-        margin = self.certificate.contains(self.system, self.barrier, state, self.obstacles)
-        return margin >= 0
+    def viable(self, state, form=None) -> bool:
+        """Whether ``state`` lies in the certificate's terminal set for ``form`` (default the
+        safety filter's default, ``DCBF(0.1)``): braking straight from it keeps it in the box
+        and off every obstacle, with the form's decay."""
+        form = forms.DCBF() if form is None else form
+        cert = self.certificate
+        return cert.contains(self.system, self.barrier, state, self.obstacles, form) >= 0
 
     @property
     def state(self) -> np.ndarray:

@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from .. import forms
 from ..barriers import Barrier, LinearBarrier, NormBall
 from ..certificates import ConstantJerk
 from ..spec import Brake, ControlSpec, QuadraticCost, SliceDecoder
@@ -101,15 +102,16 @@ class TripleIntegratorEnv(FigureMixin, gym.Env):
     *viable* (:meth:`viable`).
 
     **Viable set** (where the certified safety filter is feasible): the states from which a
-    constant jerk of +-u_bound keeps h >= 0 along 3 s and ends with |a| >= 1, so that h >= 0
-    forever (ball; half-space: jerk -u_bound for 6 s ending with v, a <= 0).  It is a
-    sufficient test of viability, in closed form (:class:`~ocbf_gym.certificates.
-    ConstantJerk`): it holds for 99.9 % of the ball's box and for the default start; states at
-    the ball's boundary heading in are outside it (no jerk within the bound turns them in
-    time), and with the half-space barrier most of the box runs at the wall too fast to stop.
-    A start given through ``start`` or ``reset(options=...)`` may lie outside it; the
-    certified filter reports (or refuses) it at reset.  With ``DCBF`` the filter's first row
-    itself can be infeasible at a viable start (the form's decay is too strict there).
+    constant jerk of +-u_bound keeps the form's rows along 3 s (h >= 0, or DCBF's decay) and
+    ends where h can only grow (ball; half-space: jerk -u_bound for 6 s ending with v, a <= 0),
+    in closed form (:meth:`viable`, :class:`~ocbf_gym.certificates.ConstantJerk`; a
+    sufficient test).  For the filter's default DCBF(0.1) it holds for about 97 % of the
+    ball's box (99.9 % for the forms with a variable of its own) and for the default start;
+    states at the ball's boundary heading in are outside it (no jerk within the bound turns
+    them in time), and with the half-space barrier most of the box runs at the wall too fast to
+    stop.  Random starts are drawn from the DCBF(0.1) set.  A start given through ``start`` or
+    ``reset(options=...)`` may lie outside it; the certified filter reports (or refuses) it at
+    reset.
 
     **Reset options**: ``reset(options=...)`` takes None or a dict with the key
 
@@ -222,13 +224,15 @@ class TripleIntegratorEnv(FigureMixin, gym.Env):
             )
         return (ConstantJerk(dt, ub, -1.0, steps=60, shape="half-space"),)
 
-    def viable(self, state) -> bool:
-        """Whether ``state`` lies in the certificate's terminal set for the forms whose rows
-        relax to h >= 0 (a sufficient test of viability: from there the backup keeps h >= 0
-        forever)."""
+    def viable(self, state, form=None) -> bool:
+        """Whether ``state`` lies in the certificate's terminal set for ``form`` (default the
+        safety filter's default, ``DCBF(0.1)``, whose set lies within that of every form with a
+        variable of its own): from there the backup keeps the form's rows, so the certified
+        filter is feasible (a sufficient test)."""
         state = np.asarray(state, dtype=float)
+        form = forms.DCBF() if form is None else form
         return any(
-            m.contains(self.system, self.barrier, state, np.zeros((1, 0))) >= 0
+            m.contains(self.system, self.barrier, state, np.zeros((1, 0)), form) >= 0
             for m in self.certificate
         )
 
