@@ -71,11 +71,16 @@ class CBFForm(ABC):
         key: registry name.
         variable: name of the per-stage decision variable ("gamma", "omega", "S") or None.
         variable_bounds: (lower, upper) bound of that variable.
+        keeps_sign: whether the row keeps h(x_{k+1}) >= 0 to within a bounded multiple of
+            the solver's tolerance on h(x_k) (False where the decay factor is unbounded, as
+            ODCBF's omega_k: a solution with h(x_k) = -1e-9 may then have h(x_{k+1}) far
+            below 0); a certified filter adds h(x_{k+1}) >= 0 rows where it does not.
     """
 
     key: ClassVar[str] = ""
     variable: ClassVar[str | None] = None
     variable_bounds: ClassVar[tuple[float, float]] = (0.0, math.inf)
+    keeps_sign: ClassVar[bool] = True
 
     def variable_guess(self) -> float:
         """Initial guess of the per-stage variable for a cold start."""
@@ -179,6 +184,7 @@ class ODCBF(CBFForm):
     key: ClassVar[str] = "odcbf"
     variable: ClassVar[str | None] = "omega"
     variable_bounds: ClassVar[tuple[float, float]] = (0.0, math.inf)
+    keeps_sign: ClassVar[bool] = False  # omega_k is unbounded
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "gamma", _check_unit("gamma", self.gamma))

@@ -95,7 +95,7 @@ def test_the_backup_keeps_the_terminal_set_with_the_forms_decay(env_id):
     _check_set(env, sample, 3000, [forms.GOCBF(), forms.DCBF(0.1)])
 
 
-def test_gcbf_gets_safety_rows_where_it_has_none_when_certified():
+def test_certified_rows_where_the_form_does_not_keep_the_sign_of_h():
     spec = gym.make(DI).unwrapped.control_spec()
     from ocbf_gym.mpc import MPC
 
@@ -103,6 +103,9 @@ def test_gcbf_gets_safety_rows_where_it_has_none_when_certified():
     cert = MPC.filter(spec, forms.GCBF(0.1, m=3), 4, terminal=spec.certificate)
     assert plain.transcription.structure.ng[:4] == (0, 0, 1, 0)
     assert cert.transcription.structure.ng[:4] == (1, 1, 1, 1)
+    # ODCBF's unbounded omega does not keep the sign of h: h >= 0 beside its row
+    odcbf = MPC.filter(spec, forms.ODCBF(0.1), 4, terminal=spec.certificate)
+    assert odcbf.transcription.structure.ng[:4] == (2, 2, 2, 2)
 
 
 # ------------------------------------------------------------------ hostile proposals

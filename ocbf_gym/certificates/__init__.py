@@ -37,7 +37,8 @@ variable of their own relax the appended row to h >= 0 (OCBF gamma = 1, ODCBF om
 GOCBF S = 0, :func:`relaxing_value`), and so does DC; DCBF(gamma) needs its decay kept along
 the backup.  GCBF with N > 1 cannot be kept by any terminal set (its row is relative to
 h(x_0)): the certified filter adds h(x_k) >= 0 where GCBF has no row and stays safe through its
-certified tail.
+certified tail.  It adds h(x_k) >= 0 to ODCBF's rows too: with omega_k unbounded, a solution
+whose h(x_k) is a tolerance below 0 could otherwise have h(x_{k+1}) far below it.
 """
 
 from __future__ import annotations

@@ -47,7 +47,8 @@ class Transcription:
         objective: the cost of the predicted states and inputs.
         stage_terms: extra per-stage rows with their own variables.
         terminal: rows on x_N (:class:`~ocbf_gym.certificates.TerminalIngredient`), or None;
-            with one, every stage without a row of the form gets h(x_{k+1}) >= 0 (GCBF).
+            with one, h(x_{k+1}) >= 0 is added at every stage where the form has no row
+            (GCBF) or a row that does not keep the sign of h (``CBFForm.keeps_sign``).
 
     Attributes:
         nlp: ``{"x": w, "p": p, "f": J, "g": g}`` (CasADi SX).
@@ -125,11 +126,13 @@ class Transcription:
                 hk = bar.expr(xk, self._bparam(bp, i, k))
                 hk1 = bar.expr(x_next, self._bparam(bp, i, k + 1))
                 row = form.constraint(k, h0[i], hk, hk1, v_ik)
-                if row is None and self.terminal is not None:
-                    # certified: safety at every stage (GCBF has a row at one stage only)
-                    row = hk1
-                if row is not None:
-                    g.append(row)
+                rows_ik = [] if row is None else [row]
+                if self.terminal is not None and (row is None or not form.keeps_sign):
+                    # certified: h >= 0 at every stage (GCBF has a row at one stage only,
+                    # ODCBF's unbounded omega does not keep the sign of h)
+                    rows_ik.append(hk1)
+                for r in rows_ik:
+                    g.append(r)
                     lbg.append(np.zeros(1))
                     ubg.append(np.full(1, np.inf))
                     n_rows += 1
