@@ -71,10 +71,11 @@ class CBFForm(ABC):
         key: registry name.
         variable: name of the per-stage decision variable ("gamma", "omega", "S") or None.
         variable_bounds: (lower, upper) bound of that variable.
-        keeps_sign: whether the row keeps h(x_{k+1}) >= 0 to within a bounded multiple of
-            the solver's tolerance on h(x_k) (False where the decay factor is unbounded, as
-            ODCBF's omega_k: a solution with h(x_k) = -1e-9 may then have h(x_{k+1}) far
-            below 0); a certified filter adds h(x_{k+1}) >= 0 rows where it does not.
+        keeps_sign: whether the row keeps the sign of h (see below).
+
+    ``keeps_sign`` is False where the row's decay factor is unbounded, as ODCBF's omega_k: a
+    solution with h(x_k) a solver tolerance below 0 may then have h(x_{k+1}) far below 0; a
+    certified filter adds h(x_{k+1}) >= 0 rows to such a form.
     """
 
     key: ClassVar[str] = ""
