@@ -10,7 +10,11 @@ has to describe itself with a :class:`~ocbf_gym.spec.ControlSpec`:
    :class:`~ocbf_gym.barriers.Barrier` subclass: an ``expr(x, p)`` of indexing and arithmetic);
 3. a decoder that reads the MPC's inputs (x0, reference, barrier parameters over the horizon)
    off an observation;
-4. optionally a backup action for failed solves.
+4. optionally a backup action for failed solves;
+5. optionally a certificate (:mod:`ocbf_gym.certificates`): a set that a backup keeps safe
+   forever, which makes the filter recursively feasible.  Here it is the simplest one: a
+   single integrator stops at once (u = 0 keeps x), so every safe state is in the invariant
+   set (an :class:`~ocbf_gym.certificates.InvariantSet` of h >= 0 itself).
 
 Run:  python examples/custom_env.py
 """
@@ -23,6 +27,7 @@ from gymnasium import spaces
 
 from ocbf_gym import forms
 from ocbf_gym.barriers import CircleObstacle
+from ocbf_gym.certificates import InvariantSet
 from ocbf_gym.spec import (
     BackupPolicy,
     ControlSpec,
@@ -93,6 +98,8 @@ class TwoObstacleEnv(gym.Env):
             decoder=StaticObstacleDecoder(OBSTACLES),
             backup=Stop(),
             name="TwoObstacles",
+            # stopping keeps h and the box: the safe set is invariant under the backup
+            certificate=InvariantSet(condition=self.barrier.expr, backup=Stop()),
         )
 
     def _obs(self):
