@@ -72,8 +72,8 @@ _POLYNOMIAL_OPS = frozenset(
 
 
 def polynomial_rows(nlp: dict) -> bool:
-    """Whether every constraint row of ``nlp`` is built from +, -, *, / and squares only (no
-    square root, trigonometric function, min/max or absolute value)."""
+    """Whether every constraint row of ``nlp`` is built from sums, products, quotients and
+    squares only (no square root, trigonometric function, min/max or absolute value)."""
     fn = ca.Function("rows", [nlp["x"], nlp["p"]], [nlp["g"]])
     return all(fn.instruction_id(k) in _POLYNOMIAL_OPS for k in range(fn.n_instructions()))
 
