@@ -25,6 +25,8 @@ from typing import Any
 import numpy as np
 
 from ..mpc import MPC, MPCSettings, MPCSolution
+from ..mpc.batch import FastAttempt, SolveRequest
+from ..mpc.core import Backoff
 from ..objectives import StageTerm
 from ..spec import ControlSpec
 
@@ -79,8 +81,18 @@ class CertifiedSolver:
             MPC.filter(spec, form, horizon, stage_terms=stage_terms, terminal=m, settings=settings)
             for m in modes
         ]
+        self.backoffs: list[Backoff] = [m.backoff for m in self.mpcs]
         self.plan: CertifiedPlan | None = None
         self.mode = 0
+
+    def twin(self) -> CertifiedSolver:
+        """A solver on the same compiled MPCs with its own plan, mode and backoffs (another
+        closed loop of the same task, e.g. the next sub-env of a vector env)."""
+        other = object.__new__(CertifiedSolver)
+        other.spec, other.mpcs = self.spec, self.mpcs
+        other.backoffs = [Backoff() for _ in self.mpcs]
+        other.plan, other.mode = None, 0
+        return other
 
     @property
     def mpc(self) -> MPC:
@@ -88,8 +100,8 @@ class CertifiedSolver:
         return self.mpcs[self.mode]
 
     def reset(self) -> None:
-        for mpc in self.mpcs:
-            mpc.reset()
+        for backoff in self.backoffs:
+            backoff.reset()
         self.plan = None
         self.mode = 0
 
@@ -104,9 +116,28 @@ class CertifiedSolver:
             return mpc.shifted_guess(plan.solution, plan.age + 1, self._backup(mode), bp)
         return mpc.rollout_guess(x0, self._backup(mode), bp)
 
-    def solve(self, x0, u_ref, bp) -> tuple[MPCSolution, np.ndarray | None, str | None]:
+    def request(self, x0, u_ref, bp, mode: int | None = None) -> SolveRequest:
+        """The inputs of the solve of ``mode`` (default the current one) at state ``x0``, from
+        its warm start (see :meth:`solve`)."""
+        m = self.mode if mode is None else mode
+        guess = self._guess(m, x0, bp)
+        extend = self._backup(m) if isinstance(guess, MPCSolution) else None
+        return self.mpcs[m].prepare(x0, u_ref, bp, warm_start=guess, extend=extend)
+
+    def solve(
+        self,
+        x0,
+        u_ref,
+        bp,
+        *,
+        first: tuple[SolveRequest, FastAttempt | None] | None = None,
+    ) -> tuple[MPCSolution, np.ndarray | None, str | None]:
         """Solve at state ``x0`` for the proposal ``u_ref`` (clipped) and barrier parameters
         ``bp``.
+
+        Args:
+            first: the current mode's request (:meth:`request`) and its fast attempt from a
+                batch (or None), instead of preparing it here.
 
         Returns:
             (the last solution tried, the certified input to apply or None if no mode gave a
@@ -116,9 +147,11 @@ class CertifiedSolver:
         sol = None
         for m in order:
             mpc = self.mpcs[m]
-            guess = self._guess(m, x0, bp)
-            extend = self._backup(m) if isinstance(guess, MPCSolution) else None
-            sol = mpc.solve(x0, u_ref, bp, warm_start=guess, extend=extend)
+            if first is not None and m == order[0]:
+                req, attempt = first
+            else:
+                req, attempt = self.request(x0, u_ref, bp, m), None
+            sol = mpc.finish(req, backoff=self.backoffs[m], attempt=attempt)
             check_tol = mpc.settings.check_tol
             if sol.success or _feasible(sol, check_tol):
                 self.plan = CertifiedPlan(sol, m)

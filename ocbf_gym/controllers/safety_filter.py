@@ -39,13 +39,15 @@ import numpy as np
 from ..checks import as_real
 from ..forms import CBFForm
 from ..mpc import MPC, MPCSettings, MPCSolution
+from ..mpc.batch import FastAttempt, SolveRequest
+from ..mpc.core import Backoff
 from ..objectives import FilterObjective, StageTerm
 from ..spec import ControlSpec
 from .certified import CertifiedSolver
 from .plan import PlanMemory
 from .shield import ShieldMemory
 
-__all__ = ["FilterResult", "SafetyFilterController", "as_proposed_action"]
+__all__ = ["FilterResult", "PendingFilter", "SafetyFilterController", "as_proposed_action"]
 
 
 def as_proposed_action(proposed: Any, n_u: int) -> np.ndarray:
@@ -140,6 +142,26 @@ class FilterResult:
         return info
 
 
+@dataclasses.dataclass(frozen=True)
+class PendingFilter:
+    """A filter call between :meth:`SafetyFilterController.begin` and ``complete``.
+
+    Attributes:
+        u_ref: the proposed action (n_u,); u_clip: clipped into the input bounds.
+        obs: the observation; inputs: what the decoder read off it.
+        mpc: the MPC of the first solve; request: its inputs (for a batch of that MPC).
+        backoff: the backoff of this controller's loop for that MPC.
+    """
+
+    obs: Any
+    u_ref: np.ndarray
+    u_clip: np.ndarray
+    inputs: Any
+    mpc: MPC
+    request: SolveRequest
+    backoff: Backoff
+
+
 class SafetyFilterController:
     """Minimal-intervention MPC filter built from a task's :class:`ControlSpec`.
 
@@ -164,7 +186,14 @@ class SafetyFilterController:
         ValueError: ``certified=True`` on a task without a certificate.
 
     Use :meth:`from_mpc` to build a filter around an MPC that already exists (one compiled
-    problem shared by the agents of :class:`~ocbf_gym.wrappers.ParallelSafetyFilter`).
+    problem shared by the agents of :class:`~ocbf_gym.wrappers.ParallelSafetyFilter`), and
+    :meth:`twin` for another closed loop on the same compiled problem(s).  Each controller
+    keeps its own plans, warm starts and backoff (:class:`~ocbf_gym.mpc.core.Backoff`), so
+    its actions do not depend on the other loops that share its MPC.
+
+    :meth:`filter` is :meth:`begin` (decode, warm start: the first solve's inputs) then
+    :meth:`complete` (the solve, fallbacks, result); between them a batch may compute the
+    first fast attempt of many controllers at once (:mod:`ocbf_gym.mpc.batch`).
     """
 
     def __init__(
@@ -221,7 +250,22 @@ class SafetyFilterController:
         self = cls.__new__(cls)
         self._certified = None
         self._setup(spec, mpc, intervention_tol, warm_start)
+        self._backoff = Backoff()  # the MPC is shared: its own backoff is not this loop's
         return self
+
+    def twin(self) -> SafetyFilterController:
+        """A controller of the same task on the same compiled MPC(s), with its own plans,
+        warm starts and backoff, reset (another sub-env of a vector env, another agent)."""
+        other = self.__class__.__new__(self.__class__)
+        other.__dict__.update(self.__dict__)
+        other._memory = PlanMemory()
+        other._shield = ShieldMemory()
+        other._backoff = Backoff()
+        other.last_result = None
+        if self._certified is not None:
+            other._certified = self._certified.twin()
+            other.mpc = other._certified.mpc
+        return other
 
     def _setup(self, spec, mpc, intervention_tol, warm_start) -> None:
         intervention_tol = as_real("intervention_tol", intervention_tol)
@@ -234,6 +278,7 @@ class SafetyFilterController:
         self.certified = self._certified is not None
         self.intervention_tol = float(intervention_tol)
         self.warm_start = bool(warm_start)
+        self._backoff = mpc.backoff  # this loop's; the MPC's own while it owns the MPC
         self._memory = PlanMemory()
         self._shield = ShieldMemory()
         self.last_result: FilterResult | None = None
@@ -255,9 +300,10 @@ class SafetyFilterController:
         start)."""
         self._memory = PlanMemory()
         self._shield = ShieldMemory()
-        self.mpc.reset()
+        self._backoff.reset()
         if self._certified is not None:
             self._certified.reset()
+            self.mpc = self._certified.mpc
         self.last_result = None
 
     def check_start(self, obs: np.ndarray) -> bool:
@@ -290,13 +336,40 @@ class SafetyFilterController:
             ValueError: for a proposed action that is not n_u finite real numbers (a caller
                 bug, not a solver failure).
         """
+        return self.complete(self.begin(obs, proposed))
+
+    def begin(self, obs: np.ndarray, proposed: np.ndarray) -> PendingFilter:
+        """The first half of :meth:`filter`: validate, decode, warm-start; the returned
+        :class:`PendingFilter` holds the first solve's inputs.
+
+        Raises:
+            ValueError: as :meth:`filter`.
+        """
         sys = self.spec.system
         u_ref = as_proposed_action(proposed, sys.n_u)
         u_clip = sys.clip_input(u_ref)
         inputs = self.spec.decoder.decode(obs, self.horizon)
+        cert = self._certified
+        if cert is not None:
+            request = cert.request(inputs.x0, u_clip, inputs.barrier_params)
+            mpc, backoff = cert.mpc, cert.backoffs[cert.mode]
+        else:
+            w0 = self._memory.warm_start(self.mpc) if self.warm_start else None
+            request = self.mpc.prepare(inputs.x0, u_clip, inputs.barrier_params, warm_start=w0)
+            mpc, backoff = self.mpc, self._backoff
+        return PendingFilter(obs, u_ref, u_clip, inputs, mpc, request, backoff)
+
+    def complete(self, pending: PendingFilter, attempt: FastAttempt | None = None) -> FilterResult:
+        """The second half of :meth:`filter` for ``pending`` (from :meth:`begin` of this
+        controller, this step): solve, with the first fast attempt's answer ``attempt``
+        from a batch (None: solved here), fall back, correct, report."""
+        sys = self.spec.system
+        obs, u_ref, u_clip, inputs = pending.obs, pending.u_ref, pending.u_clip, pending.inputs
         if self._certified is not None:
             cert = self._certified
-            sol, applied, how = cert.solve(inputs.x0, u_clip, inputs.barrier_params)
+            sol, applied, how = cert.solve(
+                inputs.x0, u_clip, inputs.barrier_params, first=(pending.request, attempt)
+            )
             certified = applied is not None
             if applied is None:
                 # every mode failed: the certified tail (or, before any plan, the backup)
@@ -304,8 +377,7 @@ class SafetyFilterController:
             self.mpc = cert.mpc
         else:
             mem = self._memory
-            w0 = mem.warm_start(self.mpc) if self.warm_start else None
-            sol = self.mpc.solve(inputs.x0, u_clip, inputs.barrier_params, warm_start=w0)
+            sol = self.mpc.finish(pending.request, backoff=self._backoff, attempt=attempt)
             mem.record(sol)
             if sol.success:
                 applied, how = sys.clip_input(sol.u0), None

@@ -19,6 +19,18 @@ solver failure: it returns an :class:`~ocbf_gym.mpc.solution.MPCSolution` with
    in runs, and a failing fast attempt costs several reference solves);
 5. with ``cold_retry``, a failed warm-started solve is repeated from the cold guess.
 
+The backoff is the memory of one closed loop (:class:`Backoff`): :meth:`MPC.solve` uses the
+MPC's own (:attr:`MPC.backoff`); loops that share one MPC (the sub-envs of a vector env, the
+agents of a swarm) pass their own to :meth:`MPC.finish`, so that one loop's rejections never
+send another loop's solves to the reference.
+
+**Split solves.**  :meth:`MPC.solve` is :meth:`MPC.prepare` (parameters, warm start and
+multipliers: a :class:`~ocbf_gym.mpc.batch.SolveRequest`) then :meth:`MPC.finish` (the chain
+above).  ``finish`` can be given the first fast attempt's answer computed elsewhere (a
+:class:`~ocbf_gym.mpc.batch.FastAttempt` of a batched solve, :mod:`ocbf_gym.mpc.batch`): it
+is loaded into the solver's buffers as if the fast solver had just run, and the chain goes on
+from there, so a batched solve gives what the solve alone would.
+
 **Determinism.**  The same inputs give the same outputs bit for bit: the backend's
 implementation is fixed when the MPC is built (a generated solver is compiled, or loaded from
 an intact cached copy, before the first solve), and the only state carried between solves is
@@ -41,6 +53,7 @@ from ..checks import check_int
 from ..forms import CBFForm
 from ..objectives import FilterObjective, Objective, StageTerm, TrackingObjective
 from ..spec import ControlSpec
+from .batch import FastAttempt, SolveRequest
 from .check import CheckBuffer, accepts, check_function
 from .settings import MPCSettings
 from .solution import MPCSolution
@@ -48,13 +61,32 @@ from .solvers import FastSolver, ReferenceSolver, build_fast
 from .transcription import Transcription
 from .warmstart import WarmStart
 
-__all__ = ["MAX_HORIZON", "MPC", "SKIPPED"]
+__all__ = ["MAX_HORIZON", "MPC", "SKIPPED", "Backoff"]
 
 #: The longest horizon accepted (the problem is built symbolically stage by stage and compiled
 #: as C code, both growing linearly with N, so a horizon beyond this is a mistake).
 MAX_HORIZON = 1000
 #: ``MPCSolution.primary_status`` of a solve that skipped the fast backend (``backoff_max``).
 SKIPPED = "skipped (fast backend rejected on a recent solve)"
+
+
+@dataclasses.dataclass
+class Backoff:
+    """The backoff of one closed loop (step 4 of the fallback chain).
+
+    Attributes:
+        run: solves to skip after the next rejection (doubles, at most ``backoff_max``; 0
+            after an accepted fast answer).
+        skip_left: solves still to send straight to the reference.
+    """
+
+    run: int = 0
+    skip_left: int = 0
+
+    def reset(self) -> None:
+        """Forget the recent rejections (at an episode start)."""
+        self.run = 0
+        self.skip_left = 0
 
 
 def _stage_blocks(tr: Transcription) -> tuple[int, slice, slice, slice] | None:
@@ -185,8 +217,7 @@ class MPC:
         self.n_solves = 0
         self.n_backend_fallbacks = 0
         self.n_backend_skips = 0
-        self._backoff = 0  # solves to skip after the next rejection (doubles, <= backoff_max)
-        self._skip_left = 0
+        self.backoff = Backoff()  # of the loop that calls solve()
         tr = self._tr
         self._blocks = _stage_blocks(tr)
         backend = _backends.resolve(self.settings.resolved_backend, tr.nlp, tr.structure)
@@ -226,11 +257,38 @@ class MPC:
         """The NLP (expressions, bounds, layout)."""
         return self._tr
 
+    @property
+    def fast_solver(self) -> FastSolver | None:
+        """The fast backend's solver (None for IPOPT, or a backend that cannot take the
+        problem); a batch maps its compiled function (:mod:`ocbf_gym.mpc.batch`)."""
+        return self._fast
+
+    @property
+    def _backoff(self) -> int:
+        return self.backoff.run
+
+    @_backoff.setter
+    def _backoff(self, value: int) -> None:
+        self.backoff.run = value
+
+    @property
+    def _skip_left(self) -> int:
+        return self.backoff.skip_left
+
+    @_skip_left.setter
+    def _skip_left(self, value: int) -> None:
+        self.backoff.skip_left = value
+
     def reset(self) -> None:
         """Forget the recent solve history (the backoff run); call between episodes, so that
         an episode's solves do not depend on the previous episode's."""
-        self._backoff = 0
-        self._skip_left = 0
+        self.backoff.reset()
+
+    def wants_fast(self, backoff: Backoff | None = None) -> bool:
+        """Whether the next solve of the loop with ``backoff`` (default the MPC's own) starts
+        with the fast solver (it has one and the backoff skips none)."""
+        backoff = self.backoff if backoff is None else backoff
+        return self._fast is not None and backoff.skip_left <= 0
 
     def initial_guess(self, x0: np.ndarray) -> np.ndarray:
         """Cold-start guess: hold x_0, zero input (clipped into bounds), the form's default."""
@@ -284,6 +342,24 @@ class MPC:
         Raises:
             ValueError: if an input has the wrong shape or is not finite.
         """
+        return self.finish(
+            self.prepare(x0, reference, barrier_params, warm_start=warm_start, extend=extend)
+        )
+
+    def prepare(
+        self,
+        x0,
+        reference=None,
+        barrier_params=None,
+        *,
+        warm_start: MPCSolution | np.ndarray | None = None,
+        extend=None,
+    ) -> SolveRequest:
+        """The numeric inputs of a solve (arguments as :meth:`solve`), for :meth:`finish`.
+
+        Raises:
+            ValueError: if an input has the wrong shape or is not finite.
+        """
         tr = self._tr
         p = tr.param_vector(x0, reference, barrier_params)
         lam = None
@@ -299,14 +375,44 @@ class MPC:
                     f"warm_start must be a finite array of shape ({tr.n_w},), got shape "
                     f"{w0.shape}" + ("" if w0.shape != (tr.n_w,) else " with NaN/inf")
                 )
-        sol = self._solve_numeric(p, w0, lam)
-        if sol.success or not self.settings.cold_retry or warm_start is None:
+        return SolveRequest(p, w0, lam, warm_start is not None)
+
+    def finish(
+        self,
+        request: SolveRequest,
+        *,
+        backoff: Backoff | None = None,
+        attempt: FastAttempt | None = None,
+    ) -> MPCSolution:
+        """Solve ``request`` (from :meth:`prepare`) through the fallback chain.
+
+        Args:
+            request: the solve's inputs.
+            backoff: the calling loop's backoff (default the MPC's own, :attr:`backoff`).
+            attempt: the first fast solve's answer, computed elsewhere (a batch) from exactly
+                ``request``'s inputs; None: the fast solver runs here.  Given only when
+                :meth:`wants_fast` said so.
+        """
+        p, w0, lam = request.p, request.w0, request.lam
+        own = backoff is None or backoff is self.backoff
+        if own and attempt is None:
+            sol = self._solve_numeric(p, w0, lam)
+        else:
+            sol = self._chain(p, w0, lam, self.backoff if own else backoff, attempt)
+        if sol.success or not self.settings.cold_retry or not request.warm:
             return sol
-        retry = self._solve_numeric(p, self._warm.initial(p[: tr.nx], p))
+        cold = self._warm.initial(p[: self._tr.nx], p)
+        if own:
+            retry = self._solve_numeric(p, cold)
+        else:
+            retry = self._chain(p, cold, None, backoff, None)
         best = retry if retry.success else sol
         return dataclasses.replace(best, solve_time=sol.solve_time + retry.solve_time)
 
     def _solve_numeric(self, p, w0, lam=None) -> MPCSolution:
+        return self._chain(p, w0, lam, self.backoff, None)
+
+    def _chain(self, p, w0, lam, backoff: Backoff, attempt: FastAttempt | None) -> MPCSolution:
         self.n_solves += 1
         fast = self._fast
         if fast is None:
@@ -314,8 +420,8 @@ class MPC:
             if self.backend_impl == "unsupported":
                 sol = dataclasses.replace(sol, fallback_backend=_backends.REFERENCE_BACKEND)
             return sol
-        if self._skip_left > 0:
-            self._skip_left -= 1
+        if backoff.skip_left > 0:
+            backoff.skip_left -= 1
             self.n_backend_skips += 1
             sol = self._solve_reference(p, w0)
             return dataclasses.replace(
@@ -331,8 +437,12 @@ class MPC:
         else:
             buf.lam_x0[:] = lam[0]
             buf.lam_g0[:] = lam[1]
-        solver_ok, status, iterations = fast.run(w0)
-        check.eval(buf.x, buf.p, buf.lam_x, buf.lam_g)
+        if attempt is None:
+            solver_ok, status, iterations = fast.run(w0)
+            check.eval(buf.x, buf.p, buf.lam_x, buf.lam_g)
+        else:  # the batch's answer, as if the fast solver had just run here
+            t0 -= attempt.elapsed
+            solver_ok, status, iterations = attempt.load(buf, check)
         ok = accepts(solver_ok, check, s.check_tol, s.kkt_tol)
         if not ok and lam is not None and fast.dual_warm_start:
             buf.x0[:] = w0
@@ -350,15 +460,15 @@ class MPC:
         if not ok:
             sol = self._solve_reference(p, w0)
             self.n_backend_fallbacks += 1
-            self._backoff = min(max(1, 2 * self._backoff), s.backoff_max)
-            self._skip_left = self._backoff
+            backoff.run = min(max(1, 2 * backoff.run), s.backoff_max)
+            backoff.skip_left = backoff.run
             return dataclasses.replace(
                 sol,
                 solve_time=time.perf_counter() - t0,
                 fallback_backend=_backends.REFERENCE_BACKEND,
                 primary_status=status,
             )
-        self._backoff = 0
+        backoff.run = 0
         elapsed = time.perf_counter() - t0
         lam_out = (buf.lam_x.copy(), buf.lam_g.copy())
         kkt = float(check.kkt[0])

@@ -1,0 +1,215 @@
+"""Batched fast solves: one call of an MPC's compiled solver (and check) for many problems.
+
+Loops that share one compiled MPC (the sub-envs of a vector env, the agents of a swarm) each
+prepare their solve (:meth:`~ocbf_gym.mpc.MPC.prepare`, a :class:`SolveRequest`); a
+:class:`BatchSolver` runs the first fast attempt of all of them in one call of the generated
+solver mapped over the batch (CasADi ``Function.map``, threaded), then the mapped check; each
+loop finishes its own solve from its :class:`FastAttempt` (:meth:`~ocbf_gym.mpc.MPC.finish`:
+the retry, the crossover, IPOPT and the backoff only where its fast answer was rejected).
+
+**Same answers as solving alone.**  Each mapped call is the compiled solver on one problem's
+inputs, with the memory of its own, and the multipliers are scaled and unscaled with the same
+floating-point operations as :class:`~ocbf_gym.backends.NLPBuffer` does: a problem gets the
+answer bit for bit that its own solve gets, whatever the batch size, the other problems and
+the number of threads.  The mapped function reports one return code for the whole batch;
+when it is not 0 (some solve failed inside the generated code; a serial chunk of the map also
+stops at its first failure) the batch gives no attempts and every loop solves alone, so the
+per-solve return code still decides as it does for a single solve.
+
+**Which MPCs.**  Only a generated (compiled) fast backend is batched (an interpreted ``nlpsol``
+keeps per-call statistics a map does not return); :meth:`BatchSolver.attempts` returns None
+otherwise, and the loops solve alone.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+__all__ = ["BatchSolver", "FastAttempt", "SolveRequest"]
+
+
+@dataclass(frozen=True)
+class SolveRequest:
+    """The numeric inputs of one solve (:meth:`~ocbf_gym.mpc.MPC.prepare`).
+
+    Attributes:
+        p: the parameter vector (n_p,).
+        w0: the initial guess of the decision vector (n_w,).
+        lam: the initial multipliers (lam_x (n_w,), lam_g (n_g,)), or None (zeros).
+        warm: the guess came from a warm start (a failed solve may then be retried cold).
+    """
+
+    p: np.ndarray
+    w0: np.ndarray
+    lam: tuple[np.ndarray, np.ndarray] | None
+    warm: bool
+
+
+@dataclass(frozen=True)
+class FastAttempt:
+    """The fast solver's answer to one request and the check at it, computed in a batch
+    (rows of the batch's output arrays; valid until the batch's next call).
+
+    Attributes:
+        x, f, g, lam_x, lam_g, lam_p: the solver's outputs (multipliers and cost unscaled).
+        J, viol, kkt, h: the check's outputs at that point.
+        status: the solver's status label.
+        elapsed: this problem's share of the batch's wall time [s].
+    """
+
+    x: np.ndarray
+    f: np.ndarray
+    g: np.ndarray
+    lam_x: np.ndarray
+    lam_g: np.ndarray
+    lam_p: np.ndarray
+    J: np.ndarray
+    viol: np.ndarray
+    kkt: np.ndarray
+    h: np.ndarray
+    status: str
+    elapsed: float
+
+    def load(self, buffer: Any, check: Any) -> tuple[bool, str, int]:
+        """Write the answer into the solver's ``buffer`` and ``check`` outputs, as if they had
+        just run; returns (solver_ok, status, iterations) as the buffer's ``run`` would."""
+        buffer.x[:] = self.x
+        buffer.f[:] = self.f
+        buffer.g[:] = self.g
+        buffer.lam_x[:] = self.lam_x
+        buffer.lam_g[:] = self.lam_g
+        buffer.lam_p[:] = self.lam_p
+        check.f[:] = self.J
+        check.viol[:] = self.viol
+        check.kkt[:] = self.kkt
+        check.h[:] = self.h
+        return True, self.status, -1
+
+
+class _Mapped:
+    """The solver and the check mapped over ``k`` problems, called through buffers on
+    (k, n) arrays (row i: problem i; CasADi's column-major (n, k) is the same memory)."""
+
+    def __init__(self, fast: Any, k: int, n_threads: int) -> None:
+        solver, check = fast.buffer.fn, fast.check.fn
+        threads = max(1, min(k, n_threads))
+        msolver = solver.map(k, "thread", threads) if threads > 1 else solver.map(k)
+        mcheck = check.map(k)
+        self.scale = fast.buffer.objective_scale
+        bounds = fast.bounds
+        self.x0 = np.zeros((k, solver.nnz_in(0)))
+        self.p = np.zeros((k, solver.nnz_in(1)))
+        self.lam_x0 = np.zeros((k, solver.nnz_in(6)))
+        self.lam_g0 = np.zeros((k, solver.nnz_in(7)))
+        if self.scale == 1.0:
+            self._lam_in = None
+            lam_in = [self.lam_x0, self.lam_g0]
+        else:
+            self._lam_in = (np.zeros_like(self.lam_x0), np.zeros_like(self.lam_g0))
+            lam_in = list(self._lam_in)
+        tiled = [np.ascontiguousarray(np.tile(np.asarray(b, dtype=float), (k, 1))) for b in bounds]
+        ins = [self.x0, self.p, *tiled, *lam_in]
+        outs = [np.zeros((k, solver.nnz_out(i))) for i in range(6)]
+        self.x, self.f, self.g, self.lam_x, self.lam_g, self.lam_p = outs
+        self._buf, self._eval = msolver.buffer()
+        for i, arr in enumerate(ins):
+            self._buf.set_arg(i, memoryview(arr))
+        for i, arr in enumerate(outs):
+            self._buf.set_res(i, memoryview(arr))
+        cins = [self.x, self.p, self.lam_x, self.lam_g]
+        couts = [np.zeros((k, check.nnz_out(i))) for i in range(4)]
+        self.J, self.viol, self.kkt, self.h = couts
+        self._cbuf, self._ceval = mcheck.buffer()
+        for i, arr in enumerate(cins):
+            self._cbuf.set_arg(i, memoryview(arr))
+        for i, arr in enumerate(couts):
+            self._cbuf.set_res(i, memoryview(arr))
+        self._keep = (msolver, mcheck, ins, outs, cins, couts)
+
+    def run(self) -> bool:
+        """Solve and check every row; False if the solver's return code was not 0."""
+        scale = self.scale
+        if self._lam_in is not None:  # as NLPBuffer.run, row by row the same operations
+            np.multiply(self.lam_x0, scale, out=self._lam_in[0])
+            np.multiply(self.lam_g0, scale, out=self._lam_in[1])
+        self._eval()
+        if self._buf.ret() != 0:
+            return False
+        if self._lam_in is not None:
+            self.lam_x /= scale
+            self.lam_g /= scale
+            self.lam_p /= scale
+            self.f /= scale
+        self._ceval()
+        return True
+
+
+class BatchSolver:
+    """The first fast attempt of many solves of one MPC in one mapped call.
+
+    Args:
+        mpc: the :class:`~ocbf_gym.mpc.MPC` whose requests are solved.
+        n_threads: threads of the mapped solver (default the number of CPUs); the answers do
+            not depend on it.
+    """
+
+    def __init__(self, mpc: Any, n_threads: int | None = None) -> None:
+        if n_threads is None:
+            n_threads = os.cpu_count() or 1
+        if isinstance(n_threads, bool) or not isinstance(n_threads, (int, np.integer)):
+            raise TypeError(f"n_threads must be an integer >= 1 or None, got {n_threads!r}")
+        if n_threads < 1:
+            raise ValueError(f"n_threads must be an integer >= 1 or None, got {n_threads!r}")
+        self.mpc = mpc
+        self.n_threads = int(n_threads)
+        fast = mpc.fast_solver
+        self._fast = fast if fast is not None and fast.impl == "generated" else None
+        self._mapped: dict[int, _Mapped] = {}
+        self.n_batches = 0
+        self.n_failed_batches = 0
+
+    @property
+    def enabled(self) -> bool:
+        """Whether the MPC's fast solver is compiled code (else nothing is batched)."""
+        return self._fast is not None
+
+    def attempts(self, requests: list[SolveRequest]) -> list[FastAttempt] | None:
+        """The fast attempt of each request (in order), or None: solve each alone (an MPC
+        without a compiled fast solver, or a batch whose return code was not 0)."""
+        fast = self._fast
+        k = len(requests)
+        if fast is None or k == 0:
+            return None
+        mapped = self._mapped.get(k)
+        if mapped is None:
+            mapped = self._mapped[k] = _Mapped(fast, k, self.n_threads)
+        for i, req in enumerate(requests):
+            mapped.x0[i] = req.w0
+            mapped.p[i] = req.p
+            if req.lam is None:
+                mapped.lam_x0[i] = 0.0
+                mapped.lam_g0[i] = 0.0
+            else:
+                mapped.lam_x0[i] = req.lam[0]
+                mapped.lam_g0[i] = req.lam[1]
+        t0 = time.perf_counter()
+        ok = mapped.run()
+        share = (time.perf_counter() - t0) / k
+        self.n_batches += 1
+        if not ok:
+            self.n_failed_batches += 1
+            return None
+        status = fast.buffer._labels[0]  # what NLPBuffer.run reports for return code 0
+        m = mapped
+        return [
+            FastAttempt(
+                m.x[i], m.f[i], m.g[i], m.lam_x[i], m.lam_g[i], m.lam_p[i],
+                m.J[i], m.viol[i], m.kkt[i], m.h[i], status, share,
+            )  # fmt: skip
+            for i in range(k)
+        ]
