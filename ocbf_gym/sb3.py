@@ -11,6 +11,16 @@ Needs the ``rl`` extra (``pip install ocbf_gym[rl]``)::
 
 Everything the callback logs goes under ``safety/`` in SB3's logger (so to stdout, CSV and
 TensorBoard, whatever the logger is configured for).
+
+With several envs, :class:`VecSafetyFilter` filters all of them with one batched solve per step
+(the actions of one :class:`~ocbf_gym.wrappers.SafetyFilter` per env)::
+
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
+    from ocbf_gym.sb3 import VecSafetyFilter
+
+    venv = DummyVecEnv([lambda: gym.make("ocbf_gym/DoubleIntegrator-v0")] * 8)
+    venv = VecMonitor(VecSafetyFilter(venv, form="gocbf", horizon=8))
+    model = PPO("MlpPolicy", venv).learn(10_000, callback=SafetyMetricsCallback())
 """
 
 from __future__ import annotations
@@ -20,17 +30,29 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from gymnasium import spaces
 
+from .controllers import FilterResult
 from .forms import CBFForm
+from .mpc import MPCSettings
+from .spec import ControlSpec
 from .wrappers import METRIC_KEYS, SafetyFilter, SafetyMetrics
+from .wrappers.safety_filter import (
+    PENALTY_TYPES,
+    UNVIABLE_START,
+    check_action_bounds,
+    check_unwrapped_io,
+)
+from .wrappers.vector_safety_filter import FilterBatch, make_controllers, task_spec
 
 try:
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import VecCheckNan, VecEnv, VecEnvWrapper, VecMonitor
 except ImportError as exc:  # pragma: no cover - exercised only without the extra
     raise ImportError("ocbf_gym.sb3 needs stable-baselines3: pip install 'ocbf_gym[rl]'") from exc
 
-__all__ = ["SafetyMetricsCallback", "make_safe_env", "safe_env_fn"]
+__all__ = ["SafetyMetricsCallback", "VecSafetyFilter", "make_safe_env", "safe_env_fn"]
 
 
 def make_safe_env(
@@ -186,3 +208,159 @@ class SafetyMetricsCallback(BaseCallback):
     def _on_training_end(self) -> None:
         if self._w_steps:  # steps after the last rollout end (off-policy algorithms)
             self._on_rollout_end()
+
+
+class VecSafetyFilter(VecEnvWrapper):
+    """The safety filter of every env of an SB3 ``VecEnv``, one batched solve per step.
+
+    SB3's twin of :class:`~ocbf_gym.wrappers.VectorSafetyFilter`: the same problem, fallbacks
+    and certification as :class:`~ocbf_gym.wrappers.SafetyFilter`, and bit for bit the same
+    actions and ``infos[i]["safety"]`` as one ``SafetyFilter`` inside each env, but the first
+    fast attempt of all envs runs in one mapped call of the compiled solver
+    (:mod:`ocbf_gym.mpc.batch`).
+
+    **Spec**: read from each env of a ``DummyVecEnv`` (one task for all); a ``VecEnv`` whose
+    envs live in other processes (``SubprocVecEnv``) needs ``spec=``.  Between the filter and
+    the base ``VecEnv`` only wrappers that pass observations and actions as they are may sit
+    (``VecMonitor``, ``VecCheckNan``); put ``VecNormalize`` and the like outside the filter.
+
+    **Autoreset**: an SB3 ``VecEnv`` resets an env within the step that ended it; the filter
+    then resets that env's memory and (certified) checks the new start, as
+    ``SafetyFilter.reset`` would, and puts its info in ``reset_infos[i]["safety"]``.
+
+    Args:
+        venv: the ``VecEnv``; a ``Box`` action space in the spec's physical units with the
+            spec's input bounds.
+        form, horizon, backend, settings, certified, intervention_tol, report_timing,
+        intervention_penalty, penalty_type, unviable_start: as for
+            :class:`~ocbf_gym.wrappers.SafetyFilter` (with a penalty, the reward is the one the
+            ``VecEnv`` returns, in its float32, minus the penalty).
+        spec, n_threads, batched: as for :class:`~ocbf_gym.wrappers.VectorSafetyFilter`.
+
+    Attributes:
+        controllers: one :class:`~ocbf_gym.controllers.SafetyFilterController` per env.
+        last_results: each env's :class:`~ocbf_gym.controllers.FilterResult` of the last step.
+
+    Raises:
+        TypeError: for a ``venv`` that is not a ``VecEnv``, a non-``Box`` action space, an env
+            without ``control_spec()``, or envs out of reach without ``spec``.
+        ValueError: for envs of different tasks, other action bounds, a wrapper below the
+            filter that changes observations or actions, or bad options.
+    """
+
+    def __init__(
+        self,
+        venv: VecEnv,
+        form: CBFForm | str = "dcbf",
+        horizon: int = 1,
+        *,
+        backend: str | None = None,
+        settings: MPCSettings | None = None,
+        certified: bool | None = None,
+        intervention_tol: float = 1e-3,
+        intervention_penalty: float = 0.0,
+        penalty_type: str = "correction",
+        report_timing: bool = False,
+        unviable_start: str = "report",
+        spec: ControlSpec | None = None,
+        n_threads: int | None = None,
+        batched: bool = True,
+    ) -> None:
+        if not isinstance(venv, VecEnv):
+            raise TypeError(f"VecSafetyFilter needs an SB3 VecEnv, got {type(venv).__name__}")
+        base = venv
+        while isinstance(base, VecEnvWrapper):
+            if not isinstance(base, (VecMonitor, VecCheckNan)):
+                raise ValueError(
+                    f"{type(base).__name__} sits between the safety filter and the VecEnv: the "
+                    "filter needs the envs' own observations and actions; wrap the filter "
+                    "instead (e.g. VecNormalize(VecSafetyFilter(venv)))"
+                )
+            base = base.venv
+        super().__init__(venv)
+        space = venv.action_space
+        if not isinstance(space, spaces.Box):
+            raise TypeError(f"VecSafetyFilter needs a Box action space, got {space!r}")
+        envs = getattr(base, "envs", None)
+        if envs is not None:
+            for e in envs:
+                check_unwrapped_io(e)
+        spec = task_spec(envs, spec)
+        if int(np.prod(space.shape)) != spec.system.n_u:
+            raise ValueError(
+                f"action space of shape {space.shape} does not match the spec's "
+                f"{spec.system.n_u} inputs"
+            )
+        check_action_bounds(space, spec)
+        penalty = float(intervention_penalty)
+        if not (np.isfinite(penalty) and penalty >= 0):
+            raise ValueError(f"intervention_penalty must be finite and >= 0, got {penalty!r}")
+        if penalty_type not in PENALTY_TYPES:
+            raise ValueError(f"penalty_type {penalty_type!r} not in {PENALTY_TYPES}")
+        if unviable_start not in UNVIABLE_START:
+            raise ValueError(
+                f"unviable_start must be one of {UNVIABLE_START}, got {unviable_start!r}"
+            )
+        self.task_spec = spec
+        self.controllers = make_controllers(
+            spec,
+            self.num_envs,
+            form=form,
+            horizon=horizon,
+            backend=backend,
+            settings=settings,
+            intervention_tol=intervention_tol,
+            certified=certified,
+        )
+        self.batch = FilterBatch(self.controllers, n_threads, batched)
+        self.intervention_penalty = penalty
+        self.penalty_type = penalty_type
+        self.report_timing = bool(report_timing)
+        self.unviable_start = unviable_start
+        self._obs: list[np.ndarray] | None = None
+        self.last_results: list[FilterResult | None] = [None] * self.num_envs
+
+    def _restart(self, i: int, obs_i: np.ndarray) -> None:
+        ctrl = self.controllers[i]
+        ctrl.reset()
+        info = dict(getattr(self.venv, "reset_infos", [{}] * self.num_envs)[i])
+        if ctrl.certified:
+            viable = ctrl.check_start(obs_i)
+            if not viable and self.unviable_start == "raise":
+                raise ValueError(
+                    f"env {i}: the start state is not viable (the certified filter has no "
+                    "feasible plan there); give another start, or unviable_start='report'"
+                )
+            info["safety"] = {"certified": viable, "viable": viable}
+        self.reset_infos[i] = info
+
+    def reset(self):
+        obs = self.venv.reset()
+        self._obs = [np.array(o, copy=True) for o in obs]
+        for i in range(self.num_envs):
+            self._restart(i, self._obs[i])
+        self.last_results = [None] * self.num_envs
+        return obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        if self._obs is None:
+            raise RuntimeError("call reset() before step()")
+        n = self.num_envs
+        results = self.batch.filter(range(n), self._obs, list(actions))
+        self.last_results = list(results)
+        applied = np.stack([r.applied for r in results]).reshape((n, *self.action_space.shape))
+        self.venv.step_async(applied)
+
+    def step_wait(self):
+        obs, rewards, dones, infos = self.venv.step_wait()
+        for i, result in enumerate(self.last_results):
+            if result is None:
+                continue
+            infos[i]["safety"] = result.as_info(timing=self.report_timing)
+            if self.intervention_penalty > 0 and result.intervened:
+                amount = result.correction if self.penalty_type == "correction" else 1.0
+                rewards[i] = rewards[i] - self.intervention_penalty * amount
+            self._obs[i] = np.array(obs[i], copy=True)
+            if dones[i]:
+                self._restart(i, self._obs[i])
+        return obs, rewards, dones, infos

@@ -16,6 +16,12 @@ when it is not 0 (some solve failed inside the generated code; a serial chunk of
 stops at its first failure) the batch gives no attempts and every loop solves alone, so the
 per-solve return code still decides as it does for a single solve.
 
+**Threads.**  A mapped call runs its problems on up to ``n_threads`` threads; starting a
+thread costs tens of microseconds, as much as a whole solve of a small SQP, so by default
+(``n_threads=None``) a batch runs on one thread until its solves are seen to cost more than
+:data:`THREAD_MIN_SOLVE` each (an estimate from the batches' wall times), then on one
+thread per CPU.  The answers do not depend on the threads.
+
 **Which MPCs.**  Only a generated (compiled) fast backend is batched (an interpreted ``nlpsol``
 keeps per-call statistics a map does not return); :meth:`BatchSolver.attempts` returns None
 otherwise, and the loops solve alone.
@@ -30,7 +36,10 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["BatchSolver", "FastAttempt", "SolveRequest"]
+__all__ = ["THREAD_MIN_SOLVE", "BatchSolver", "FastAttempt", "SolveRequest"]
+
+#: Mean wall time of one fast solve [s] above which a default batch runs threaded.
+THREAD_MIN_SOLVE = 2e-4
 
 
 @dataclass(frozen=True)
@@ -95,9 +104,9 @@ class _Mapped:
     """The solver and the check mapped over ``k`` problems, called through buffers on
     (k, n) arrays (row i: problem i; CasADi's column-major (n, k) is the same memory)."""
 
-    def __init__(self, fast: Any, k: int, n_threads: int) -> None:
+    def __init__(self, fast: Any, k: int, threads: int) -> None:
         solver, check = fast.buffer.fn, fast.check.fn
-        threads = max(1, min(k, n_threads))
+        self.threads = threads
         msolver = solver.map(k, "thread", threads) if threads > 1 else solver.map(k)
         mcheck = check.map(k)
         self.scale = fast.buffer.objective_scale
@@ -154,24 +163,32 @@ class BatchSolver:
 
     Args:
         mpc: the :class:`~ocbf_gym.mpc.MPC` whose requests are solved.
-        n_threads: threads of the mapped solver (default the number of CPUs); the answers do
-            not depend on it.
+        n_threads: most threads of a mapped call (None: one, or one per CPU once the solves
+            cost more than :data:`THREAD_MIN_SOLVE`); the answers do not depend on it.
     """
 
     def __init__(self, mpc: Any, n_threads: int | None = None) -> None:
-        if n_threads is None:
-            n_threads = os.cpu_count() or 1
-        if isinstance(n_threads, bool) or not isinstance(n_threads, (int, np.integer)):
+        if n_threads is not None and (
+            isinstance(n_threads, bool) or not isinstance(n_threads, (int, np.integer))
+        ):
             raise TypeError(f"n_threads must be an integer >= 1 or None, got {n_threads!r}")
-        if n_threads < 1:
+        if n_threads is not None and n_threads < 1:
             raise ValueError(f"n_threads must be an integer >= 1 or None, got {n_threads!r}")
         self.mpc = mpc
-        self.n_threads = int(n_threads)
+        self.n_threads = None if n_threads is None else int(n_threads)
+        self._solve_cost = 0.0  # running estimate of one solve's wall time [s]
         fast = mpc.fast_solver
         self._fast = fast if fast is not None and fast.impl == "generated" else None
-        self._mapped: dict[int, _Mapped] = {}
+        self._mapped: dict[tuple[int, int], _Mapped] = {}
         self.n_batches = 0
         self.n_failed_batches = 0
+
+    def _threads(self, k: int) -> int:
+        if self.n_threads is not None:
+            return max(1, min(k, self.n_threads))
+        if self.n_batches and self._solve_cost > THREAD_MIN_SOLVE:
+            return max(1, min(k, os.cpu_count() or 1))
+        return 1
 
     @property
     def enabled(self) -> bool:
@@ -185,9 +202,10 @@ class BatchSolver:
         k = len(requests)
         if fast is None or k == 0:
             return None
-        mapped = self._mapped.get(k)
+        threads = self._threads(k)
+        mapped = self._mapped.get((k, threads))
         if mapped is None:
-            mapped = self._mapped[k] = _Mapped(fast, k, self.n_threads)
+            mapped = self._mapped[k, threads] = _Mapped(fast, k, threads)
         for i, req in enumerate(requests):
             mapped.x0[i] = req.w0
             mapped.p[i] = req.p
@@ -200,16 +218,13 @@ class BatchSolver:
         t0 = time.perf_counter()
         ok = mapped.run()
         share = (time.perf_counter() - t0) / k
+        cost = share * threads  # one solve's wall time, had it run alone
+        self._solve_cost = cost if not self.n_batches else 0.9 * self._solve_cost + 0.1 * cost
         self.n_batches += 1
         if not ok:
             self.n_failed_batches += 1
             return None
         status = fast.buffer._labels[0]  # what NLPBuffer.run reports for return code 0
         m = mapped
-        return [
-            FastAttempt(
-                m.x[i], m.f[i], m.g[i], m.lam_x[i], m.lam_g[i], m.lam_p[i],
-                m.J[i], m.viol[i], m.kkt[i], m.h[i], status, share,
-            )  # fmt: skip
-            for i in range(k)
-        ]
+        rows = zip(m.x, m.f, m.g, m.lam_x, m.lam_g, m.lam_p, m.J, m.viol, m.kkt, m.h, strict=True)
+        return [FastAttempt(*row, status, share) for row in rows]

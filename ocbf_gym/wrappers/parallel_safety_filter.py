@@ -15,6 +15,7 @@ from ..forms import CBFForm
 from ..mpc import MPC, MPCSettings
 from ..spec import ControlSpec
 from .safety_filter import check_action_bounds
+from .vector_safety_filter import FilterBatch
 
 __all__ = ["ParallelSafetyFilter"]
 
@@ -42,7 +43,12 @@ class ParallelSafetyFilter(BaseParallelWrapper):
 
     One compiled MPC is shared by every agent whose ``control_spec(agent)`` returns the *same*
     object (return one spec object for identical agents to compile once); each agent keeps its
-    own warm start and fallback plan.
+    own warm start, fallback plan and backoff (an agent's rejected fast answers never send
+    another agent's solves to IPOPT), so its actions do not depend on which agents share its
+    MPC.  **Batched**: each step the first fast attempt of every agent of one MPC runs in one
+    call of the compiled solver mapped over the agents (:mod:`ocbf_gym.mpc.batch`); the retry,
+    crossover and IPOPT run per agent where its answer was rejected.  The actions are those
+    of the agents solved one after another (``batched=False``), bit for bit.
 
     ``infos[agent]["safety"]`` holds what :class:`~ocbf_gym.wrappers.SafetyFilter` reports
     (:meth:`~ocbf_gym.controllers.FilterResult.as_info`).  Fallbacks are those of the single-agent
@@ -65,6 +71,9 @@ class ParallelSafetyFilter(BaseParallelWrapper):
         intervention_penalty: c >= 0; ``c * correction`` is subtracted from the agent's reward
             on a corrected step (off by default).
         intervention_tol, report_timing: as in :class:`~ocbf_gym.wrappers.SafetyFilter`.
+        n_threads: most threads of the batched solve (None: one, or one per CPU for costly
+            solves, :class:`~ocbf_gym.mpc.batch.BatchSolver`).
+        batched: False: solve the agents one after another (the same actions).
 
     Raises:
         TypeError: if the env is not a ``ParallelEnv``, has no ``control_spec(agent)``, or an
@@ -85,6 +94,8 @@ class ParallelSafetyFilter(BaseParallelWrapper):
         intervention_penalty: float = 0.0,
         intervention_tol: float = 1e-3,
         report_timing: bool = False,
+        n_threads: int | None = None,
+        batched: bool = True,
     ) -> None:
         if not isinstance(env, ParallelEnv):
             raise TypeError(f"ParallelSafetyFilter needs a PettingZoo ParallelEnv, got {env!r}")
@@ -139,6 +150,8 @@ class ParallelSafetyFilter(BaseParallelWrapper):
             self._controllers[agent] = SafetyFilterController.from_mpc(
                 spec, self._mpcs[key][1], intervention_tol=intervention_tol
             )
+        self._index = {agent: i for i, agent in enumerate(self._controllers)}
+        self._batch = FilterBatch(list(self._controllers.values()), n_threads, batched)
         self._obs: dict[Any, np.ndarray] = {}
         self.last_results: dict[Any, FilterResult] = {}
 
@@ -174,13 +187,16 @@ class ParallelSafetyFilter(BaseParallelWrapper):
             if agent not in self._controllers:
                 raise ValueError(f"unknown agent {agent!r} in actions")
         out: dict[Any, np.ndarray | None] = {}
-        self.last_results = {}
+        todo = []
         for agent, action in actions.items():
-            if action is None or agent not in self._obs:
-                out[agent] = action  # stand-still request, or an agent no longer running
-                continue
-            result = self._controllers[agent].filter(self._obs[agent], action)
-            self.last_results[agent] = result
+            out[agent] = action  # stand-still request, or an agent no longer running
+            if action is not None and agent in self._obs:
+                todo.append(agent)
+        results = self._batch.filter(
+            [self._index[a] for a in todo], [self._obs[a] for a in todo], [actions[a] for a in todo]
+        )
+        self.last_results = dict(zip(todo, results, strict=True))
+        for agent, result in self.last_results.items():
             out[agent] = result.applied.reshape(self.env.action_space(agent).shape)
         return out
 

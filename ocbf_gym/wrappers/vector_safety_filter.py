@@ -40,8 +40,8 @@ class FilterBatch:
         controllers: one :class:`~ocbf_gym.controllers.SafetyFilterController` per closed loop
             (built with :meth:`~ocbf_gym.controllers.SafetyFilterController.twin` or
             ``from_mpc``, so that loops of one MPC share its compiled solver).
-        n_threads: threads of each batched solve (None: the number of CPUs); the actions do
-            not depend on it (:mod:`ocbf_gym.mpc.batch`).
+        n_threads: most threads of each batched solve (None: as
+            :class:`~ocbf_gym.mpc.batch.BatchSolver` decides); the actions do not depend on it.
 
     Attributes:
         batched: False: every controller solves alone, in turn (the same actions).
@@ -163,7 +163,8 @@ class VectorSafetyFilter(VectorWrapper):
             :class:`~ocbf_gym.wrappers.SafetyFilter`.
         spec: the sub-envs' :class:`~ocbf_gym.spec.ControlSpec` (needed when they are not
             reachable; checked against them when they are).
-        n_threads: threads of the batched solve (None: the number of CPUs).
+        n_threads: most threads of the batched solve (None: one, or one per CPU for costly
+            solves, :class:`~ocbf_gym.mpc.batch.BatchSolver`).
         batched: False: solve the sub-envs one after another (same actions; for comparison).
 
     Attributes:
@@ -257,7 +258,10 @@ class VectorSafetyFilter(VectorWrapper):
         return self.controllers[0].certified
 
     def _rows(self, obs: Any) -> list[Any]:
-        return [np.array(o, copy=True) for o in gym.vector.utils.iterate(self.single_observation_space, obs)]
+        return [
+            np.array(o, copy=True)
+            for o in gym.vector.utils.iterate(self.single_observation_space, obs)
+        ]
 
     def _restart(self, i: int, obs_i: Any) -> dict[str, Any]:
         """Reset sub-env ``i``'s filter at its new start ``obs_i``; its reset ``safety`` info."""
