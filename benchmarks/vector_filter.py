@@ -22,6 +22,7 @@ Usage:  python benchmarks/vector_filter.py [--rounds 3] [--swarm-seeds 1] [--ppo
 from __future__ import annotations
 
 import argparse
+import os
 import time
 import warnings
 
@@ -51,6 +52,30 @@ def _timed_reference(self, p, w0):
 
 
 MPC._solve_reference = _timed_reference  # the benchmark's own accounting
+
+
+def _spin(n: int = 3_000_000) -> None:
+    s = 0
+    for i in range(n):
+        s += i
+
+
+def parallel_capacity() -> float:
+    """CPU cores this run gets: 2 x (one busy process's time) / (two busy processes' time), on
+    a shared machine less than the core count (a batch's threads cannot beat it)."""
+    from multiprocessing import Process
+
+    def wall(k: int) -> float:
+        procs = [Process(target=_spin) for _ in range(k)]
+        t0 = time.perf_counter()
+        for p in procs:
+            p.start()
+        for p in procs:
+            p.join()
+        return time.perf_counter() - t0
+
+    wall(1)
+    return 2 * wall(1) / wall(2)
 
 
 def _mpcs(ctrls) -> set[int]:
@@ -228,6 +253,10 @@ def main(argv: list[str] | None = None) -> int:
     warnings.simplefilter("ignore")
     rep = Report("Batched safety filtering", args.out)
     rep.add(__doc__.split("\n\n", 1)[1].split("\nUsage")[0].strip())
+    rep.add(
+        f"Cores available to this run (two busy processes against one): "
+        f"{parallel_capacity():.2f} of {os.cpu_count()}."
+    )
     if "vector" not in args.skip:
         for certified in (True, False):
             res = vector_env(args.rounds, 100, certified)

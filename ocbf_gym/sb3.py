@@ -231,10 +231,11 @@ class VecSafetyFilter(VecEnvWrapper):
     Args:
         venv: the ``VecEnv``; a ``Box`` action space in the spec's physical units with the
             spec's input bounds.
-        form, horizon, backend, settings, certified, intervention_tol, report_timing,
-        intervention_penalty, penalty_type, unviable_start: as for
-            :class:`~ocbf_gym.wrappers.SafetyFilter` (with a penalty, the reward is the one the
-            ``VecEnv`` returns, in its float32, minus the penalty).
+        form, horizon, backend, settings, certified: as for
+            :class:`~ocbf_gym.wrappers.SafetyFilter`.
+        intervention_tol, intervention_penalty, penalty_type, report_timing, unviable_start: as
+            for ``SafetyFilter`` (with a penalty, the reward is the one the ``VecEnv`` returns,
+            in its float32, minus the penalty).
         spec, n_threads, batched: as for :class:`~ocbf_gym.wrappers.VectorSafetyFilter`.
 
     Attributes:

@@ -98,9 +98,13 @@ def test_vector_filter_same_step_autoreset_equals_per_env_filters():
     assert _run_both(per, vec, 30) >= N_ENVS
 
 
-@pytest.mark.parametrize("kw", [{"n_threads": 1}, {"n_threads": 3}, {"batched": False}])
-def test_actions_do_not_depend_on_threads_or_batching(kw):
-    per, vec = _pair(forms.GOCBF(s0=1.0, weight=1e2), 8, False, **kw)
+@pytest.mark.parametrize(
+    ("certified", "kw"),
+    [(False, {"n_threads": 1}), (False, {"n_threads": 3}), (True, {"n_threads": 4}),
+     (False, {"batched": False})],
+)  # fmt: skip
+def test_actions_do_not_depend_on_threads_or_batching(certified, kw):
+    per, vec = _pair(forms.GOCBF(s0=1.0, weight=1e2), 8, certified, **kw)
     _run_both(per, vec, 20, seed=1)
 
 

@@ -158,9 +158,10 @@ class VectorSafetyFilter(VectorWrapper):
     Args:
         env: the vector env; its single action space a ``Box`` in the spec's physical units
             with the spec's input bounds, observations the base env's own.
-        form, horizon, backend, settings, certified, intervention_tol, report_timing,
-        intervention_penalty, penalty_type, unviable_start: as for
+        form, horizon, backend, settings, certified: as for
             :class:`~ocbf_gym.wrappers.SafetyFilter`.
+        intervention_tol, intervention_penalty, penalty_type, report_timing, unviable_start: as
+            for ``SafetyFilter``.
         spec: the sub-envs' :class:`~ocbf_gym.spec.ControlSpec` (needed when they are not
             reachable; checked against them when they are).
         n_threads: most threads of the batched solve (None: one, or one per CPU for costly
