@@ -269,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
                 for name, r in res.items()
             ]  # fmt: skip
             label = "certified" if certified else "plain"
-            rep.add(f"### Vector env, {label} filter ({args.rounds} x 100 steps)")
+            rep.add(f"## Vector env, {label} filter ({args.rounds} x 100 steps)")
             rep.table(
                 ["set-up", "per vector step [ms]", "beyond the bare env [ms]",
                  "of it IPOPT [ms]", "beyond the bare env, without IPOPT [ms]"],
@@ -292,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
     if "swarm" not in args.skip:
         res = swarm(args.swarm_seeds)
         eq = res.pop("equal")
-        rep.add(f"### Swarm (6 agents, 300 steps, {args.swarm_seeds} episode(s) per set-up)")
+        rep.add(f"## Swarm (6 agents, 300 steps, {args.swarm_seeds} episode(s) per set-up)")
         rep.table(
             ["set-up", "per episode [s]", "of it IPOPT [s]"],
             [[name, f"{r['s']:.2f}", f"{r['ipopt_s']:.2f}"] for name, r in res.items()],
@@ -309,7 +309,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     if "training" not in args.skip:
         res = training(args.ppo_repeats, args.ppo_steps)
-        rep.add(f"### PPO, {args.ppo_steps} steps ({args.ppo_repeats} run(s) per set-up)")
+        rep.add(f"## PPO, {args.ppo_steps} steps ({args.ppo_repeats} run(s) per set-up)")
         rep.table(
             ["set-up", "wall time [s]"],
             [[k, f"{v:.2f}"] for k, v in res.items()],
