@@ -311,10 +311,10 @@ def test_backoff_resets_on_an_accepted_fast_answer():
     args = (inputs.x0, inputs.x_ref, inputs.barrier_params)
     first = mpc.solve(*args)
     assert first.fallback_backend is None
-    mpc._backoff, mpc._skip_left = 4, 1  # as if a run of rejections had just happened
+    mpc.backoff.run, mpc.backoff.skip_left = 4, 1  # as if a run of rejections had just happened
     assert mpc.solve(*args, warm_start=first).primary_status is not None  # the one skip
     assert mpc.solve(*args, warm_start=first).fallback_backend is None  # fast again
-    assert mpc._backoff == 0  # reset by the accepted answer
+    assert mpc.backoff.run == 0  # reset by the accepted answer
 
 
 def test_objective_scale_rule():

@@ -9,6 +9,8 @@ module                                 what it holds
 :mod:`~ocbf_gym.mpc.warmstart`         cold guess, shifted plans and multipliers
 :mod:`~ocbf_gym.mpc.solvers`           the fast solver and the reference as they run
 :mod:`~ocbf_gym.mpc.solution`          :class:`MPCSolution`, the result of one solve
+:mod:`~ocbf_gym.mpc.backoff`           the backoff of a closed loop after rejected answers
+:mod:`~ocbf_gym.mpc.batch`             one call of the compiled solver for many problems
 :mod:`~ocbf_gym.mpc.core`              :class:`MPC`, which owns the fallback chain
 =====================================  ==========================================================
 

@@ -19,17 +19,10 @@ solver failure: it returns an :class:`~ocbf_gym.mpc.solution.MPCSolution` with
    in runs, and a failing fast attempt costs several reference solves);
 5. with ``cold_retry``, a failed warm-started solve is repeated from the cold guess.
 
-The backoff is the memory of one closed loop (:class:`Backoff`): :meth:`MPC.solve` uses the
-MPC's own (:attr:`MPC.backoff`); loops that share one MPC (the sub-envs of a vector env, the
-agents of a swarm) pass their own to :meth:`MPC.finish`, so that one loop's rejections never
-send another loop's solves to the reference.
-
-**Split solves.**  :meth:`MPC.solve` is :meth:`MPC.prepare` (parameters, warm start and
-multipliers: a :class:`~ocbf_gym.mpc.batch.SolveRequest`) then :meth:`MPC.finish` (the chain
-above).  ``finish`` can be given the first fast attempt's answer computed elsewhere (a
-:class:`~ocbf_gym.mpc.batch.FastAttempt` of a batched solve, :mod:`ocbf_gym.mpc.batch`): it
-is loaded into the solver's buffers as if the fast solver had just run, and the chain goes on
-from there, so a batched solve gives what the solve alone would.
+The backoff is the memory of one closed loop (:class:`~ocbf_gym.mpc.backoff.Backoff`); loops
+that share one MPC pass their own to :meth:`MPC.finish`.  :meth:`MPC.solve` is
+:meth:`MPC.prepare` then :meth:`MPC.finish`, which a batched solve (:mod:`ocbf_gym.mpc.batch`)
+can give the first fast attempt's answer, computed elsewhere.
 
 **Determinism.**  The same inputs give the same outputs bit for bit: the backend's
 implementation is fixed when the MPC is built (a generated solver is compiled, or loaded from
@@ -40,7 +33,6 @@ the backoff, which :meth:`MPC.reset` clears (controllers call it at every episod
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from typing import Any
 
@@ -49,16 +41,16 @@ import numpy as np
 from .. import backends as _backends
 from .. import forms as _forms
 from ..certificates import TerminalIngredient
-from ..checks import check_int
 from ..forms import CBFForm
 from ..objectives import FilterObjective, Objective, StageTerm, TrackingObjective
 from ..spec import ControlSpec
+from .backoff import SKIPPED, Backoff
 from .batch import FastAttempt, SolveRequest
 from .check import CheckBuffer, accepts, check_function
 from .settings import MPCSettings
-from .solution import MPCSolution
+from .solution import MPCSolution, assemble, stage_blocks
 from .solvers import FastSolver, ReferenceSolver, build_fast
-from .transcription import Transcription
+from .transcription import Transcription, check_problem
 from .warmstart import WarmStart
 
 __all__ = ["MAX_HORIZON", "MPC", "SKIPPED", "Backoff"]
@@ -66,45 +58,6 @@ __all__ = ["MAX_HORIZON", "MPC", "SKIPPED", "Backoff"]
 #: The longest horizon accepted (the problem is built symbolically stage by stage and compiled
 #: as C code, both growing linearly with N, so a horizon beyond this is a mistake).
 MAX_HORIZON = 1000
-#: ``MPCSolution.primary_status`` of a solve that skipped the fast backend (``backoff_max``).
-SKIPPED = "skipped (fast backend rejected on a recent solve)"
-
-
-@dataclasses.dataclass
-class Backoff:
-    """The backoff of one closed loop (step 4 of the fallback chain).
-
-    Attributes:
-        run: solves to skip after the next rejection (doubles, at most ``backoff_max``; 0
-            after an accepted fast answer).
-        skip_left: solves still to send straight to the reference.
-    """
-
-    run: int = 0
-    skip_left: int = 0
-
-    def reset(self) -> None:
-        """Forget the recent rejections (at an episode start)."""
-        self.run = 0
-        self.skip_left = 0
-
-
-def _stage_blocks(tr: Transcription) -> tuple[int, slice, slice, slice] | None:
-    """(width, u slice, v slice, x slice) when w is N equal stage blocks [u_k, v_k, e_k, x_k+1]
-    (so ``w.reshape(N, width)[:, slice]`` reads them without a gather), else None."""
-    N = tr.horizon
-    width, rem = divmod(tr.n_w, N)
-    if rem:
-        return None
-    cols = np.arange(N)[:, None] * width
-    out = [width]
-    for idx in (tr.idx_u, tr.idx_v, tr.idx_x):
-        start = int(idx[0, 0]) if idx.size else 0
-        sl = slice(start, start + idx.shape[1])
-        if not np.array_equal(idx, cols + np.arange(sl.start, sl.stop)):
-            return None
-        out.append(sl)
-    return tuple(out)  # type: ignore[return-value]
 
 
 class MPC:
@@ -153,20 +106,7 @@ class MPC:
         settings: MPCSettings | None = None,
         backend: str | None = None,
     ) -> None:
-        if not isinstance(spec, ControlSpec):
-            raise TypeError(f"spec must be a ControlSpec, got {type(spec).__name__}")
-        horizon = check_int("horizon", horizon, 1)
-        if horizon > MAX_HORIZON:
-            raise ValueError(f"horizon must be an integer <= {MAX_HORIZON}, got {horizon!r}")
-        if objective is not None and not isinstance(objective, Objective):
-            raise TypeError(f"objective must be an Objective, got {type(objective).__name__}")
-        for term in stage_terms:
-            if not isinstance(term, StageTerm):
-                raise TypeError(f"stage_terms must hold StageTerm objects, got {term!r}")
-        if terminal is not None and not isinstance(terminal, TerminalIngredient):
-            raise TypeError(
-                f"terminal must be a TerminalIngredient or None, got {type(terminal).__name__}"
-            )
+        horizon = check_problem(spec, horizon, objective, stage_terms, terminal, MAX_HORIZON)
         self.settings = MPCSettings.coerce(settings).with_backend(backend)
         self.spec = spec
         self.form = _forms.resolve(form)
@@ -219,7 +159,7 @@ class MPC:
         self.n_backend_skips = 0
         self.backoff = Backoff()  # of the loop that calls solve()
         tr = self._tr
-        self._blocks = _stage_blocks(tr)
+        self._blocks = stage_blocks(tr)
         backend = _backends.resolve(self.settings.resolved_backend, tr.nlp, tr.structure)
         self._backend_name = backend.name
         fast = None
@@ -234,13 +174,9 @@ class MPC:
         # fails here, not at the first fallback)
         now = backend.reference or bool(self.settings.reference_options())
         self._reference = ReferenceSolver(self._tr, self.settings, now=now)
-        if backend.reference:
+        if fast is None:
             self._check = CheckBuffer(check_function(self._tr), self._tr)
-            self.backend_impl = "interpreted"
-            self.objective_scale = 1.0
-        elif fast is None:
-            self._check = CheckBuffer(check_function(self._tr), self._tr)
-            self.backend_impl = "unsupported"
+            self.backend_impl = "interpreted" if backend.reference else "unsupported"
             self.objective_scale = 1.0
         else:
             self._check = fast.check
@@ -262,22 +198,6 @@ class MPC:
         """The fast backend's solver (None for IPOPT, or a backend that cannot take the
         problem); a batch maps its compiled function (:mod:`ocbf_gym.mpc.batch`)."""
         return self._fast
-
-    @property
-    def _backoff(self) -> int:
-        return self.backoff.run
-
-    @_backoff.setter
-    def _backoff(self, value: int) -> None:
-        self.backoff.run = value
-
-    @property
-    def _skip_left(self) -> int:
-        return self.backoff.skip_left
-
-    @_skip_left.setter
-    def _skip_left(self, value: int) -> None:
-        self.backoff.skip_left = value
 
     def reset(self) -> None:
         """Forget the recent solve history (the backoff run); call between episodes, so that
@@ -360,21 +280,8 @@ class MPC:
         Raises:
             ValueError: if an input has the wrong shape or is not finite.
         """
-        tr = self._tr
-        p = tr.param_vector(x0, reference, barrier_params)
-        lam = None
-        if isinstance(warm_start, MPCSolution):
-            w0 = self._warm.shifted(warm_start, 1, extend, p if extend is not None else None)
-            lam = self._warm.shifted_duals(warm_start)
-        elif warm_start is None:
-            w0 = self._warm.initial(p[: tr.nx], p)
-        else:
-            w0 = np.asarray(warm_start, dtype=float)
-            if w0.shape != (tr.n_w,) or not np.all(np.isfinite(w0)):
-                raise ValueError(
-                    f"warm_start must be a finite array of shape ({tr.n_w},), got shape "
-                    f"{w0.shape}" + ("" if w0.shape != (tr.n_w,) else " with NaN/inf")
-                )
+        p = self._tr.param_vector(x0, reference, barrier_params)
+        w0, lam = self._warm.guess(p, warm_start, extend)
         return SolveRequest(p, w0, lam, warm_start is not None)
 
     def finish(
@@ -394,23 +301,13 @@ class MPC:
                 :meth:`wants_fast` said so.
         """
         p, w0, lam = request.p, request.w0, request.lam
-        own = backoff is None or backoff is self.backoff
-        if own and attempt is None:
-            sol = self._solve_numeric(p, w0, lam)
-        else:
-            sol = self._chain(p, w0, lam, self.backoff if own else backoff, attempt)
+        backoff = self.backoff if backoff is None else backoff
+        sol = self._chain(p, w0, lam, backoff, attempt)
         if sol.success or not self.settings.cold_retry or not request.warm:
             return sol
-        cold = self._warm.initial(p[: self._tr.nx], p)
-        if own:
-            retry = self._solve_numeric(p, cold)
-        else:
-            retry = self._chain(p, cold, None, backoff, None)
+        retry = self._chain(p, self._warm.initial(p[: self._tr.nx], p), None, backoff, None)
         best = retry if retry.success else sol
         return dataclasses.replace(best, solve_time=sol.solve_time + retry.solve_time)
-
-    def _solve_numeric(self, p, w0, lam=None) -> MPCSolution:
-        return self._chain(p, w0, lam, self.backoff, None)
 
     def _chain(self, p, w0, lam, backoff: Backoff, attempt: FastAttempt | None) -> MPCSolution:
         self.n_solves += 1
@@ -487,45 +384,20 @@ class MPC:
     ):
         """The :class:`MPCSolution` of ``w`` with multipliers ``lam`` = (lam_x, lam_g), from
         the last evaluation of ``check`` (default the MPC's)."""
-        tr, N = self._tr, self.horizon
-        check = self._check if check is None else check
-        viol, J = float(check.viol[0]), float(check.f[0])
-        finite = math.isfinite(viol) and math.isfinite(J)  # NaN in w makes both NaN
-        if finite:
-            h = check.h.reshape(tr.nb, N + 1).copy()
-        else:
-            J, viol = float("nan"), float("inf")
-            h = np.full((tr.nb, N + 1), np.nan)
-        success = bool(solver_ok) and finite and viol <= self.settings.check_tol
-        xs = np.empty((N + 1, tr.nx))
-        xs[0] = p[: tr.nx]
-        blocks = self._blocks
-        if blocks is not None:  # stage blocks of one width: strided views, no gathers
-            W = w.reshape(N, blocks[0])
-            xs[1:] = W[:, blocks[3]]
-            us, v = W[:, blocks[1]].copy(), W[:, blocks[2]].T.copy()
-        else:
-            xs[1:] = w[tr.idx_x]
-            us, v = w[tr.idx_u], w[tr.idx_v].T.copy()
-        return MPCSolution._of(
-            u0=us[0].copy(),
-            x=xs,
-            u=us,
-            variable=self.form.variable,
-            v=v,
-            h=h,
-            extra=tr.split_extra(w) if tr.ne or tr.nt else {},
-            success=success,
+        return assemble(
+            self._tr,
+            self._blocks,
+            self._check if check is None else check,
+            w,
+            p,
             status=status,
+            solver_ok=solver_ok,
             iterations=iterations,
-            solve_time=elapsed,
-            cost=J,
-            max_violation=viol,
+            elapsed=elapsed,
             backend=backend,
-            w=w,
-            kkt_error=kkt,
-            lam_x=lam[0],
-            lam_g=lam[1],
+            kkt=kkt,
+            lam=lam,
+            check_tol=self.settings.check_tol,
         )
 
     # ------------------------------------------------------------------ pickling

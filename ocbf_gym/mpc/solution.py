@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["MPCSolution"]
+__all__ = ["MPCSolution", "assemble", "stage_blocks"]
 
 
 @dataclass(frozen=True)
@@ -114,3 +115,81 @@ _DEFAULTS = {f.name: f.default for f in _ALL if f.default is not dataclasses.MIS
 _FACTORIES = tuple(
     (f.name, f.default_factory) for f in _ALL if f.default_factory is not dataclasses.MISSING
 )
+
+
+def stage_blocks(tr) -> tuple[int, slice, slice, slice] | None:
+    """(width, u slice, v slice, x slice) when w is N equal stage blocks [u_k, v_k, e_k, x_k+1]
+    (so ``w.reshape(N, width)[:, slice]`` reads them without a gather), else None."""
+    N = tr.horizon
+    width, rem = divmod(tr.n_w, N)
+    if rem:
+        return None
+    cols = np.arange(N)[:, None] * width
+    out = [width]
+    for idx in (tr.idx_u, tr.idx_v, tr.idx_x):
+        start = int(idx[0, 0]) if idx.size else 0
+        sl = slice(start, start + idx.shape[1])
+        if not np.array_equal(idx, cols + np.arange(sl.start, sl.stop)):
+            return None
+        out.append(sl)
+    return tuple(out)  # type: ignore[return-value]
+
+
+def assemble(
+    tr,
+    blocks,
+    check,
+    w: np.ndarray,
+    p: np.ndarray,
+    *,
+    status: str,
+    solver_ok: bool,
+    iterations: int,
+    elapsed: float,
+    backend: str,
+    kkt: float,
+    lam,
+    check_tol: float,
+) -> MPCSolution:
+    """The :class:`MPCSolution` of the point ``w`` of the problem ``tr`` (a
+    :class:`~ocbf_gym.mpc.transcription.Transcription`), from the last evaluation of the check
+    buffer ``check`` at it; ``blocks`` from :func:`stage_blocks`.  Success needs the solver's
+    flag, finite values and a violation within ``check_tol``."""
+    N = tr.horizon
+    viol, J = float(check.viol[0]), float(check.f[0])
+    finite = math.isfinite(viol) and math.isfinite(J)  # NaN in w makes both NaN
+    if finite:
+        h = check.h.reshape(tr.nb, N + 1).copy()
+    else:
+        J, viol = float("nan"), float("inf")
+        h = np.full((tr.nb, N + 1), np.nan)
+    success = bool(solver_ok) and finite and viol <= check_tol
+    xs = np.empty((N + 1, tr.nx))
+    xs[0] = p[: tr.nx]
+    if blocks is not None:  # stage blocks of one width: strided views, no gathers
+        W = w.reshape(N, blocks[0])
+        xs[1:] = W[:, blocks[3]]
+        us, v = W[:, blocks[1]].copy(), W[:, blocks[2]].T.copy()
+    else:
+        xs[1:] = w[tr.idx_x]
+        us, v = w[tr.idx_u], w[tr.idx_v].T.copy()
+    return MPCSolution._of(
+        u0=us[0].copy(),
+        x=xs,
+        u=us,
+        variable=tr.form.variable,
+        v=v,
+        h=h,
+        extra=tr.split_extra(w) if tr.ne or tr.nt else {},
+        success=success,
+        status=status,
+        iterations=iterations,
+        solve_time=elapsed,
+        cost=J,
+        max_violation=viol,
+        backend=backend,
+        w=w,
+        kkt_error=kkt,
+        lam_x=lam[0],
+        lam_g=lam[1],
+    )

@@ -30,11 +30,36 @@ import numpy as np
 
 from ..backends import OCPStructure
 from ..certificates import TerminalIngredient
+from ..checks import check_int
 from ..forms import CBFForm
 from ..objectives import Objective, StageTerm
 from ..spec import ControlSpec
 
-__all__ = ["Transcription"]
+__all__ = ["Transcription", "check_problem"]
+
+
+def check_problem(spec, horizon, objective, stage_terms, terminal, max_horizon: int) -> int:
+    """The horizon as an int, after checking the parts of a problem.
+
+    Raises:
+        TypeError: for a spec, objective, stage term or terminal ingredient of the wrong type.
+        ValueError: for a horizon that is not an integer in [1, ``max_horizon``].
+    """
+    if not isinstance(spec, ControlSpec):
+        raise TypeError(f"spec must be a ControlSpec, got {type(spec).__name__}")
+    horizon = check_int("horizon", horizon, 1)
+    if horizon > max_horizon:
+        raise ValueError(f"horizon must be an integer <= {max_horizon}, got {horizon!r}")
+    if objective is not None and not isinstance(objective, Objective):
+        raise TypeError(f"objective must be an Objective, got {type(objective).__name__}")
+    for term in stage_terms:
+        if not isinstance(term, StageTerm):
+            raise TypeError(f"stage_terms must hold StageTerm objects, got {term!r}")
+    if terminal is not None and not isinstance(terminal, TerminalIngredient):
+        raise TypeError(
+            f"terminal must be a TerminalIngredient or None, got {type(terminal).__name__}"
+        )
+    return horizon
 
 
 class Transcription:

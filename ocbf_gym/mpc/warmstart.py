@@ -71,6 +71,28 @@ class WarmStart:
         self._terminal_guess(w, w[tr.idx_x[-1]], p)
         return w
 
+    def guess(self, p: np.ndarray, warm_start, extend=None):
+        """(w0, multipliers or None) of a solve with parameters ``p`` from ``warm_start``: a
+        previous solution (shifted by one stage, ``extend`` filling the opened stage, with its
+        shifted multipliers), a raw decision vector, or None (the cold guess).
+
+        Raises:
+            ValueError: for a raw guess of the wrong shape or with NaN/inf.
+        """
+        tr = self.tr
+        if isinstance(warm_start, MPCSolution):
+            w0 = self.shifted(warm_start, 1, extend, p if extend is not None else None)
+            return w0, self.shifted_duals(warm_start)
+        if warm_start is None:
+            return self.initial(p[: tr.nx], p), None
+        w0 = np.asarray(warm_start, dtype=float)
+        if w0.shape != (tr.n_w,) or not np.all(np.isfinite(w0)):
+            raise ValueError(
+                f"warm_start must be a finite array of shape ({tr.n_w},), got shape "
+                f"{w0.shape}" + ("" if w0.shape != (tr.n_w,) else " with NaN/inf")
+            )
+        return w0, None
+
     def _shift_index(self, steps: int) -> tuple[np.ndarray, np.ndarray]:
         """Gather index of a shift by ``steps`` stages, and the x blocks to extrapolate."""
         cached = self._shift_cache.get(steps)
