@@ -1,4 +1,4 @@
-"""Hostile proposals through the safety filter, certified beside plain (issue 15).
+"""Hostile proposals through the safety filter, certified beside plain.
 
 Per environment, form and attack, episodes from the env's own (viable) starts, each proposal
 one of: ``random`` (uniform in the action box), ``max`` / ``min`` (the box's corner, constant),

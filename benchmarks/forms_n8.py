@@ -1,4 +1,4 @@
-"""Per-solve time of every CBF form at N = 8 on the Sec. 5.1 closed loop (issue 2's table).
+"""Per-solve time of every CBF form at N = 8 on the Sec. 5.1 closed loop.
 
     python benchmarks/forms_n8.py [--backend NAME] [--repeats 3] [--out -]
 

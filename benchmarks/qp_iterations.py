@@ -1,6 +1,6 @@
 """Where the SQP backends' time goes: QP iterations per SQP iteration, step by step.
 
-Diagnostic for issue 3 (the DCBF p95).  Drives the Sec. 5.1 closed loop (DI, N = 8, the
+Diagnostic of the DCBF p95.  Drives the Sec. 5.1 closed loop (DI, N = 8, the
 paper's start, 100 steps) with the interpreted ``"sqp-qrqp"`` backend, records what every
 solve was given (parameters, primal guess, shifted multipliers), then replays each solve with
 a Python copy of CasADi's ``sqpmethod`` as configured by ``ocbf_gym.backends.sqp.SQP_DEFAULTS``

@@ -1,4 +1,4 @@
-"""Per-step solve time of the MPC backends against the naive Opti + IPOPT baseline (issue 3).
+"""Per-step solve time of the MPC backends against the naive Opti + IPOPT baseline.
 
 Every method drives its own copy of the same closed loop (``DoubleIntegrator-v0`` of Sec. 5.1,
 no goal termination, the paper's start, 100 steps, warm-started); the methods are
