@@ -37,11 +37,11 @@ from .forms import CBFForm
 from .mpc import MPCSettings
 from .spec import ControlSpec
 from .wrappers import METRIC_KEYS, SafetyFilter, SafetyMetrics
-from .wrappers.safety_filter import (
-    PENALTY_TYPES,
-    UNVIABLE_START,
-    check_action_bounds,
+from .wrappers.checks import (
+    check_action_space,
+    check_filter_options,
     check_unwrapped_io,
+    intervention_cost,
 )
 from .wrappers.vector_safety_filter import FilterBatch, make_controllers, task_spec
 
@@ -287,21 +287,10 @@ class VecSafetyFilter(VecEnvWrapper):
             for e in envs:
                 check_unwrapped_io(e)
         spec = task_spec(envs, spec)
-        if int(np.prod(space.shape)) != spec.system.n_u:
-            raise ValueError(
-                f"action space of shape {space.shape} does not match the spec's "
-                f"{spec.system.n_u} inputs"
-            )
-        check_action_bounds(space, spec)
-        penalty = float(intervention_penalty)
-        if not (np.isfinite(penalty) and penalty >= 0):
-            raise ValueError(f"intervention_penalty must be finite and >= 0, got {penalty!r}")
-        if penalty_type not in PENALTY_TYPES:
-            raise ValueError(f"penalty_type {penalty_type!r} not in {PENALTY_TYPES}")
-        if unviable_start not in UNVIABLE_START:
-            raise ValueError(
-                f"unviable_start must be one of {UNVIABLE_START}, got {unviable_start!r}"
-            )
+        check_action_space(space, spec)
+        penalty = check_filter_options(
+            intervention_penalty, penalty_type, unviable_start, report_timing=report_timing
+        )
         self.task_spec = spec
         self.controllers = make_controllers(
             spec,
@@ -358,9 +347,7 @@ class VecSafetyFilter(VecEnvWrapper):
             if result is None:
                 continue
             infos[i]["safety"] = result.as_info(timing=self.report_timing)
-            if self.intervention_penalty > 0 and result.intervened:
-                amount = result.correction if self.penalty_type == "correction" else 1.0
-                rewards[i] = rewards[i] - self.intervention_penalty * amount
+            rewards[i] -= intervention_cost(result, self.intervention_penalty, self.penalty_type)
             self._obs[i] = np.array(obs[i], copy=True)
             if dones[i]:
                 self._restart(i, self._obs[i])

@@ -247,3 +247,41 @@ def test_swarm_batched_equals_agents_solved_in_turn():
     ctrls = [batched.controller(a) for a in batched.possible_agents]
     assert batched.n_compiled == 1 and len({id(c._backoff) for c in ctrls}) == len(ctrls)
     assert batched._batch.solver(ctrls[0].mpc).n_batches > 0
+
+
+def _wrapper_makers():
+    """Each filter wrapper's constructor, taking only its options."""
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from ocbf_gym.envs import unicycle_swarm_v0
+    from ocbf_gym.sb3 import VecSafetyFilter
+    from ocbf_gym.wrappers import ParallelSafetyFilter
+
+    def di():
+        return gym.make("ocbf_gym/DoubleIntegrator-v0")
+
+    return {
+        "SafetyFilter": lambda **kw: SafetyFilter(di(), **kw),
+        "VectorSafetyFilter": lambda **kw: VectorSafetyFilter(SyncVectorEnv([di, di]), **kw),
+        "sb3.VecSafetyFilter": lambda **kw: VecSafetyFilter(DummyVecEnv([di, di]), **kw),
+        "ParallelSafetyFilter": lambda **kw: ParallelSafetyFilter(
+            unicycle_swarm_v0.parallel_env(n_agents=2), **kw
+        ),
+    }
+
+
+@pytest.mark.parametrize("name", list(_wrapper_makers()))
+def test_every_filter_wrapper_refuses_the_same_bad_options(name):
+    """One check per option (ocbf_gym.wrappers.checks), the same message in every wrapper."""
+    make = _wrapper_makers()[name]
+    for bad in (-1.0, float("nan"), float("inf"), "0.1", True):
+        with pytest.raises((ValueError, TypeError), match="intervention_penalty"):
+            make(intervention_penalty=bad)
+    with pytest.raises(TypeError, match="report_timing must be True or False"):
+        make(report_timing="yes")
+    if name == "ParallelSafetyFilter":
+        return  # no penalty type, no certified start (the swarm declares no certificate)
+    with pytest.raises(ValueError, match="penalty_type 'quadratic' not in"):
+        make(penalty_type="quadratic")
+    with pytest.raises(ValueError, match="unviable_start must be one of"):
+        make(unviable_start="ignore")

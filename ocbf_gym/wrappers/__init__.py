@@ -12,9 +12,10 @@
 
 from __future__ import annotations
 
+from .checks import PENALTY_TYPES
 from .metrics import METRIC_KEYS, SafetyMetrics, episode_summary
 from .parallel_safety_filter import ParallelSafetyFilter
-from .safety_filter import PENALTY_TYPES, SafetyFilter
+from .safety_filter import SafetyFilter
 from .vector_safety_filter import VectorSafetyFilter
 
 __all__ = [

@@ -9,12 +9,11 @@ from gymnasium import spaces
 from pettingzoo.utils.env import ParallelEnv
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
-from ..checks import as_real
 from ..controllers import FilterResult, SafetyFilterController
 from ..forms import CBFForm
 from ..mpc import MPC, MPCSettings
 from ..spec import ControlSpec
-from .safety_filter import check_action_bounds
+from .checks import check_action_space, check_filter_options, intervention_cost
 from .vector_safety_filter import FilterBatch
 
 __all__ = ["ParallelSafetyFilter"]
@@ -106,14 +105,9 @@ class ParallelSafetyFilter(BaseParallelWrapper):
                 f"{type(env.unwrapped).__name__} has no control_spec(agent) method; a parallel "
                 "safety filter needs one returning each agent's ControlSpec"
             )
-        intervention_penalty = as_real("intervention_penalty", intervention_penalty)
-        if not (np.isfinite(intervention_penalty) and intervention_penalty >= 0):
-            raise ValueError(
-                f"intervention_penalty must be finite and >= 0, got {intervention_penalty!r}"
-            )
-        self.intervention_penalty = float(intervention_penalty)
-        if not isinstance(report_timing, (bool, np.bool_)):
-            raise TypeError(f"report_timing must be True or False, got {report_timing!r}")
+        self.intervention_penalty = check_filter_options(
+            intervention_penalty, report_timing=report_timing
+        )
         self.report_timing = bool(report_timing)
         settings = MPCSettings.coerce(settings).with_backend(backend)
         self._mpcs: dict[int, tuple[ControlSpec, MPC]] = {}
@@ -130,12 +124,7 @@ class ParallelSafetyFilter(BaseParallelWrapper):
                 raise TypeError(
                     f"control_spec({agent!r}) returned {type(spec).__name__}, expected ControlSpec"
                 )
-            if int(np.prod(space.shape)) != spec.system.n_u:
-                raise ValueError(
-                    f"agent {agent!r}: action space of shape {space.shape} does not match the "
-                    f"spec's {spec.system.n_u} inputs"
-                )
-            check_action_bounds(space, spec, agent)
+            check_action_space(space, spec, agent)
             for what in ("observation_space", "action_space"):
                 mine, base = getattr(env, what)(agent), getattr(env.unwrapped, what)(agent)
                 if mine != base:
@@ -209,8 +198,7 @@ class ParallelSafetyFilter(BaseParallelWrapper):
         for agent, result in self.last_results.items():
             if agent in infos:
                 infos[agent]["safety"] = result.as_info(timing=self.report_timing)
-            if self.intervention_penalty > 0 and result.intervened and agent in rewards:
-                rewards[agent] = float(rewards[agent]) - self.intervention_penalty * (
-                    result.correction
-                )
+            cost = intervention_cost(result, self.intervention_penalty)
+            if cost and agent in rewards:
+                rewards[agent] = float(rewards[agent]) - cost
         return obs, rewards, terms, truncs, infos

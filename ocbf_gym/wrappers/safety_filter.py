@@ -8,73 +8,13 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from ..checks import as_real
 from ..controllers import FilterResult, SafetyFilterController
 from ..forms import CBFForm
 from ..mpc import MPCSettings
-from ..spec import ControlSpec, spec_of
+from ..spec import spec_of
+from .checks import check_action_space, check_filter_options, check_unwrapped_io, intervention_cost
 
-__all__ = [
-    "PENALTY_TYPES",
-    "UNVIABLE_START",
-    "SafetyFilter",
-    "check_unwrapped_io",
-    "filter_below",
-]
-
-#: Accepted values of ``SafetyFilter(penalty_type=...)``.
-PENALTY_TYPES = ("correction", "indicator")
-#: Accepted values of ``SafetyFilter(unviable_start=...)``.
-UNVIABLE_START = ("report", "raise")
-
-
-def check_action_bounds(space: spaces.Box, spec: ControlSpec, agent: Any = None) -> None:
-    """``ValueError`` unless the bounds of ``space`` are the spec's input bounds.
-
-    The filter solves in the spec's units and hands its output to the env as is, so an action
-    space in other units (e.g. behind ``RescaleAction``) would void the safety guarantee.  The
-    comparison allows the rounding of float32 bounds (``rtol = atol = 1e-6``).
-    """
-    low = np.asarray(space.low, dtype=np.float64).ravel()
-    high = np.asarray(space.high, dtype=np.float64).ravel()
-    u_lb, u_ub = spec.system.u_lb, spec.system.u_ub
-    if not (
-        np.allclose(low, u_lb, rtol=1e-6, atol=1e-6)
-        and np.allclose(high, u_ub, rtol=1e-6, atol=1e-6)
-    ):
-        who = "" if agent is None else f"agent {agent!r}: "
-        raise ValueError(
-            f"{who}action space bounds [{low}, {high}] differ from the spec's input bounds "
-            f"[{u_lb}, {u_ub}]; the filter needs actions in the spec's physical units (put "
-            "RescaleAction outside the filter)"
-        )
-
-
-def check_unwrapped_io(env: gym.Env) -> None:
-    """``ValueError`` if a wrapper between the filter and the base env changes its I/O.
-
-    The filter decodes x_0 from the observation it is handed and applies its action as is, so
-    both must be the base env's own: an observation wrapper underneath (even one that keeps the
-    shape, e.g. ``NormalizeObservation``) makes it solve for a state that does not exist, an
-    action wrapper (e.g. ``TransformAction``) changes the safe action afterwards.  Plain
-    wrappers (``TimeLimit``, ``OrderEnforcing``, ``RecordEpisodeStatistics``, ...) are fine.
-    """
-    e = env
-    while isinstance(e, gym.Wrapper):
-        if isinstance(e, (gym.ObservationWrapper, gym.ActionWrapper)):
-            raise ValueError(
-                f"{type(e).__name__} sits between the safety filter and the environment: the "
-                "filter needs the base env's own observations and actions; wrap the filter "
-                "instead (e.g. NormalizeObservation(SafetyFilter(env)))"
-            )
-        e = e.env
-    base = env.unwrapped
-    for what in ("observation_space", "action_space"):
-        if getattr(env, what) != getattr(base, what):
-            raise ValueError(
-                f"the wrapped env's {what} {getattr(env, what)} differs from the base env's "
-                f"{getattr(base, what)}; put wrappers that change it outside the safety filter"
-            )
+__all__ = ["SafetyFilter", "filter_below"]
 
 
 class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
@@ -122,7 +62,7 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         intervention_penalty: coefficient c >= 0 of a penalty subtracted from the reward,
             ``c * correction`` (``penalty_type="correction"``) or ``c`` per corrected step
             (``"indicator"``).  0 (off) by default.
-        penalty_type: one of :data:`PENALTY_TYPES`.
+        penalty_type: one of :data:`~ocbf_gym.wrappers.checks.PENALTY_TYPES`.
         observe_intervention: append ``[intervened (0/1), applied - proposed (n_u)]`` of the
             previous step to the observation (zeros after reset).  The observation is then no
             longer what ``control_spec().decoder`` reads; the filter keeps the base one.
@@ -135,7 +75,7 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
             ``check_env`` requires; ``last_result.solution.solve_time`` always has it).
         certified: True: add the task's certificate (``ValueError`` if it has none); False:
             the paper's filter; None (default): certified when the task declares one.
-        unviable_start: one of :data:`UNVIABLE_START` (see **Certified**).
+        unviable_start: one of :data:`~ocbf_gym.wrappers.checks.UNVIABLE_START` (see **Certified**).
 
     Attributes:
         controller: the :class:`~ocbf_gym.controllers.SafetyFilterController` (its ``spec`` is
@@ -146,7 +86,8 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         TypeError: if the action space is not a ``Box`` or the env has no ``control_spec()``.
         ValueError: if the action space does not match the spec's input size or its input
             bounds (up to float32 rounding), if an observation or action wrapper sits between
-            the filter and the base env (:func:`check_unwrapped_io`), or for bad options.
+            the filter and the base env
+            (:func:`~ocbf_gym.wrappers.checks.check_unwrapped_io`), or for bad options.
     """
 
     def __init__(
@@ -186,30 +127,15 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
             )
         spec = spec_of(env)
         n_u = spec.system.n_u
-        if int(np.prod(env.action_space.shape)) != n_u:
-            raise ValueError(
-                f"action space of shape {env.action_space.shape} does not match the spec's "
-                f"{n_u} inputs"
-            )
-        check_action_bounds(env.action_space, spec)
+        check_action_space(env.action_space, spec)
         check_unwrapped_io(env)
-        intervention_penalty = as_real("intervention_penalty", intervention_penalty)
-        if not (np.isfinite(intervention_penalty) and intervention_penalty >= 0):
-            raise ValueError(
-                f"intervention_penalty must be finite and >= 0, got {intervention_penalty!r}"
-            )
-        if penalty_type not in PENALTY_TYPES:
-            raise ValueError(f"penalty_type {penalty_type!r} not in {PENALTY_TYPES}")
-        for flag, value in (
-            ("observe_intervention", observe_intervention),
-            ("report_timing", report_timing),
-        ):
-            if not isinstance(value, (bool, np.bool_)):
-                raise TypeError(f"{flag} must be True or False, got {value!r}")
-        if unviable_start not in UNVIABLE_START:
-            raise ValueError(
-                f"unviable_start must be one of {UNVIABLE_START}, got {unviable_start!r}"
-            )
+        intervention_penalty = check_filter_options(
+            intervention_penalty,
+            penalty_type,
+            unviable_start,
+            observe_intervention=observe_intervention,
+            report_timing=report_timing,
+        )
         self.unviable_start = unviable_start
         self.controller = SafetyFilterController(
             spec,
@@ -287,9 +213,9 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         self._obs = obs
         info = dict(info)
         info["safety"] = result.as_info(timing=self.report_timing)
-        if self.intervention_penalty > 0 and result.intervened:
-            amount = result.correction if self.penalty_type == "correction" else 1.0
-            reward = float(reward) - self.intervention_penalty * amount
+        cost = intervention_cost(result, self.intervention_penalty, self.penalty_type)
+        if cost:
+            reward = float(reward) - cost
         return self._augment(obs, result), reward, terminated, truncated, info
 
 

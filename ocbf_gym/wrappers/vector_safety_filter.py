@@ -22,13 +22,12 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorWrapper
 
-from ..checks import as_real
 from ..controllers import FilterResult, SafetyFilterController
 from ..forms import CBFForm
 from ..mpc import MPCSettings
 from ..mpc.batch import BatchSolver
 from ..spec import ControlSpec, spec_of, spec_signature
-from .safety_filter import PENALTY_TYPES, UNVIABLE_START, check_action_bounds, check_unwrapped_io
+from .checks import check_action_space, check_filter_options, check_unwrapped_io, intervention_cost
 
 __all__ = ["FilterBatch", "VectorSafetyFilter", "task_spec"]
 
@@ -214,23 +213,10 @@ class VectorSafetyFilter(VectorWrapper):
             for e in envs:
                 check_unwrapped_io(e)
         spec = task_spec(envs, spec)
-        if int(np.prod(space.shape)) != spec.system.n_u:
-            raise ValueError(
-                f"action space of shape {space.shape} does not match the spec's "
-                f"{spec.system.n_u} inputs"
-            )
-        check_action_bounds(space, spec)
-        penalty = as_real("intervention_penalty", intervention_penalty)
-        if not (np.isfinite(penalty) and penalty >= 0):
-            raise ValueError(f"intervention_penalty must be finite and >= 0, got {penalty!r}")
-        if penalty_type not in PENALTY_TYPES:
-            raise ValueError(f"penalty_type {penalty_type!r} not in {PENALTY_TYPES}")
-        if unviable_start not in UNVIABLE_START:
-            raise ValueError(
-                f"unviable_start must be one of {UNVIABLE_START}, got {unviable_start!r}"
-            )
-        if not isinstance(report_timing, (bool, np.bool_)):
-            raise TypeError(f"report_timing must be True or False, got {report_timing!r}")
+        check_action_space(space, spec)
+        penalty = check_filter_options(
+            intervention_penalty, penalty_type, unviable_start, report_timing=report_timing
+        )
         mode = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
         self.autoreset_mode = mode if isinstance(mode, AutoresetMode) else AutoresetMode(mode)
         self.task_spec = spec
@@ -323,9 +309,9 @@ class VectorSafetyFilter(VectorWrapper):
                     info = self._add_info(info, self._restart(i, rows[i]), i)
                 else:
                     info = self._add_info(info, safety, i)
-                if self.intervention_penalty > 0 and result.intervened:
-                    amount = result.correction if self.penalty_type == "correction" else 1.0
-                    rewards[i] = rewards[i] - self.intervention_penalty * amount
+                rewards[i] -= intervention_cost(
+                    result, self.intervention_penalty, self.penalty_type
+                )
             self._obs[i] = rows[i]
         self._ended = ended.copy()
         return obs, rewards, terms, truncs, info
