@@ -111,7 +111,8 @@ class System(ABC):
 
     def clip_input(self, u: np.ndarray) -> np.ndarray:
         """``u`` clipped into [u_lb, u_ub]."""
-        return np.clip(np.asarray(u, dtype=float), self.u_lb, self.u_ub)
+        # the method, not np.clip: the function's dispatch costs twice the clip (hot path)
+        return np.asarray(u, dtype=float).clip(self.u_lb, self.u_ub)
 
     def __getstate__(self) -> dict:
         # CasADi functions are rebuilt on demand rather than pickled.

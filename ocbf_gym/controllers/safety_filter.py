@@ -32,6 +32,7 @@ backends return such a u_0 exactly.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 import numpy as np
@@ -64,7 +65,7 @@ def as_proposed_action(proposed: Any, n_u: int) -> np.ndarray:
             f"got {proposed!r}"
         )
     u = arr.astype(float).ravel()
-    if u.shape != (n_u,) or not np.all(np.isfinite(u)):
+    if u.shape != (n_u,) or not np.isfinite(u).all():
         raise ValueError(f"proposed action must be {n_u} finite numbers, got {proposed!r}")
     return u
 
@@ -100,6 +101,15 @@ class FilterResult:
     solution: MPCSolution
     certified: bool = False
     lookahead_safe: bool | None = None
+
+    @classmethod
+    def _of(cls, **fields) -> FilterResult:
+        """The result with every field given, built without the frozen ``__init__`` (which
+        sets each field through ``object.__setattr__``: a tenth of a one-step filter's
+        Python); ``__init__`` neither checks nor converts, so the object is the same."""
+        result = object.__new__(cls)
+        result.__dict__.update(fields)
+        return result
 
     def as_info(self, timing: bool = False) -> dict[str, Any]:
         """The ``info["safety"]`` dictionary of the wrappers.
@@ -142,7 +152,7 @@ class FilterResult:
         return info
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(slots=True)  # not frozen: one per filter call, a frozen init is slower
 class PendingFilter:
     """A filter call between :meth:`SafetyFilterController.begin` and ``complete``.
 
@@ -275,6 +285,7 @@ class SafetyFilterController:
             raise TypeError(f"warm_start must be True or False, got {warm_start!r}")
         self.spec = spec
         self.mpc = mpc
+        self._u_range = spec.system.u_ub - spec.system.u_lb
         self.certified = self._certified is not None
         self.intervention_tol = float(intervention_tol)
         self.warm_start = bool(warm_start)
@@ -392,13 +403,13 @@ class SafetyFilterController:
             how = evasion or how
         applied = np.asarray(applied, dtype=float)
         sol = sol.annotated(how, applied)
-        correction = float(np.linalg.norm(applied - u_clip))
-        relative = float(np.max(np.abs(applied - u_clip) / (sys.u_ub - sys.u_lb), initial=0.0))
-        result = FilterResult(
+        d = applied - u_clip
+        relative = float((np.abs(d) / self._u_range).max(initial=0.0))
+        result = FilterResult._of(
             proposed=u_ref,
             applied=applied,
             intervened=relative > self.intervention_tol,
-            correction=correction,
+            correction=math.sqrt(float(d @ d)),  # the 2-norm, as np.linalg.norm computes it
             fallback=how,
             solution=sol,
             certified=certified,

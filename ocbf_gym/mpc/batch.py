@@ -42,7 +42,7 @@ __all__ = ["THREAD_MIN_SOLVE", "BatchSolver", "FastAttempt", "SolveRequest"]
 THREAD_MIN_SOLVE = 2e-4
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)  # not frozen: one per solve, a frozen init is slower
 class SolveRequest:
     """The numeric inputs of one solve (:meth:`~ocbf_gym.mpc.MPC.prepare`).
 
