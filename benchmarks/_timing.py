@@ -138,3 +138,30 @@ def ab_main(doc: str, name: str, column: str, setups: Callable, argv=None) -> in
     )
     rep.write()
     return 0
+
+
+#: [solves, wall time [s]] in the reference solver (IPOPT) per MPC (its ``id``), counted once
+#: :func:`clock_reference` has run.
+REFERENCE_CLOCK: dict[int, list] = {}
+
+
+def clock_reference() -> None:
+    """Count every MPC's reference solves and their wall time in :data:`REFERENCE_CLOCK` (the
+    benchmarks' own accounting: ``MPC._solve_reference`` wrapped, once per process)."""
+    from ocbf_gym.mpc.core import MPC
+
+    inner = MPC._solve_reference
+    if getattr(inner, "clocked", False):
+        return
+
+    def clocked(self, p, w0):
+        t0 = time.perf_counter()
+        try:
+            return inner(self, p, w0)
+        finally:
+            acc = REFERENCE_CLOCK.setdefault(id(self), [0, 0.0])
+            acc[0] += 1
+            acc[1] += time.perf_counter() - t0
+
+    clocked.clocked = True
+    MPC._solve_reference = clocked

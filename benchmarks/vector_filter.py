@@ -29,29 +29,17 @@ import warnings
 import gymnasium as gym
 import numpy as np
 from _report import Report, add_out_argument
+from _timing import REFERENCE_CLOCK, clock_reference
 
 import ocbf_gym  # noqa: F401  (registers the envs)
 from ocbf_gym import forms
-from ocbf_gym.mpc.core import MPC
 from ocbf_gym.wrappers import ParallelSafetyFilter, SafetyFilter, VectorSafetyFilter
 
 ENV_ID = "ocbf_gym/DoubleIntegrator-v0"
 N_ENVS = 8
 GOCBF = forms.GOCBF(s0=1.0, weight=1e2)
 
-_IPOPT: dict[int, float] = {}  # wall time in the reference solver per MPC (id) [s]
-_reference = MPC._solve_reference
-
-
-def _timed_reference(self, p, w0):
-    t0 = time.perf_counter()
-    try:
-        return _reference(self, p, w0)
-    finally:
-        _IPOPT[id(self)] = _IPOPT.get(id(self), 0.0) + time.perf_counter() - t0
-
-
-MPC._solve_reference = _timed_reference  # the benchmark's own accounting
+clock_reference()  # the benchmark's own accounting of IPOPT's time
 
 
 def _spin(n: int = 3_000_000) -> None:
@@ -87,7 +75,7 @@ def _mpcs(ctrls) -> set[int]:
 
 
 def _ipopt_time(ids) -> float:
-    return sum(_IPOPT.get(i, 0.0) for i in ids)
+    return sum(REFERENCE_CLOCK.get(i, (0, 0.0))[1] for i in ids)
 
 
 # ---------------------------------------------------------------------- 1. vector env

@@ -26,6 +26,8 @@ class NLPBuffer:
         lbx, ubx, lbg, ubg: the constant bounds of the problem.
         has_stats: whether ``fn`` keeps solver statistics (``external`` functions do not).
         label: the status of a solve without statistics (``label`` or ``label + "_failed"``).
+        converged: the statuses of a solve with statistics that count as success (besides
+            CasADi's own ``success`` flag).
         objective_scale: the factor ``fn``'s objective carries (``fn`` solves
             min s J(w)); the multipliers written to ``lam_x0``/``lam_g0`` and read from
             ``lam_x``/``lam_g``, and ``f``, stay in the units of the unscaled problem.
@@ -42,8 +44,10 @@ class NLPBuffer:
         has_stats: bool = True,
         objective_scale: float = 1.0,
         label: str = "generated",
+        converged: frozenset[str] = IPOPT_OK,
     ) -> None:
         self.fn = fn
+        self.converged = converged
         self.has_stats = has_stats
         self._labels = (label, f"{label}_failed")
         self.objective_scale = float(objective_scale)
@@ -99,5 +103,5 @@ class NLPBuffer:
             return ok, self._labels[0] if ok else self._labels[1], -1
         st = self._buf.stats()
         status = str(st.get("return_status", "unknown"))
-        ok = bool(st.get("success", False)) or status in IPOPT_OK
+        ok = bool(st.get("success", False)) or status in self.converged
         return ok, status, int(st.get("iter_count", -1))

@@ -32,6 +32,7 @@ import os
 import casadi as ca
 
 from .base import Backend, OCPStructure, merge_options
+from .sqp import RESCUE
 
 __all__ = ["BACKEND", "BACKEND_C", "FATROP_DEFAULTS"]
 
@@ -67,6 +68,7 @@ BACKEND = Backend(
     objective_scaling=True,
     dual_warm_start=False,
     crossover="sqp-qrqp",
+    rescue=RESCUE,
 )
 BACKEND_C = Backend(
     name="fatrop-c",
@@ -77,4 +79,5 @@ BACKEND_C = Backend(
     compile_flags=COMPILE_FLAGS,
     dual_warm_start=False,
     crossover="sqp-qrqp-c",
+    rescue=RESCUE,
 )

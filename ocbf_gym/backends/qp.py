@@ -35,6 +35,7 @@ import casadi as ca
 import numpy as np
 
 from .base import Backend, OCPStructure, merge_options
+from .sqp import RESCUE
 
 __all__ = ["QP_DEFAULTS", "QRQP", "QRQP_C", "RESTARTS", "QPForm", "qp_form"]
 
@@ -172,6 +173,7 @@ QRQP_C = Backend(
     objective_scaling=True,
     generated=True,
     stats=False,
+    rescue=RESCUE,
 )
 QRQP = Backend(
     name="qp-qrqp",
@@ -179,4 +181,5 @@ QRQP = Backend(
     make=_make_qrqp,
     objective_scaling=True,
     stats=False,
+    rescue=RESCUE,
 )

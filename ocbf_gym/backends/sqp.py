@@ -10,12 +10,29 @@ backend            QP solver
 ``"sqp-qrqp"``     qrqp, interpreted
 ``"sqp-hpipm"``    HPIPM (structure-exploiting interior point)
 ``"sqp-qpoases"``  qpOASES (dense active set)
+``"sqp-proxqp"``   ProxQP (proximal augmented Lagrangian), interpreted: the *rescue* of the
+                   fast backends (see below)
 =================  ===========================================================================
 
 Defaults: residual tolerances 1e-8 (IPOPT's ``tol``; the closed loops must match IPOPT's to
 1e-4) and caps on the SQP (10) and qrqp (25) iterations, so that a solve that is going to fail
 fails fast and falls back.  All handle nonlinear dynamics (the SQP linearises them at every
 iteration).
+
+**The rescue.**  Where the feasible set of a step has (almost) no interior (a state on the
+edge of what the input bounds can still save: the double integrator braking at the box's
+wall, a unicycle against the arena's), the multipliers at the solution are not unique and
+grow without bound along the central path: interior-point methods (FATROP, IPOPT) stall there,
+IPOPT often until its iteration cap, and qrqp's active-set changes cycle.  A proximal
+augmented-Lagrangian QP solver (ProxQP) regularises the multipliers and converges on those
+problems; the SQP around it is the rescue every fast backend runs (from the same guess, before
+IPOPT) when its answers are rejected (:mod:`ocbf_gym.mpc.core`).  It stops either converged or
+because its step vanished (a stationary point of its QP model, where the absolute dual
+tolerance can be out of reach: with multipliers of 1e3 the cancellation in the Lagrangian's
+gradient alone is 1e-5); either way its point is accepted only by the MPC's own relative
+feasibility and KKT test (:mod:`ocbf_gym.mpc.check`), as every fast answer is.  ProxQP runs
+interpreted (CasADi generates no C code for it); options: ``eps_abs`` 1e-8, 200 ProxQP
+iterations per QP, 30 SQP iterations, the QPs' Hessians clipped to positive semidefinite.
 """
 
 from __future__ import annotations
@@ -28,7 +45,7 @@ import casadi as ca
 from . import sqp_source
 from .base import Backend, OCPStructure, merge_options
 
-__all__ = ["QRQP", "QRQP_C", "SQP_DEFAULTS", "TOL_DU_FLOOR"]
+__all__ = ["PROXQP", "QRQP", "QRQP_C", "RESCUE", "SQP_DEFAULTS", "SQP_STATIONARY", "TOL_DU_FLOOR"]
 
 _QUIET_SQP: dict[str, Any] = {
     "print_time": False,
@@ -49,6 +66,23 @@ SQP_DEFAULTS: dict[str, Any] = {
 
 #: Smallest dual tolerance the scaled SQP is asked for (in the scaled objective's units).
 TOL_DU_FLOOR = 1e-12
+
+#: Statuses of the rescue SQP whose point goes to the MPC's check: converged, or stopped
+#: because its step vanished (see the module docstring).
+SQP_STATIONARY = frozenset({"Solve_Succeeded", "Search_Direction_Becomes_Too_Small"})
+
+#: Name of the rescue backend (:data:`PROXQP`), the ``rescue`` of every fast backend.
+RESCUE = "sqp-proxqp"
+
+#: The rescue SQP's own options (over :data:`SQP_DEFAULTS`): more SQP iterations than the fast
+#: backends (it runs only where they failed), CasADi's default smallest step, and every QP
+#: made convex (ProxQP solves convex QPs; the Lagrangian of a curved barrier's row is
+#: indefinite, and without the clip the SQP takes other local minima than IPOPT).
+RESCUE_DEFAULTS: dict[str, Any] = {
+    "max_iter": 30,
+    "min_step_size": 1e-10,
+    "convexify_strategy": "eigen-clip",
+}
 
 
 def _sqp(qpsol: str, qp_options: dict, options: dict, name: str = "mpc_sqp") -> dict:
@@ -73,6 +107,12 @@ def _make_hpipm(nlp: dict, structure: OCPStructure, options: dict) -> ca.Functio
 def _make_qpoases(nlp: dict, structure: OCPStructure, options: dict) -> ca.Function:
     qp = {"printLevel": "none", "sparse": False, "error_on_fail": False}
     return ca.nlpsol("mpc_sqp", "sqpmethod", nlp, _sqp("qpoases", qp, options))
+
+
+def _make_proxqp(nlp: dict, structure: OCPStructure, options: dict) -> ca.Function:
+    qp = {"error_on_fail": False, "proxqp": {"eps_abs": 1e-8, "max_iter": 200}}
+    opts = merge_options(RESCUE_DEFAULTS, options)
+    return ca.nlpsol("mpc_sqp_rescue", "sqpmethod", nlp, _sqp("proxqp", qp, opts))
 
 
 def scale_tolerances(options: dict, scale: float) -> dict:
@@ -104,6 +144,7 @@ QRQP_C = Backend(
     scale_options=scale_tolerances,
     generated=True,
     source_transform=_patch,
+    rescue=RESCUE,
 )
 QRQP = Backend(
     name="sqp-qrqp",
@@ -112,12 +153,14 @@ QRQP = Backend(
     sqp=True,
     objective_scaling=True,
     scale_options=scale_tolerances,
+    rescue=RESCUE,
 )
 HPIPM = Backend(
     name="sqp-hpipm",
     description="sqpmethod + HPIPM structure-exploiting interior-point QP",
     make=_make_hpipm,
     sqp=True,
+    rescue=RESCUE,
 )
 QPOASES = Backend(
     name="sqp-qpoases",
@@ -125,4 +168,15 @@ QPOASES = Backend(
     make=_make_qpoases,
     sqp=True,
     quiet_build=True,
+    rescue=RESCUE,
+)
+PROXQP = Backend(
+    name="sqp-proxqp",
+    description="sqpmethod + ProxQP proximal augmented-Lagrangian QP, interpreted (the rescue)",
+    make=_make_proxqp,
+    sqp=True,
+    objective_scaling=True,
+    scale_options=scale_tolerances,
+    dual_warm_start=False,
+    converged=SQP_STATIONARY,
 )

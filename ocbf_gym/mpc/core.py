@@ -13,10 +13,14 @@ solver failure: it returns an :class:`~ocbf_gym.mpc.solution.MPCSolution` with
    initial multipliers, ``Backend.dual_warm_start``);
 3. if still rejected and the backend names a ``crossover`` (FATROP: the generated SQP), that
    backend from the rejected answer and its active multipliers;
-4. if still rejected, the reference backend (IPOPT) from the same guess
-   (``MPCSolution.fallback_backend``, :attr:`MPC.n_backend_fallbacks`), after which the next
-   1, 2, 4, ... (at most ``backoff_max``) solves go straight to the reference (failures come
-   in runs, and a failing fast attempt costs several reference solves);
+4. if still rejected, the backend's *rescue* (``Backend.rescue``: the SQP with ProxQP, robust
+   where the feasible set has almost no interior, :mod:`~ocbf_gym.backends.sqp`) from the same
+   guess, when one of the rejected answers was feasible (the problem then is), its answer
+   accepted by the same test; if rejected too (or not tried), the reference backend (IPOPT)
+   from that guess (``MPCSolution.fallback_backend`` names which answered,
+   :attr:`MPC.n_backend_fallbacks`, :attr:`MPC.n_rescues`); after which the next 1, 2, 4, ...
+   (at most ``backoff_max``) solves go straight to the reference (failures come in runs, and
+   a failing fast attempt costs several reference solves);
 5. with ``cold_retry``, a failed warm-started solve is repeated from the cold guess.
 
 The backoff is the memory of one closed loop (:class:`~ocbf_gym.mpc.backoff.Backoff`); loops
@@ -84,8 +88,10 @@ class MPC:
 
     Attributes:
         n_solves: solves so far.
-        n_backend_fallbacks: solves whose fast answer was rejected and IPOPT's used instead.
+        n_backend_fallbacks: solves whose fast answer was rejected (the rescue's or IPOPT's
+            answer used instead).
         n_backend_skips: solves sent straight to IPOPT after a recent rejection (backoff).
+        n_rescues: solves the rescue answered.
         backend_impl: how the backend runs: ``"interpreted"``, ``"generated"`` (compiled C),
             ``"interpreted (...)"`` (a generated backend without its compiled code, and why),
             ``"unsupported"`` (the backend cannot take this problem; IPOPT solves every step).
@@ -157,6 +163,7 @@ class MPC:
         self.n_solves = 0
         self.n_backend_fallbacks = 0
         self.n_backend_skips = 0
+        self.n_rescues = 0
         self.backoff = Backoff()  # of the loop that calls solve()
         tr = self._tr
         self._blocks = stage_blocks(tr)
@@ -170,6 +177,10 @@ class MPC:
         if fast is not None and backend.crossover is not None:  # with its own defaults
             own = self.settings.replace(solver_options=self.settings.reference_options())
             self._crossover = build_fast(tr, _backends.get(backend.crossover), own)
+        self._rescue_name = None
+        if fast is not None and self.settings.rescue and backend.rescue not in (None, backend.name):
+            self._rescue_name = backend.rescue
+        self._rescue: FastSolver | None = None  # built at its first use (most MPCs never need it)
         # build IPOPT now when it is the backend, or when its options are given (a bad option
         # fails here, not at the first fallback)
         now = backend.reference or bool(self.settings.reference_options())
@@ -321,9 +332,7 @@ class MPC:
             backoff.skip_left -= 1
             self.n_backend_skips += 1
             sol = self._solve_reference(p, w0)
-            return dataclasses.replace(
-                sol, fallback_backend=_backends.REFERENCE_BACKEND, primary_status=SKIPPED
-            )
+            return dataclasses.replace(sol, fallback_backend=sol.backend, primary_status=SKIPPED)
         t0 = time.perf_counter()
         buf, check, s = fast.buffer, fast.check, self.settings
         buf.x0[:] = w0
@@ -341,6 +350,7 @@ class MPC:
             t0 -= attempt.elapsed
             solver_ok, status, iterations = attempt.load(buf, check)
         ok = accepts(solver_ok, check, s.check_tol, s.kkt_tol)
+        feasible = ok or float(check.viol[0]) <= s.check_tol  # (NaN: not feasible)
         if not ok and lam is not None and fast.dual_warm_start:
             buf.x0[:] = w0
             buf.lam_x0[:] = 0.0
@@ -348,21 +358,24 @@ class MPC:
             solver_ok, status, iterations = fast.run(w0)
             check.eval(buf.x, buf.p, buf.lam_x, buf.lam_g)
             ok = accepts(solver_ok, check, s.check_tol, s.kkt_tol)
+            feasible = feasible or float(check.viol[0]) <= s.check_tol
         by, cross = self.backend, self._crossover
         if not ok and cross is not None:
             solver_ok, status, iterations = cross.start_from(fast, s.check_tol)
             ok = accepts(solver_ok, cross.check, s.check_tol, s.kkt_tol)
+            feasible = feasible or float(cross.check.viol[0]) <= s.check_tol
             if ok:
                 buf, check, by = cross.buffer, cross.check, cross.name
         if not ok:
-            sol = self._solve_reference(p, w0)
+            sol = self._solve_fallback(p, w0, rescue=feasible)
             self.n_backend_fallbacks += 1
-            backoff.run = min(max(1, 2 * backoff.run), s.backoff_max)
-            backoff.skip_left = backoff.run
+            if sol.backend == _backends.REFERENCE_BACKEND:  # a rescued step costs no backoff
+                backoff.run = min(max(1, 2 * backoff.run), s.backoff_max)
+                backoff.skip_left = backoff.run
             return dataclasses.replace(
                 sol,
                 solve_time=time.perf_counter() - t0,
-                fallback_backend=_backends.REFERENCE_BACKEND,
+                fallback_backend=sol.backend,
                 primary_status=status,
             )
         backoff.run = 0
@@ -372,6 +385,46 @@ class MPC:
         return self._solution(
             buf.x.copy(), p, status, True, iterations, elapsed, by, kkt, lam_out, check
         )
+
+    def _rescue_solver(self) -> FastSolver | None:
+        """The rescue's solver, built at the first call (None: no rescue, or it cannot take
+        the problem)."""
+        if self._rescue is None and self._rescue_name is not None:
+            own = self.settings.replace(solver_options=self.settings.reference_options())
+            self._rescue = build_fast(self._tr, _backends.get(self._rescue_name), own)
+            if self._rescue is None:
+                self._rescue_name = None
+        return self._rescue
+
+    def _solve_fallback(self, p: np.ndarray, w0: np.ndarray, *, rescue: bool) -> MPCSolution:
+        """The answer once the fast backend's are rejected: with ``rescue`` (a fast answer was
+        feasible, so the problem is) the rescue's from ``w0`` (zero multipliers) if it passes
+        the fast backends' test, else the reference's.
+
+        Why only on a feasible problem: on an infeasible one every QP of the rescue is
+        infeasible, and ProxQP's inner iterations (which CasADi's interface does not cap) then
+        cost about 0.1 s per QP, while IPOPT reports infeasibility within milliseconds.
+        """
+        rescue = self._rescue_solver() if rescue else None
+        if rescue is None:
+            return self._solve_reference(p, w0)
+        t0 = time.perf_counter()
+        buf, check, s = rescue.buffer, rescue.check, self.settings
+        buf.x0[:] = w0
+        buf.p[:] = p
+        buf.lam_x0[:] = 0.0
+        buf.lam_g0[:] = 0.0
+        solver_ok, status, iterations = rescue.run(w0)
+        check.eval(buf.x, buf.p, buf.lam_x, buf.lam_g)
+        if not accepts(solver_ok, check, s.check_tol, s.kkt_tol):
+            return self._solve_reference(p, w0)
+        self.n_rescues += 1
+        lam = (buf.lam_x.copy(), buf.lam_g.copy())
+        elapsed = time.perf_counter() - t0
+        return self._solution(
+            buf.x.copy(), p, status, True, iterations, elapsed, rescue.name, float(check.kkt[0]),
+            lam, check,
+        )  # fmt: skip
 
     def _solve_reference(self, p: np.ndarray, w0: np.ndarray) -> MPCSolution:
         w, lam, status, ok, iterations, elapsed = self._reference.solve(p, w0)

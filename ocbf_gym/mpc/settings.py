@@ -60,6 +60,10 @@ class MPCSettings:
             have (stationarity of the Lagrangian and complementarity).
         backoff_max: after a fast answer is rejected, the next 1, 2, 4, ... (at most this
             many) solves go straight to the reference backend; 0 turns it off.
+        rescue: when the fast backend's answers are rejected, solve with its rescue
+            (``Backend.rescue``, ``"sqp-proxqp"``: robust where the feasible set has almost no
+            interior, :mod:`~ocbf_gym.backends.sqp`) before the reference; False: straight to
+            the reference.
         cold_retry: when a warm-started solve fails, solve once more from the cold-start
             guess and return the better of the two (the adaptive-cruise QPs use it: a warm
             start from a plan that became infeasible can leave IPOPT in its restoration phase).
@@ -74,6 +78,7 @@ class MPCSettings:
     check_tol: float = 1e-6
     kkt_tol: float = 1e-6
     backoff_max: int = 8
+    rescue: bool = True
     cold_retry: bool = False
     tail_weight: float = 1e-3
     codegen_changes: tuple[str, ...] = _sqp_source.DEFAULT_CHANGES
@@ -86,6 +91,9 @@ class MPCSettings:
         object.__setattr__(self, "check_tol", _positive("check_tol", self.check_tol))
         object.__setattr__(self, "kkt_tol", _positive("kkt_tol", self.kkt_tol))
         object.__setattr__(self, "backoff_max", check_int("backoff_max", self.backoff_max, 0))
+        if not isinstance(self.rescue, (bool, np.bool_)):
+            raise TypeError(f"rescue must be True or False, got {self.rescue!r}")
+        object.__setattr__(self, "rescue", bool(self.rescue))
         if not isinstance(self.cold_retry, (bool, np.bool_)):
             raise TypeError(f"cold_retry must be True or False, got {self.cold_retry!r}")
         object.__setattr__(self, "cold_retry", bool(self.cold_retry))

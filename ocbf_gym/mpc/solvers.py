@@ -173,7 +173,12 @@ def build_fast(
         with backend.quiet():
             interp = backend.make(nlp, tr.structure, options)
             buffer = _backends.NLPBuffer(
-                interp, *bounds, has_stats=backend.stats, objective_scale=scale, label="solved"
+                interp,
+                *bounds,
+                has_stats=backend.stats,
+                objective_scale=scale,
+                label="solved",
+                converged=backend.converged,
             )
     except RuntimeError as exc:
         name = _option_error(exc)
