@@ -13,10 +13,13 @@ do-mpc does.  The closed loops must agree to 1e-4.
 
 **One-step CBF-QP filter** on ``DoubleIntegrator-v0`` (start (-3.5, -3.5) m at rest,
 ``start_noise=0.5``, 50-step episodes, so that the bare env's random walk stays in its box):
-``SafetyFilter(env, form=DCBF(0.1), horizon=1)`` against cbfpy's CBF filter (:class:`CbfpyFilter`,
-elastiqp backend, tolerance 1e-6) on the same seeded random proposals (uniform in the action
-box).  Timed: the filter's decision per env step (for ocbf_gym the wrapper's ``step`` minus the
-bare env's ``step``, measured in the same run; for cbfpy the ``safety_filter`` call).
+``SafetyFilter(env, form=DCBF(0.1), horizon=1, certified=False)`` (the paper's filter, the
+same kind of decision as cbfpy's; the target is on it) and the default certified filter (which
+also keeps a braking path inside the box, an NLP with a square root: FATROP) against cbfpy's
+CBF filter (:class:`CbfpyFilter`, elastiqp backend, tolerance 1e-6) on the same seeded random
+proposals (uniform in the action box).  Timed: the filter's decision per env step (for
+ocbf_gym the wrapper's ``step`` minus the bare env's ``step``, measured in the same run; for
+cbfpy the ``safety_filter`` call).
 Formulation differences: ocbf_gym's filter is the discrete-time Eq. (6), h(x_1) >= (1 - gamma)
 h(x_0) with x_1 the exact discrete step; cbfpy's is the continuous-time CBF condition of a
 relative-degree-2 barrier (a high-order CBF: with h_1 = dh/dt + h, dh_1/dt + h_1 >= 0, class-K
@@ -195,11 +198,17 @@ class CbfpyFilter:
 def one_step_filter(episodes: int) -> tuple[list[list], dict]:
     """Per-step decision time of ocbf_gym's CBF-QP filter and cbfpy's, same proposals."""
     kw = {"start": (-3.5, -3.5, 0.0, 0.0), "start_noise": 0.5, "max_episode_steps": 50}
-    bare, wrapped = gym.make(DI, **kw), SafetyFilter(gym.make(DI, **kw), form=forms.DCBF(0.1))
+    bare = gym.make(DI, **kw)
+    plain = SafetyFilter(gym.make(DI, **kw), form=forms.DCBF(0.1), certified=False)
+    certified = SafetyFilter(gym.make(DI, **kw), form=forms.DCBF(0.1))
     peer = CbfpyFilter(gym.make(DI, **kw)) if available("cbfpy") else None
-    times = {"bare env.step": [], "ocbf_gym SafetyFilter.step": [], "cbfpy safety_filter": []}
+    filters = {
+        "ocbf_gym SafetyFilter.step": plain,
+        "ocbf_gym SafetyFilter.step, certified": certified,
+    }
+    times = {"bare env.step": [], **{name: [] for name in filters}, "cbfpy safety_filter": []}
     for ep in range(episodes):
-        for name, env in (("bare env.step", bare), ("ocbf_gym SafetyFilter.step", wrapped)):
+        for name, env in (("bare env.step", bare), *filters.items()):
             rng = np.random.default_rng(ep)
             obs, _ = env.reset(seed=ep)
             while True:
