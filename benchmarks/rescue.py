@@ -1,4 +1,4 @@
-"""The fallback chain's rescue (``MPCSettings.rescue``, the SQP with ProxQP) on and off.
+"""The fallback chain's rescues (``MPCSettings.rescue``: the SQPs with DAQP and ProxQP) on and off.
 
 Safety filters driven by uniform random proposals (which push the state against its bounds,
 where the steps' feasible sets have almost no interior and the fast backends' answers get
@@ -7,7 +7,7 @@ rejected): the certified double-integrator filter (``DoubleIntegrator-v0``, star
 same filter uncertified (the generated SQP), and the six-agent swarm (``unicycle_swarm_v0``,
 300 steps, DCBF N = 8; FATROP).  The same seeds and proposals for both set-ups, interleaved
 episode by episode in one process.  Per env step: the mean and p95 wall time of ``step``, how
-many solves IPOPT answered and its total time, how many the rescue answered, and how many steps
+many solves IPOPT answered and its total time, how many the rescues answered, and how many steps
 the filter could not apply an optimal answer (``info["safety"]["fallback"]`` set).
 
 Usage::

@@ -156,11 +156,13 @@ def test_default_backend_is_fast_and_answers_itself():
 
 @pytest.mark.parametrize("backend", ["sqp-qrqp", "sqp-qrqp-c"])
 def test_forced_failure_falls_back_to_reference(backend):
-    """max_iter = 1 cannot converge from a cold start: every such step must fall back."""
+    """max_iter = 1 cannot converge from a cold start: every such step must fall back (to IPOPT
+    here, the rescues off: tests/test_rescue.py covers them)."""
     env = _env()
     spec = env.unwrapped.control_spec()
     form = forms.OCBF("conservative", 1e3)
-    fast = MPC(spec, form, 8, settings=MPCSettings(backend=backend, solver_options={"max_iter": 1}))
+    settings = MPCSettings(backend=backend, solver_options={"max_iter": 1}, rescue=False)
+    fast = MPC(spec, form, 8, settings=settings)
     ref = MPC(spec, form, 8, backend=REFERENCE_BACKEND)
     obs, _ = env.reset(seed=0)
     inputs = spec.decoder.decode(obs, 8)
@@ -173,7 +175,7 @@ def test_forced_failure_falls_back_to_reference(backend):
     np.testing.assert_allclose(a.w, b.w, atol=1e-10)
     # and the closed loop stays the reference's
     xs_ref, _, _, _ = reference(*CASES[1][:3], 20)
-    xs, ok, fb, _ = closed_loop(backend, form, 8, 20, solver_options={"max_iter": 1})
+    xs, ok, fb, _ = closed_loop(backend, form, 8, 20, solver_options={"max_iter": 1}, rescue=False)
     assert ok.all() and fb.any()
     assert np.max(np.abs(xs - xs_ref[:21])) <= TOL
 
@@ -266,8 +268,9 @@ def test_backoff_sends_runs_of_solves_straight_to_the_reference():
     form = forms.DCBF(0.1)
     with pytest.raises(ValueError, match="backoff_max"):
         MPCSettings(backend="sqp-qrqp", backoff_max=-1)
-    # a planted fast backend that always fails: every fast attempt is rejected
-    ctrl = MPCController(spec, 8, form, backend="sqp-qrqp")
+    # a planted fast backend that always fails: every fast attempt is rejected (the rescues off:
+    # a rescued step extends no backoff, tests/test_rescue.py)
+    ctrl = MPCController(spec, 8, form, settings=MPCSettings(backend="sqp-qrqp", rescue=False))
     ctrl.mpc._fast.run = lambda w0: (False, "planted failure", -1)
     ref = MPCController(spec, 8, form, backend=REFERENCE_BACKEND)
     obs, _ = env.reset(seed=0)
@@ -293,7 +296,9 @@ def test_backoff_sends_runs_of_solves_straight_to_the_reference():
     ctrl.predict(env.reset(seed=0)[0])
     assert ctrl.last_solution.primary_status != SKIPPED
     # backoff_max = 0: every solve tries the fast backend first
-    off = MPCController(spec, 8, form, settings=MPCSettings(backend="sqp-qrqp", backoff_max=0))
+    off = MPCController(
+        spec, 8, form, settings=MPCSettings(backend="sqp-qrqp", backoff_max=0, rescue=False)
+    )
     off.mpc._fast.run = lambda w0: (False, "planted failure", -1)
     obs, _ = env.reset(seed=0)
     for _ in range(3):

@@ -14,9 +14,10 @@ backend            what it is
 ``"sqp-qrqp"``     the same SQP and QP solver, interpreted (without the source changes)
 ``"sqp-hpipm"``    the SQP with the structure-exploiting interior-point QP solver HPIPM
 ``"sqp-qpoases"``  the SQP with the dense active-set QP solver qpOASES
+``"sqp-daqp"``     the SQP with the dual active-set QP solver DAQP, interpreted: the first
+                   *rescue* every fast backend runs before IPOPT (:mod:`~ocbf_gym.backends.sqp`)
 ``"sqp-proxqp"``   the SQP with the proximal augmented-Lagrangian QP solver ProxQP,
-                   interpreted: the *rescue* every fast backend runs before IPOPT
-                   (:mod:`~ocbf_gym.backends.sqp`)
+                   interpreted: the second rescue
 ``"fatrop-c"``     FATROP (structure-exploiting interior-point NLP solver), the problem's
                    functions as generated C code (:mod:`~ocbf_gym.backends.fatrop`)
 ``"fatrop"``       the same, interpreted
@@ -27,8 +28,8 @@ backend            what it is
 
 Every backend solves the same NLP (:mod:`ocbf_gym.mpc.transcription`).  A fast backend's
 answer is accepted only if the solver reports success *and* the point passes the MPC's own
-checks (:mod:`ocbf_gym.mpc.check`); otherwise the MPC solves the step again with the rescue
-``"sqp-proxqp"`` and, if that answer is rejected too, with ``"ipopt"``.
+checks (:mod:`ocbf_gym.mpc.check`); otherwise the MPC solves the step again with the rescues
+``"sqp-daqp"`` and ``"sqp-proxqp"`` and, if their answers are rejected too, with ``"ipopt"``.
 
 **Which backend.**  The problems with a CBF row on a curved barrier (the obstacle, the crowd,
 the ball) are nonconvex: different backends may legitimately reach different local minima from
@@ -85,6 +86,7 @@ REGISTRY: dict[str, Backend] = {
         sqp.QRQP,
         sqp.HPIPM,
         sqp.QPOASES,
+        sqp.DAQP,
         sqp.PROXQP,
         fatrop.BACKEND_C,
         fatrop.BACKEND,

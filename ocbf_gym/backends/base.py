@@ -27,9 +27,11 @@ capability             what the MPC does with it
                        point and the multipliers of its active bounds) before the reference
                        answers: an active-set SQP finishes what an interior point left a
                        little short of the MPC's KKT test
-``rescue``             the backend that solves the problem from the guess when the fast
-                       chain's answers are rejected, before the reference: robust where the
-                       interior-point methods stall (:mod:`~ocbf_gym.backends.sqp`)
+``rescue``             the backends that solve the problem from the guess, in turn, when the
+                       fast chain's answers are rejected, before the reference: robust where
+                       the interior-point methods stall (:mod:`~ocbf_gym.backends.sqp`)
+``feasible_only``      a rescue run only on a problem known to be feasible (one of the
+                       rejected answers was)
 ``converged``          the solver statuses whose point goes to the MPC's check
 ``dispatch``           not a solver but a rule: names the backend for a given problem
                        (:mod:`ocbf_gym.backends.auto`); the MPC builds that one instead
@@ -108,8 +110,10 @@ class Backend:
             ``nlpsol``-shaped function does not; its return code then decides success).
         dual_warm_start: the solver uses the initial multipliers it is given.
         crossover: name of the fast backend to continue from a rejected answer (None: none).
-        rescue: name of the backend that solves the problem from the guess after the fast
-            chain's answers were rejected, before the reference (None: none).
+        rescue: names of the backends that solve the problem from the guess, in turn, after
+            the fast chain's answers were rejected, before the reference (empty: none).
+        feasible_only: as a rescue, run only when a rejected answer was feasible (a solver
+            that is slow to give up on an infeasible problem).
         converged: the statuses (with ``stats``) that count as the solver's success; the MPC's
             check then decides.
         dispatch: ``(nlp, structure) -> name`` of the backend that solves this problem; a
@@ -130,8 +134,9 @@ class Backend:
     stats: bool = True
     dual_warm_start: bool = True
     crossover: str | None = None
-    rescue: str | None = None
+    rescue: tuple[str, ...] = ()
     converged: frozenset[str] = IPOPT_OK
+    feasible_only: bool = False
     dispatch: Callable[[dict, OCPStructure], str] | None = None
 
     def build(self, nlp: dict, structure: OCPStructure, options: dict) -> ca.Function:

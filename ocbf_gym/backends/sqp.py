@@ -10,8 +10,9 @@ backend            QP solver
 ``"sqp-qrqp"``     qrqp, interpreted
 ``"sqp-hpipm"``    HPIPM (structure-exploiting interior point)
 ``"sqp-qpoases"``  qpOASES (dense active set)
-``"sqp-proxqp"``   ProxQP (proximal augmented Lagrangian), interpreted: the *rescue* of the
-                   fast backends (see below)
+``"sqp-daqp"``     DAQP (dual active set, strictly convex QPs), interpreted: the first
+                   *rescue* of the fast backends (see below)
+``"sqp-proxqp"``   ProxQP (proximal augmented Lagrangian), interpreted: the second rescue
 =================  ===========================================================================
 
 Defaults: residual tolerances 1e-8 (IPOPT's ``tol``; the closed loops must match IPOPT's to
@@ -19,20 +20,24 @@ Defaults: residual tolerances 1e-8 (IPOPT's ``tol``; the closed loops must match
 fails fast and falls back.  All handle nonlinear dynamics (the SQP linearises them at every
 iteration).
 
-**The rescue.**  Where the feasible set of a step has (almost) no interior (a state on the
+**The rescues.**  Where the feasible set of a step has (almost) no interior (a state on the
 edge of what the input bounds can still save: the double integrator braking at the box's
 wall, a unicycle against the arena's), the multipliers at the solution are not unique and
 grow without bound along the central path: interior-point methods (FATROP, IPOPT) stall there,
-IPOPT often until its iteration cap, and qrqp's active-set changes cycle.  A proximal
-augmented-Lagrangian QP solver (ProxQP) regularises the multipliers and converges on those
-problems; the SQP around it is the rescue every fast backend runs (from the same guess, before
-IPOPT) when its answers are rejected (:mod:`ocbf_gym.mpc.core`).  It stops either converged or
-because its step vanished (a stationary point of its QP model, where the absolute dual
-tolerance can be out of reach: with multipliers of 1e3 the cancellation in the Lagrangian's
-gradient alone is 1e-5); either way its point is accepted only by the MPC's own relative
-feasibility and KKT test (:mod:`ocbf_gym.mpc.check`), as every fast answer is.  ProxQP runs
-interpreted (CasADi generates no C code for it); options: ``eps_abs`` 1e-8, 200 ProxQP
-iterations per QP, 30 SQP iterations, the QPs' Hessians clipped to positive semidefinite.
+IPOPT often until its iteration cap, and qrqp's active-set changes cycle.  Two SQPs whose QP
+solvers cope are the rescues every fast backend runs, in turn, from the same guess and before
+IPOPT, when its answers are rejected (:mod:`ocbf_gym.mpc.core`): DAQP, a dual active-set
+method (cheap, and quick to give up on an infeasible QP), then ProxQP, a proximal
+augmented-Lagrangian method that regularises the multipliers (slower, and run only on a
+problem known to be feasible, ``Backend.feasible_only``: on an infeasible QP its inner
+iterations, which CasADi's interface does not cap, cost about 0.1 s).  Both get convex QPs
+(the Lagrangian of a curved barrier's row is indefinite; its Hessian is clipped, for DAQP to
+a margin of 1e-6 since it needs strict convexity).  Each stops either converged or because
+its step vanished (a stationary point of its QP model, where the absolute dual tolerance can
+be out of reach: with multipliers of 1e3 the cancellation in the Lagrangian's gradient alone
+is 1e-5); either way its point is accepted only by the MPC's own relative feasibility and
+KKT test (:mod:`ocbf_gym.mpc.check`), as every fast answer is.  Both run interpreted;
+options: 30 SQP iterations, ProxQP ``eps_abs`` 1e-8 with 200 iterations per QP.
 """
 
 from __future__ import annotations
@@ -45,7 +50,16 @@ import casadi as ca
 from . import sqp_source
 from .base import Backend, OCPStructure, merge_options
 
-__all__ = ["PROXQP", "QRQP", "QRQP_C", "RESCUE", "SQP_DEFAULTS", "SQP_STATIONARY", "TOL_DU_FLOOR"]
+__all__ = [
+    "DAQP",
+    "PROXQP",
+    "QRQP",
+    "QRQP_C",
+    "RESCUE",
+    "SQP_DEFAULTS",
+    "SQP_STATIONARY",
+    "TOL_DU_FLOOR",
+]
 
 _QUIET_SQP: dict[str, Any] = {
     "print_time": False,
@@ -71,8 +85,9 @@ TOL_DU_FLOOR = 1e-12
 #: because its step vanished (see the module docstring).
 SQP_STATIONARY = frozenset({"Solve_Succeeded", "Search_Direction_Becomes_Too_Small"})
 
-#: Name of the rescue backend (:data:`PROXQP`), the ``rescue`` of every fast backend.
-RESCUE = "sqp-proxqp"
+#: The rescue backends in the order they run (:data:`DAQP`, :data:`PROXQP`): the ``rescue`` of
+#: every fast backend.
+RESCUE = ("sqp-daqp", "sqp-proxqp")
 
 #: The rescue SQP's own options (over :data:`SQP_DEFAULTS`): more SQP iterations than the fast
 #: backends (it runs only where they failed), CasADi's default smallest step, and every QP
@@ -107,6 +122,11 @@ def _make_hpipm(nlp: dict, structure: OCPStructure, options: dict) -> ca.Functio
 def _make_qpoases(nlp: dict, structure: OCPStructure, options: dict) -> ca.Function:
     qp = {"printLevel": "none", "sparse": False, "error_on_fail": False}
     return ca.nlpsol("mpc_sqp", "sqpmethod", nlp, _sqp("qpoases", qp, options))
+
+
+def _make_daqp(nlp: dict, structure: OCPStructure, options: dict) -> ca.Function:
+    opts = merge_options({**RESCUE_DEFAULTS, "convexify_margin": 1e-6}, options)
+    return ca.nlpsol("mpc_sqp_daqp", "sqpmethod", nlp, _sqp("daqp", {"error_on_fail": False}, opts))
 
 
 def _make_proxqp(nlp: dict, structure: OCPStructure, options: dict) -> ca.Function:
@@ -170,6 +190,16 @@ QPOASES = Backend(
     quiet_build=True,
     rescue=RESCUE,
 )
+DAQP = Backend(
+    name="sqp-daqp",
+    description="sqpmethod + DAQP dual active-set QP, interpreted (the first rescue)",
+    make=_make_daqp,
+    sqp=True,
+    objective_scaling=True,
+    scale_options=scale_tolerances,
+    dual_warm_start=False,
+    converged=SQP_STATIONARY,
+)
 PROXQP = Backend(
     name="sqp-proxqp",
     description="sqpmethod + ProxQP proximal augmented-Lagrangian QP, interpreted (the rescue)",
@@ -179,4 +209,5 @@ PROXQP = Backend(
     scale_options=scale_tolerances,
     dual_warm_start=False,
     converged=SQP_STATIONARY,
+    feasible_only=True,
 )

@@ -13,14 +13,15 @@ solver failure: it returns an :class:`~ocbf_gym.mpc.solution.MPCSolution` with
    initial multipliers, ``Backend.dual_warm_start``);
 3. if still rejected and the backend names a ``crossover`` (FATROP: the generated SQP), that
    backend from the rejected answer and its active multipliers;
-4. if still rejected, the backend's *rescue* (``Backend.rescue``: the SQP with ProxQP, robust
-   where the feasible set has almost no interior, :mod:`~ocbf_gym.backends.sqp`) from the same
-   guess, when one of the rejected answers was feasible (the problem then is), its answer
-   accepted by the same test; if rejected too (or not tried), the reference backend (IPOPT)
-   from that guess (``MPCSolution.fallback_backend`` names which answered,
-   :attr:`MPC.n_backend_fallbacks`, :attr:`MPC.n_rescues`); after which the next 1, 2, 4, ...
-   (at most ``backoff_max``) solves go straight to the reference (failures come in runs, and
-   a failing fast attempt costs several reference solves);
+4. if still rejected, the backend's *rescues* in turn (``Backend.rescue``: the SQP with DAQP,
+   then, when one of the answers so far was feasible (the problem then is), the SQP with
+   ProxQP; robust where the feasible set has almost no interior,
+   :mod:`~ocbf_gym.backends.sqp`) from the same guess, each answer accepted by the same test;
+   if rejected too, the reference backend (IPOPT) from that guess
+   (``MPCSolution.fallback_backend`` names which answered, :attr:`MPC.n_backend_fallbacks`,
+   :attr:`MPC.n_rescues`); after an answer of IPOPT's the next 1, 2, 4, ... (at most
+   ``backoff_max``) solves skip the fast backend and go straight to the rescues and IPOPT
+   (failures come in runs, and a failing fast attempt is wasted time);
 5. with ``cold_retry``, a failed warm-started solve is repeated from the cold guess.
 
 The backoff is the memory of one closed loop (:class:`~ocbf_gym.mpc.backoff.Backoff`); loops
@@ -90,7 +91,8 @@ class MPC:
         n_solves: solves so far.
         n_backend_fallbacks: solves whose fast answer was rejected (the rescue's or IPOPT's
             answer used instead).
-        n_backend_skips: solves sent straight to IPOPT after a recent rejection (backoff).
+        n_backend_skips: solves that skipped the fast backend after a recent rejection
+            (backoff).
         n_rescues: solves the rescue answered.
         backend_impl: how the backend runs: ``"interpreted"``, ``"generated"`` (compiled C),
             ``"interpreted (...)"`` (a generated backend without its compiled code, and why),
@@ -177,10 +179,10 @@ class MPC:
         if fast is not None and backend.crossover is not None:  # with its own defaults
             own = self.settings.replace(solver_options=self.settings.reference_options())
             self._crossover = build_fast(tr, _backends.get(backend.crossover), own)
-        self._rescue_name = None
-        if fast is not None and self.settings.rescue and backend.rescue not in (None, backend.name):
-            self._rescue_name = backend.rescue
-        self._rescue: FastSolver | None = None  # built at its first use (most MPCs never need it)
+        self._rescue_names: tuple[str, ...] = ()
+        if fast is not None and self.settings.rescue:
+            self._rescue_names = tuple(n for n in backend.rescue if n != backend.name)
+        self._rescues: dict[str, FastSolver | None] = {}  # built at first use (rarely needed)
         # build IPOPT now when it is the backend, or when its options are given (a bad option
         # fails here, not at the first fallback)
         now = backend.reference or bool(self.settings.reference_options())
@@ -331,7 +333,7 @@ class MPC:
         if backoff.skip_left > 0:
             backoff.skip_left -= 1
             self.n_backend_skips += 1
-            sol = self._solve_reference(p, w0)
+            sol = self._solve_fallback(p, w0, feasible=False)
             return dataclasses.replace(sol, fallback_backend=sol.backend, primary_status=SKIPPED)
         t0 = time.perf_counter()
         buf, check, s = fast.buffer, fast.check, self.settings
@@ -367,7 +369,7 @@ class MPC:
             if ok:
                 buf, check, by = cross.buffer, cross.check, cross.name
         if not ok:
-            sol = self._solve_fallback(p, w0, rescue=feasible)
+            sol = self._solve_fallback(p, w0, feasible=feasible)
             self.n_backend_fallbacks += 1
             if sol.backend == _backends.REFERENCE_BACKEND:  # a rescued step costs no backoff
                 backoff.run = min(max(1, 2 * backoff.run), s.backoff_max)
@@ -386,45 +388,42 @@ class MPC:
             buf.x.copy(), p, status, True, iterations, elapsed, by, kkt, lam_out, check
         )
 
-    def _rescue_solver(self) -> FastSolver | None:
-        """The rescue's solver, built at the first call (None: no rescue, or it cannot take
-        the problem)."""
-        if self._rescue is None and self._rescue_name is not None:
+    def _rescue_solver(self, name: str) -> FastSolver | None:
+        """The rescue ``name``'s solver, built at its first use (None: it cannot take the
+        problem, warned once)."""
+        if name not in self._rescues:
             own = self.settings.replace(solver_options=self.settings.reference_options())
-            self._rescue = build_fast(self._tr, _backends.get(self._rescue_name), own)
-            if self._rescue is None:
-                self._rescue_name = None
-        return self._rescue
+            self._rescues[name] = build_fast(self._tr, _backends.get(name), own)
+        return self._rescues[name]
 
-    def _solve_fallback(self, p: np.ndarray, w0: np.ndarray, *, rescue: bool) -> MPCSolution:
-        """The answer once the fast backend's are rejected: with ``rescue`` (a fast answer was
-        feasible, so the problem is) the rescue's from ``w0`` (zero multipliers) if it passes
-        the fast backends' test, else the reference's.
-
-        Why only on a feasible problem: on an infeasible one every QP of the rescue is
-        infeasible, and ProxQP's inner iterations (which CasADi's interface does not cap) then
-        cost about 0.1 s per QP, while IPOPT reports infeasibility within milliseconds.
-        """
-        rescue = self._rescue_solver() if rescue else None
-        if rescue is None:
-            return self._solve_reference(p, w0)
-        t0 = time.perf_counter()
-        buf, check, s = rescue.buffer, rescue.check, self.settings
-        buf.x0[:] = w0
-        buf.p[:] = p
-        buf.lam_x0[:] = 0.0
-        buf.lam_g0[:] = 0.0
-        solver_ok, status, iterations = rescue.run(w0)
-        check.eval(buf.x, buf.p, buf.lam_x, buf.lam_g)
-        if not accepts(solver_ok, check, s.check_tol, s.kkt_tol):
-            return self._solve_reference(p, w0)
-        self.n_rescues += 1
-        lam = (buf.lam_x.copy(), buf.lam_g.copy())
-        elapsed = time.perf_counter() - t0
-        return self._solution(
-            buf.x.copy(), p, status, True, iterations, elapsed, rescue.name, float(check.kkt[0]),
-            lam, check,
-        )  # fmt: skip
+    def _solve_fallback(self, p: np.ndarray, w0: np.ndarray, *, feasible: bool) -> MPCSolution:
+        """The answer once the fast backend's are rejected (or skipped): the first rescue's
+        from ``w0`` (zero multipliers) that passes the fast backends' test, else the
+        reference's.  A ``feasible_only`` rescue runs only when ``feasible`` (a rejected
+        answer was feasible, so the problem is) or an earlier rescue's answer was."""
+        s = self.settings
+        for name in self._rescue_names:
+            rescue = self._rescue_solver(name)
+            if rescue is None or (_backends.get(name).feasible_only and not feasible):
+                continue
+            t0 = time.perf_counter()
+            buf, check = rescue.buffer, rescue.check
+            buf.x0[:] = w0
+            buf.p[:] = p
+            buf.lam_x0[:] = 0.0
+            buf.lam_g0[:] = 0.0
+            solver_ok, status, iterations = rescue.run(w0)
+            check.eval(buf.x, buf.p, buf.lam_x, buf.lam_g)
+            if accepts(solver_ok, check, s.check_tol, s.kkt_tol):
+                self.n_rescues += 1
+                lam = (buf.lam_x.copy(), buf.lam_g.copy())
+                elapsed = time.perf_counter() - t0
+                return self._solution(
+                    buf.x.copy(), p, status, True, iterations, elapsed, rescue.name,
+                    float(check.kkt[0]), lam, check,
+                )  # fmt: skip
+            feasible = feasible or float(check.viol[0]) <= s.check_tol
+        return self._solve_reference(p, w0)
 
     def _solve_reference(self, p: np.ndarray, w0: np.ndarray) -> MPCSolution:
         w, lam, status, ok, iterations, elapsed = self._reference.solve(p, w0)

@@ -59,11 +59,12 @@ class MPCSettings:
         kkt_tol: largest relative first-order optimality error a fast backend's answer may
             have (stationarity of the Lagrangian and complementarity).
         backoff_max: after a fast answer is rejected, the next 1, 2, 4, ... (at most this
-            many) solves go straight to the reference backend; 0 turns it off.
-        rescue: when the fast backend's answers are rejected, solve with its rescue
-            (``Backend.rescue``, ``"sqp-proxqp"``: robust where the feasible set has almost no
-            interior, :mod:`~ocbf_gym.backends.sqp`) before the reference; False: straight to
-            the reference.
+            many) solves skip the fast backend and go straight to the rescues and the reference
+            backend; 0 turns it off.
+        rescue: when the fast backend's answers are rejected, solve with its rescues
+            (``Backend.rescue``, ``"sqp-daqp"`` then ``"sqp-proxqp"``: robust where the
+            feasible set has almost no interior, :mod:`~ocbf_gym.backends.sqp`) before the
+            reference; False: straight to the reference.
         cold_retry: when a warm-started solve fails, solve once more from the cold-start
             guess and return the better of the two (the adaptive-cruise QPs use it: a warm
             start from a plan that became infeasible can leave IPOPT in its restoration phase).
