@@ -9,9 +9,10 @@ Three comparisons, each measured side by side in one process, the set-ups interl
    it IPOPT (the reference the fallback chain ends in) takes.  The actions are checked equal.
 2. **Swarm** (``unicycle_swarm_v0``, 6 agents, 300 steps, DCBF N = 8, uniform random
    proposals): the batched ``ParallelSafetyFilter`` against the per-agent loop as it was
-   before batching (the agents solved in turn, sharing one MPC's backoff) and the per-agent
-   loop with per-agent backoff (``batched=False``, the batched filter's reference for equal
-   actions).
+   before batching (the agents solved in turn, sharing one MPC's backoff), the same without
+   the fallback chain's rescues (``MPCSettings(rescue=False)``: the filter as it was before
+   both; the target compares with it), and the per-agent loop with per-agent backoff
+   (``batched=False``, the batched filter's reference for equal actions).
 3. **Training**: PPO (``MlpPolicy``, ``device="cpu"``, one torch thread, 4096 steps, seed 0)
    with 8 envs through ``VecSafetyFilter`` (GOCBF N = 8) against 8 unfiltered envs, and with
    one env through ``SafetyFilter`` (DCBF N = 1, and GOCBF N = 8) against one unfiltered env.
@@ -33,6 +34,7 @@ from _timing import REFERENCE_CLOCK, clock_reference
 
 import ocbf_gym  # noqa: F401  (registers the envs)
 from ocbf_gym import forms
+from ocbf_gym.mpc import MPCSettings
 from ocbf_gym.wrappers import ParallelSafetyFilter, SafetyFilter, VectorSafetyFilter
 
 ENV_ID = "ocbf_gym/DoubleIntegrator-v0"
@@ -126,18 +128,24 @@ def vector_env(rounds: int, steps: int, certified: bool) -> dict[str, dict[str, 
 def swarm(seeds: int) -> dict[str, dict[str, float]]:
     from ocbf_gym.envs import unicycle_swarm_v0
 
-    def make(batched):
+    def make(batched, rescue=True):
         return ParallelSafetyFilter(
             unicycle_swarm_v0.parallel_env(n_agents=6, max_episode_steps=300),
             form="dcbf",
             horizon=8,
             batched=batched,
+            settings=MPCSettings(rescue=rescue),
         )
 
-    setups = {"before batching": make(False), "per agent, in turn": make(False)}
-    setups["batched"] = make(True)
-    for c in setups["before batching"]._controllers.values():
-        c._backoff = c.mpc.backoff  # as before: the agents shared their MPC's backoff
+    setups = {
+        "before batching and rescues": make(False, rescue=False),
+        "before batching": make(False),
+        "per agent, in turn": make(False),
+        "batched": make(True),
+    }
+    for name in ("before batching and rescues", "before batching"):
+        for c in setups[name]._controllers.values():
+            c._backoff = c.mpc.backoff  # as before: the agents shared their MPC's backoff
     wall = dict.fromkeys(setups, 0.0)
     steps = dict.fromkeys(setups, 0)
     logs: dict[str, list] = {}
@@ -291,8 +299,8 @@ def main(argv: list[str] | None = None) -> int:
             ),
         )
         rep.target(
-            "swarm episode, before batching / batched",
-            res["before batching"]["s"] / res["batched"]["s"],
+            "swarm episode, before batching and the rescues / batched",
+            res["before batching and rescues"]["s"] / res["batched"]["s"],
             5.0,
         )
     if "training" not in args.skip:
