@@ -10,6 +10,7 @@ over solves IPOPT answered, with accepted, deterministic answers.
 
 from __future__ import annotations
 
+import casadi as ca
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -23,7 +24,7 @@ DI = "ocbf_gym/DoubleIntegrator-v0"
 RESCUE = backends.sqp.RESCUE
 
 pytestmark = pytest.mark.skipif(
-    not all(__import__("casadi").has_conic(q) for q in ("daqp", "proxqp")),
+    not all(ca.has_conic(q) for q in ("daqp", "proxqp")),
     reason="CasADi without DAQP or ProxQP",
 )
 

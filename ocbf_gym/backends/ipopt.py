@@ -1,7 +1,8 @@
 """``"ipopt"``: the reference backend, IPOPT through CasADi's ``nlpsol``.
 
-Every fast backend falls back to it when its answer is rejected.  Tolerance 1e-8 (the closed
-loops of the fast backends must match it to 1e-4), up to 500 iterations, silent.
+Every fast backend falls back to it when its answer, and its rescues' (if any), are
+rejected.  Tolerance 1e-8 (the closed loops of the fast backends must match it to 1e-4), up to
+500 iterations, silent.
 """
 
 from __future__ import annotations

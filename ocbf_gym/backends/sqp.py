@@ -91,7 +91,7 @@ RESCUE = ("sqp-daqp", "sqp-proxqp")
 
 #: The rescue SQP's own options (over :data:`SQP_DEFAULTS`): more SQP iterations than the fast
 #: backends (it runs only where they failed), CasADi's default smallest step, and every QP
-#: made convex (ProxQP solves convex QPs; the Lagrangian of a curved barrier's row is
+#: made convex (DAQP and ProxQP solve convex QPs; the Lagrangian of a curved barrier's row is
 #: indefinite, and without the clip the SQP takes other local minima than IPOPT).
 RESCUE_DEFAULTS: dict[str, Any] = {
     "max_iter": 30,
@@ -202,7 +202,7 @@ DAQP = Backend(
 )
 PROXQP = Backend(
     name="sqp-proxqp",
-    description="sqpmethod + ProxQP proximal augmented-Lagrangian QP, interpreted (the rescue)",
+    description="sqpmethod + ProxQP augmented-Lagrangian QP, interpreted (the second rescue)",
     make=_make_proxqp,
     sqp=True,
     objective_scaling=True,

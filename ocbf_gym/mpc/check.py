@@ -23,7 +23,7 @@ import numpy as np
 
 from .transcription import Transcription
 
-__all__ = ["CheckBuffer", "accepts", "check_function"]
+__all__ = ["CheckBuffer", "accepts", "check_function", "is_feasible"]
 
 
 def check_function(tr: Transcription) -> ca.Function:
@@ -105,3 +105,9 @@ def accepts(solver_ok: bool, check: CheckBuffer, check_tol: float, kkt_tol: floa
     """A fast backend's acceptance test of the point ``check`` was last evaluated at: the
     solver's flag, violation <= ``check_tol`` and KKT error <= ``kkt_tol`` (False for NaN)."""
     return bool(solver_ok) and float(check.viol[0]) <= check_tol and float(check.kkt[0]) <= kkt_tol
+
+
+def is_feasible(check: CheckBuffer, check_tol: float) -> bool:
+    """Whether the point ``check`` was last evaluated at satisfies every bound and row within
+    ``check_tol`` (False for NaN)."""
+    return float(check.viol[0]) <= check_tol

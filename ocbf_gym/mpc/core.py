@@ -51,7 +51,7 @@ from ..objectives import FilterObjective, Objective, StageTerm, TrackingObjectiv
 from ..spec import ControlSpec
 from .backoff import SKIPPED, Backoff
 from .batch import FastAttempt, SolveRequest
-from .check import CheckBuffer, accepts, check_function
+from .check import CheckBuffer, accepts, check_function, is_feasible
 from .settings import MPCSettings
 from .solution import MPCSolution, assemble, stage_blocks
 from .solvers import FastSolver, ReferenceSolver, build_fast
@@ -337,35 +337,23 @@ class MPC:
             return dataclasses.replace(sol, fallback_backend=sol.backend, primary_status=SKIPPED)
         t0 = time.perf_counter()
         buf, check, s = fast.buffer, fast.check, self.settings
-        buf.x0[:] = w0
-        buf.p[:] = p
-        if lam is None:
-            buf.lam_x0[:] = 0.0
-            buf.lam_g0[:] = 0.0
-        else:
-            buf.lam_x0[:] = lam[0]
-            buf.lam_g0[:] = lam[1]
         if attempt is None:
-            solver_ok, status, iterations = fast.run(w0)
-            check.eval(buf.x, buf.p, buf.lam_x, buf.lam_g)
+            solver_ok, status, iterations = fast.solve(w0, p, lam)
         else:  # the batch's answer, as if the fast solver had just run here
             t0 -= attempt.elapsed
+            buf.p[:] = p  # the retry and the crossover solve with the buffer's parameters
             solver_ok, status, iterations = attempt.load(buf, check)
         ok = accepts(solver_ok, check, s.check_tol, s.kkt_tol)
-        feasible = ok or float(check.viol[0]) <= s.check_tol  # (NaN: not feasible)
+        feasible = ok or is_feasible(check, s.check_tol)
         if not ok and lam is not None and fast.dual_warm_start:
-            buf.x0[:] = w0
-            buf.lam_x0[:] = 0.0
-            buf.lam_g0[:] = 0.0
-            solver_ok, status, iterations = fast.run(w0)
-            check.eval(buf.x, buf.p, buf.lam_x, buf.lam_g)
+            solver_ok, status, iterations = fast.solve(w0, p)
             ok = accepts(solver_ok, check, s.check_tol, s.kkt_tol)
-            feasible = feasible or float(check.viol[0]) <= s.check_tol
+            feasible = feasible or is_feasible(check, s.check_tol)
         by, cross = self.backend, self._crossover
         if not ok and cross is not None:
             solver_ok, status, iterations = cross.start_from(fast, s.check_tol)
             ok = accepts(solver_ok, cross.check, s.check_tol, s.kkt_tol)
-            feasible = feasible or float(cross.check.viol[0]) <= s.check_tol
+            feasible = feasible or is_feasible(cross.check, s.check_tol)
             if ok:
                 buf, check, by = cross.buffer, cross.check, cross.name
         if not ok:
@@ -408,12 +396,7 @@ class MPC:
                 continue
             t0 = time.perf_counter()
             buf, check = rescue.buffer, rescue.check
-            buf.x0[:] = w0
-            buf.p[:] = p
-            buf.lam_x0[:] = 0.0
-            buf.lam_g0[:] = 0.0
-            solver_ok, status, iterations = rescue.run(w0)
-            check.eval(buf.x, buf.p, buf.lam_x, buf.lam_g)
+            solver_ok, status, iterations = rescue.solve(w0, p)
             if accepts(solver_ok, check, s.check_tol, s.kkt_tol):
                 self.n_rescues += 1
                 lam = (buf.lam_x.copy(), buf.lam_g.copy())
@@ -422,7 +405,7 @@ class MPC:
                     buf.x.copy(), p, status, True, iterations, elapsed, rescue.name,
                     float(check.kkt[0]), lam, check,
                 )  # fmt: skip
-            feasible = feasible or float(check.viol[0]) <= s.check_tol
+            feasible = feasible or is_feasible(check, s.check_tol)
         return self._solve_reference(p, w0)
 
     def _solve_reference(self, p: np.ndarray, w0: np.ndarray) -> MPCSolution:

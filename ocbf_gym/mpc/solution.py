@@ -33,9 +33,10 @@ class MPCSolution:
         fallback: set by a controller when it did not apply ``u0`` (which fallback it used).
         applied: the input a controller actually applied (equal to ``u0`` without a fallback).
         extra: variables of the MPC's extra stage terms by term name, each (N, n_var).
-        fallback_backend: the reference backend ("ipopt") when the requested fast backend's
-            answer was rejected (solver failure or failed check) and this point is the
-            reference's; None otherwise.
+        fallback_backend: the backend that answered instead of the requested fast one (a
+            rescue, ``"sqp-daqp"`` or ``"sqp-proxqp"``, or the reference ``"ipopt"``) when
+            its answer was rejected (solver failure or failed check) or skipped (backoff);
+            None otherwise.
         primary_status: status of the rejected fast solve when ``fallback_backend`` is set.
         kkt_error: relative first-order optimality error of the fast backend's point
             (stationarity of the Lagrangian and complementarity), NaN when not computed.

@@ -49,6 +49,23 @@ class FastSolver:
     name: str = ""
     bounds: tuple = ()
 
+    def solve(self, w0: np.ndarray, p: np.ndarray, lam=None) -> tuple[bool, str, int]:
+        """Solve from the guess ``w0`` with parameters ``p`` and initial multipliers ``lam``
+        = (lam_x, lam_g) (None: zero), and check the answer: (solver_ok, status,
+        iterations), the point in ``buffer``, its check in ``check``."""
+        b = self.buffer
+        b.x0[:] = w0
+        b.p[:] = p
+        if lam is None:
+            b.lam_x0[:] = 0.0
+            b.lam_g0[:] = 0.0
+        else:
+            b.lam_x0[:] = lam[0]
+            b.lam_g0[:] = lam[1]
+        result = self.run(w0)
+        self.check.eval(b.x, b.p, b.lam_x, b.lam_g)
+        return result
+
     def start_from(self, src: FastSolver, tol: float) -> tuple[bool, str, int]:
         """Solve from ``src``'s last answer and check it (the crossover): its point, and its
         multipliers of the bounds and rows active at ``tol`` (:func:`active_multipliers`; an
