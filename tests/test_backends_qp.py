@@ -19,6 +19,7 @@ import pytest
 import ocbf_gym  # noqa: F401  (registers the envs)
 from ocbf_gym import MPCController, backends, forms
 from ocbf_gym.backends import auto, qp
+from ocbf_gym.backends.sqp import RESCUE
 from ocbf_gym.barriers import LinearBarrier
 from ocbf_gym.controllers import clf_cbf_qp as acc
 from ocbf_gym.mpc import MPC, REFERENCE_BACKEND, MPCSettings
@@ -240,9 +241,11 @@ def test_fatrop_skips_the_zero_multiplier_retry_and_pickles():
 
 
 def test_fatrop_crossover_finishes_what_fatrop_left_short():
-    """FATROP capped at 3 iterations cannot converge from a cold start; the crossover (the
-    generated SQP, from its answer and active multipliers) then answers, IPOPT's point to the
-    tests' 1e-4, and no solve goes to the reference."""
+    """FATROP capped at 3 iterations stops short of the check on the warm-started steps; the
+    crossover (the generated SQP, two iterations from its answer and active multipliers) then
+    answers, IPOPT's point to the tests' 1e-4, and no solve goes to the reference.  The cold
+    first step is not that close to converged: the crossover's two iterations do not finish
+    it, and a rescue does."""
     env = gym.make("ocbf_gym/UnicycleCrowd-v0", n_agents=10)
     spec = env.unwrapped.control_spec()
     form = forms.GOCBF(0.05, 1e4)
@@ -256,9 +259,10 @@ def test_fatrop_crossover_finishes_what_fatrop_left_short():
         inp = spec.decoder.decode(obs, 8)
         sol = mpc.solve(inp.x0, inp.x_ref, inp.barrier_params, warm_start=sol)
         sol_ref = ref.solve(inp.x0, inp.x_ref, inp.barrier_params, warm_start=sol_ref)
-        assert sol.success and sol.fallback_backend is None
+        assert sol.success and sol.fallback_backend != REFERENCE_BACKEND
         assert np.max(np.abs(sol.x - sol_ref.x)) <= 1e-4
         by.append(sol.backend)
         obs, *_ = env.step(sol.u0)
-    assert by[0] == "sqp-qrqp-c" and set(by) <= {"sqp-qrqp-c", "fatrop-c"}
-    assert mpc.n_backend_fallbacks == 0
+    assert by[0] in RESCUE
+    assert by[1] == "sqp-qrqp-c" and set(by[1:]) <= {"sqp-qrqp-c", "fatrop-c"}
+    assert mpc.n_backend_fallbacks == mpc.n_rescues == 1

@@ -110,6 +110,8 @@ class Backend:
             ``nlpsol``-shaped function does not; its return code then decides success).
         dual_warm_start: the solver uses the initial multipliers it is given.
         crossover: name of the fast backend to continue from a rejected answer (None: none).
+        crossover_options: that backend's options as a crossover (over its defaults), as
+            (name, value) pairs.
         rescue: names of the backends that solve the problem from the guess, in turn, after
             the fast chain's answers were rejected, before the reference (empty: none).
         feasible_only: as a rescue, run only when a rejected answer was feasible (a solver
@@ -134,6 +136,7 @@ class Backend:
     stats: bool = True
     dual_warm_start: bool = True
     crossover: str | None = None
+    crossover_options: tuple[tuple[str, Any], ...] = ()
     rescue: tuple[str, ...] = ()
     converged: frozenset[str] = IPOPT_OK
     feasible_only: bool = False

@@ -22,7 +22,11 @@ its iteration cap.  FATROP starts its multipliers itself (it ignores the initial
 **Crossover.**  Where FATROP stalls a little short of the MPC's KKT test (the inertia
 correction again), the generated SQP continues from its answer and the multipliers of its
 active bounds and rows (``Backend.crossover``): at a point that close, with the active set
-known, the SQP's Newton steps converge in one or two QPs, where IPOPT would start over.
+known, the SQP's Newton steps converge in one or two QPs, where IPOPT would start over.  So
+the crossover gets two SQP iterations (:data:`CROSSOVER_OPTIONS`): on the crowd (Table 1) it
+answers as often with two as with ten, while on a safety filter's edge-of-viability steps,
+where FATROP's answer is not that close, ten iterations of qrqp cycling among active sets cost
+more (6-9 ms) than the rescue that follows (the SQP with DAQP, ~1.4 ms, :mod:`.sqp`).
 """
 
 from __future__ import annotations
@@ -34,8 +38,10 @@ import casadi as ca
 from .base import Backend, OCPStructure, merge_options
 from .sqp import RESCUE
 
-__all__ = ["BACKEND", "BACKEND_C", "FATROP_DEFAULTS"]
+__all__ = ["BACKEND", "BACKEND_C", "CROSSOVER_OPTIONS", "FATROP_DEFAULTS"]
 
+#: The crossover's options (over the generated SQP's defaults): two SQP iterations.
+CROSSOVER_OPTIONS = (("max_iter", 2),)
 #: FATROP's own options (the ``"fatrop"`` dict of CasADi's interface).
 FATROP_DEFAULTS = {"print_level": 0, "max_iter": 30, "tol": 1e-8, "mu_init": 1e-2}
 
@@ -68,6 +74,7 @@ BACKEND = Backend(
     objective_scaling=True,
     dual_warm_start=False,
     crossover="sqp-qrqp",
+    crossover_options=CROSSOVER_OPTIONS,
     rescue=RESCUE,
 )
 BACKEND_C = Backend(
@@ -79,5 +86,6 @@ BACKEND_C = Backend(
     compile_flags=COMPILE_FLAGS,
     dual_warm_start=False,
     crossover="sqp-qrqp-c",
+    crossover_options=CROSSOVER_OPTIONS,
     rescue=RESCUE,
 )

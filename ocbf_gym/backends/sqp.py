@@ -32,7 +32,7 @@ augmented-Lagrangian method that regularises the multipliers (slower, and run on
 problem known to be feasible, ``Backend.feasible_only``: on an infeasible QP its inner
 iterations, which CasADi's interface does not cap, cost about 0.1 s).  Both get convex QPs
 (the Lagrangian of a curved barrier's row is indefinite; its Hessian is clipped, for DAQP to
-a margin of 1e-6 since it needs strict convexity).  Each stops either converged or because
+a margin of :data:`DAQP_MARGIN` since it needs strict convexity).  Each stops either converged or because
 its step vanished (a stationary point of its QP model, where the absolute dual tolerance can
 be out of reach: with multipliers of 1e3 the cancellation in the Lagrangian's gradient alone
 is 1e-5); either way its point is accepted only by the MPC's own relative feasibility and
@@ -93,6 +93,14 @@ RESCUE = ("sqp-daqp", "sqp-proxqp")
 #: backends (it runs only where they failed), CasADi's default smallest step, and every QP
 #: made convex (DAQP and ProxQP solve convex QPs; the Lagrangian of a curved barrier's row is
 #: indefinite, and without the clip the SQP takes other local minima than IPOPT).
+#: The smallest eigenvalue the SQP with DAQP leaves in its clipped Hessian.  DAQP solves the dual
+#: of each QP, whose conditioning is the Hessian's: with 1e-6 half of its rescues on the
+#: certified DI filter stalled (28 of 64 accepted), with 1e-3 and above the clipped directions
+#: slow the SQP to its iteration cap (14 of 64); 1e-4 took 64 of 64 there and the most on the
+#: swarm (263 of 341, 255 with 1e-6): ``benchmarks/rescue.py``.  The point it converges to is
+#: still checked against the exact Hessian's KKT conditions, so the margin shapes the steps only.
+DAQP_MARGIN = 1e-4
+
 RESCUE_DEFAULTS: dict[str, Any] = {
     "max_iter": 30,
     "min_step_size": 1e-10,
@@ -125,7 +133,7 @@ def _make_qpoases(nlp: dict, structure: OCPStructure, options: dict) -> ca.Funct
 
 
 def _make_daqp(nlp: dict, structure: OCPStructure, options: dict) -> ca.Function:
-    opts = merge_options({**RESCUE_DEFAULTS, "convexify_margin": 1e-6}, options)
+    opts = merge_options({**RESCUE_DEFAULTS, "convexify_margin": DAQP_MARGIN}, options)
     return ca.nlpsol("mpc_sqp_daqp", "sqpmethod", nlp, _sqp("daqp", {"error_on_fail": False}, opts))
 
 
