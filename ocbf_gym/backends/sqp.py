@@ -31,13 +31,14 @@ method (cheap, and quick to give up on an infeasible QP), then ProxQP, a proxima
 augmented-Lagrangian method that regularises the multipliers (slower, and run only on a
 problem known to be feasible, ``Backend.feasible_only``: on an infeasible QP its inner
 iterations, which CasADi's interface does not cap, cost about 0.1 s).  Both get convex QPs
-(the Lagrangian of a curved barrier's row is indefinite; its Hessian is clipped, for DAQP to
-a margin of :data:`DAQP_MARGIN` since it needs strict convexity).  Each stops either converged or because
-its step vanished (a stationary point of its QP model, where the absolute dual tolerance can
-be out of reach: with multipliers of 1e3 the cancellation in the Lagrangian's gradient alone
-is 1e-5); either way its point is accepted only by the MPC's own relative feasibility and
-KKT test (:mod:`ocbf_gym.mpc.check`), as every fast answer is.  Both run interpreted;
-options: 30 SQP iterations, ProxQP ``eps_abs`` 1e-8 with 200 iterations per QP.
+(the Lagrangian of a curved barrier's row is indefinite; its Hessian is clipped, for DAQP
+to a margin of :data:`DAQP_MARGIN` since it needs strict convexity).  Each stops either
+converged or because its step vanished (a stationary point of its QP model, where the
+absolute dual tolerance can be out of reach: with multipliers of 1e3 the cancellation in the
+Lagrangian's gradient alone is 1e-5); either way its point is accepted only by the MPC's own
+relative feasibility and KKT test (:mod:`ocbf_gym.mpc.check`), as every fast answer is.
+Both run interpreted; options: 30 SQP iterations, ProxQP ``eps_abs`` 1e-8 with 200 iterations
+per QP.
 """
 
 from __future__ import annotations

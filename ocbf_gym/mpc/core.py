@@ -177,9 +177,8 @@ class MPC:
         self._fast: FastSolver | None = fast
         self._crossover = None
         if fast is not None and backend.crossover is not None:  # with its own defaults
-            own = self.settings.replace(
-                solver_options={**self.settings.reference_options(), **dict(backend.crossover_options)}
-            )
+            options = {**self.settings.reference_options(), **dict(backend.crossover_options)}
+            own = self.settings.replace(solver_options=options)
             self._crossover = build_fast(tr, _backends.get(backend.crossover), own)
         self._rescue_names: tuple[str, ...] = ()
         if fast is not None and self.settings.rescue:
