@@ -122,7 +122,9 @@ class CertifiedSolver:
         m = self.mode if mode is None else mode
         guess = self._guess(m, x0, bp)
         extend = self._backup(m) if isinstance(guess, MPCSolution) else None
-        return self.mpcs[m].prepare(x0, u_ref, bp, warm_start=guess, extend=extend)
+        return self.mpcs[m].prepare(
+            x0, u_ref, bp, warm_start=guess, extend=extend, backoff=self.backoffs[m]
+        )
 
     def solve(
         self,

@@ -366,7 +366,9 @@ class SafetyFilterController:
             mpc, backoff = cert.mpc, cert.backoffs[cert.mode]
         else:
             w0 = self._memory.warm_start(self.mpc) if self.warm_start else None
-            request = self.mpc.prepare(inputs.x0, u_clip, inputs.barrier_params, warm_start=w0)
+            request = self.mpc.prepare(
+                inputs.x0, u_clip, inputs.barrier_params, warm_start=w0, backoff=self._backoff
+            )
             mpc, backoff = self.mpc, self._backoff
         return PendingFilter(obs, u_ref, u_clip, inputs, mpc, request, backoff)
 

@@ -20,6 +20,7 @@ The solver backends themselves are :mod:`ocbf_gym.backends`.
 from __future__ import annotations
 
 from ..backends import DEFAULT_BACKEND, REFERENCE_BACKEND, REGISTRY
+from .backoff import DUAL_RUNS
 from .core import MAX_HORIZON, MPC, SKIPPED
 from .settings import MPCSettings
 from .solution import MPCSolution
@@ -33,6 +34,7 @@ __all__ = [
     "BACKENDS",
     "BACKOFF_MAX",
     "DEFAULT_BACKEND",
+    "DUAL_RUNS",
     "MAX_HORIZON",
     "MPC",
     "REFERENCE_BACKEND",

@@ -1,13 +1,31 @@
 """The backoff of a closed loop: after a rejected fast answer, a run of solves goes straight to
 the reference.  Failures come in runs (a hard stretch of the closed loop), and a failing fast
 attempt costs several reference solves, so the next 1, 2, 4, ... (at most ``backoff_max``)
-solves skip the fast backend; an accepted fast answer ends the run."""
+solves skip the fast backend; an accepted fast answer ends the run.
+
+The same memory, for the multipliers: after a fast attempt warm-started from the shifted
+multipliers is rejected and its retry from zero multipliers accepted (the shifted multipliers
+misled the solver), the next 8, 16, 32 and then 64 (:data:`DUAL_RUNS`) solves start from
+zero multipliers, the run doubling with every such event of the episode.  Why: a misled SQP
+spends its whole iteration budget (on the double-integrator filter ~40 times a converging
+solve) before the retry answers, while the shifted multipliers save at most about half of a
+converging solve (a tracking policy, whose problem changes little from step to step: 2.6x
+faster solves).  So they pay only where fewer than about one warm start in 70 misleads, and
+a run of 8 solves without them costs less than the next misled attempt would; where the
+problem changes much between steps (a safety filter under random proposals: one warm start in
+ten misleads), the loop soon starts almost every solve from zero multipliers.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 
-__all__ = ["SKIPPED", "Backoff"]
+__all__ = ["DUAL_RUNS", "SKIPPED", "Backoff"]
+
+#: The shortest and the longest run of solves started from zero multipliers after a
+#: misleading warm start (~70 warm starts must succeed per misleading one for the multipliers
+#: to pay, see above).
+DUAL_RUNS = (8, 64)
 
 #: ``MPCSolution.primary_status`` of a solve that skipped the fast backend (``backoff_max``).
 SKIPPED = "skipped (fast backend rejected on a recent solve)"
@@ -21,12 +39,25 @@ class Backoff:
         run: solves to skip after the next rejection (doubles, at most ``backoff_max``; 0
             after an accepted fast answer).
         skip_left: solves still to send straight to the reference.
+        dual_run: solves to start from zero multipliers after the next misleading warm start
+            (doubles with each, within :data:`DUAL_RUNS`; 0 at an episode start).
+        dual_left: solves still to start from zero multipliers.
     """
 
     run: int = 0
     skip_left: int = 0
+    dual_run: int = 0
+    dual_left: int = 0
 
     def reset(self) -> None:
         """Forget the recent rejections (at an episode start)."""
         self.run = 0
         self.skip_left = 0
+        self.dual_run = 0
+        self.dual_left = 0
+
+    def misled(self) -> None:
+        """A warm start's multipliers misled the fast solver: start the next run of solves
+        from zero multipliers."""
+        self.dual_run = min(max(DUAL_RUNS[0], 2 * self.dual_run), DUAL_RUNS[1])
+        self.dual_left = self.dual_run

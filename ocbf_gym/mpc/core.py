@@ -10,7 +10,9 @@ solver failure: it returns an :class:`~ocbf_gym.mpc.solution.MPCSolution` with
 1. the fast solver from the warm start (the last plan shifted, with its shifted multipliers);
 2. if rejected (:func:`~ocbf_gym.mpc.check.accepts`) and it had multipliers, once more from
    zero multipliers (the shifted ones can mislead an SQP; skipped for a backend that ignores
-   initial multipliers, ``Backend.dual_warm_start``);
+   initial multipliers, ``Backend.dual_warm_start``); if that is accepted, the next 8, 16,
+   32, 64 solves of the loop (doubling with each such event of the episode) start from zero
+   multipliers (:mod:`~ocbf_gym.mpc.backoff`);
 3. if still rejected and the backend names a ``crossover`` (FATROP: the generated SQP), that
    backend from the rejected answer and its active multipliers;
 4. if still rejected, the backend's *rescues* in turn (``Backend.rescue``: the SQP with DAQP,
@@ -276,9 +278,8 @@ class MPC:
         Raises:
             ValueError: if an input has the wrong shape or is not finite.
         """
-        return self.finish(
-            self.prepare(x0, reference, barrier_params, warm_start=warm_start, extend=extend)
-        )
+        request = self.prepare(x0, reference, barrier_params, warm_start=warm_start, extend=extend)
+        return self.finish(request)
 
     def prepare(
         self,
@@ -288,14 +289,21 @@ class MPC:
         *,
         warm_start: MPCSolution | np.ndarray | None = None,
         extend=None,
+        backoff: Backoff | None = None,
     ) -> SolveRequest:
-        """The numeric inputs of a solve (arguments as :meth:`solve`), for :meth:`finish`.
+        """The numeric inputs of a solve (arguments as :meth:`solve`), for :meth:`finish`;
+        ``backoff``: the calling loop's (default the MPC's own, :attr:`backoff`), whose run
+        of misleading warm starts may drop the shifted multipliers (:mod:`.backoff`).
 
         Raises:
             ValueError: if an input has the wrong shape or is not finite.
         """
         p = self._tr.param_vector(x0, reference, barrier_params)
         w0, lam = self._warm.guess(p, warm_start, extend)
+        backoff = self.backoff if backoff is None else backoff
+        if lam is not None and backoff.dual_left > 0 and backoff.skip_left <= 0:
+            backoff.dual_left -= 1
+            lam = None
         return SolveRequest(p, w0, lam, warm_start is not None)
 
     def finish(
@@ -350,6 +358,8 @@ class MPC:
             solver_ok, status, iterations = fast.solve(w0, p)
             ok = accepts(solver_ok, check, s.check_tol, s.kkt_tol)
             feasible = feasible or is_feasible(check, s.check_tol)
+            if ok:  # the shifted multipliers misled the solver
+                backoff.misled()
         by, cross = self.backend, self._crossover
         if not ok and cross is not None:
             solver_ok, status, iterations = cross.start_from(fast, s.check_tol)
