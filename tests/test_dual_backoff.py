@@ -1,7 +1,7 @@
 """The backoff of the multipliers: after a warm start's shifted multipliers mislead the fast
 solver (rejected, while the retry from zero multipliers is accepted), the loop's next 8, 16,
-32, 64 solves start from zero multipliers; an episode start forgets it; batched and per-env
-filters still apply the same actions.
+32, 64 solves start from zero multipliers, until one of them is rejected too; an episode start
+forgets it; batched and per-env filters still apply the same actions.
 """
 
 from __future__ import annotations
@@ -59,6 +59,19 @@ def test_misleading_multipliers_start_a_run_without_them():
     assert calls[DUAL_RUNS[0] :] == [True, False]
     assert mpc.backoff.dual_run == 2 * DUAL_RUNS[0]
     mpc.reset()  # an episode start forgets it
+    assert (mpc.backoff.dual_run, mpc.backoff.dual_left) == (0, 0)
+
+
+def test_a_rejected_start_from_zero_multipliers_ends_the_run():
+    mpc, args = _problem()
+    sol = mpc.solve(*args)
+    calls = _mislead(mpc.fast_solver)
+    sol = mpc.solve(*args, warm_start=sol)
+    assert mpc.backoff.dual_left == DUAL_RUNS[0]
+    solve = mpc.fast_solver.solve
+    mpc.fast_solver.solve = lambda w0, p, lam=None: (solve(w0, p, lam)[0] and False, "x", -1)
+    calls.clear()
+    mpc.solve(*args, warm_start=sol)  # from zero multipliers (the run), rejected: it ends
     assert (mpc.backoff.dual_run, mpc.backoff.dual_left) == (0, 0)
 
 
