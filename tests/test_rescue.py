@@ -17,7 +17,7 @@ import pytest
 
 import ocbf_gym  # noqa: F401  (registers the envs)
 from ocbf_gym import backends, forms
-from ocbf_gym.mpc import INFEASIBLE_RUN, MPC, REFERENCE_BACKEND, MPCSettings
+from ocbf_gym.mpc import MPC, REFERENCE_BACKEND, MPCSettings
 from ocbf_gym.wrappers import SafetyFilter
 
 DI = "ocbf_gym/DoubleIntegrator-v0"
@@ -142,9 +142,7 @@ def test_the_rescue_takes_over_the_degenerate_steps_of_the_certified_filter():
 
 def _swarm_backends(rescue: bool) -> list[str]:
     """The backend of every agent's solution over 100 filtered swarm steps (6 agents, DCBF
-    N = 8, uniform random proposals, which drive agents against the arena's bound).  A
-    rescue's answer is accepted, or a step of a run of infeasible ones (the reference not
-    asked, :mod:`ocbf_gym.mpc.backoff`)."""
+    N = 8, uniform random proposals, which drive agents against the arena's bound)."""
     from ocbf_gym.envs import unicycle_swarm_v0
     from ocbf_gym.wrappers import ParallelSafetyFilter
 
@@ -166,10 +164,8 @@ def _swarm_backends(rescue: bool) -> list[str]:
             if "safety" in info:
                 sol = penv._controllers[a].last_result.solution
                 used.append(sol.backend)
-                if sol.backend in RESCUE and not sol.success:  # no reference: see below
-                    assert INFEASIBLE_RUN in sol.status, sol.status
-                elif sol.backend in RESCUE:
-                    assert sol.kkt_error <= 1e-6, sol.status
+                if sol.backend in RESCUE:
+                    assert sol.success and sol.kkt_error <= 1e-6, sol.status
     return used
 
 

@@ -20,7 +20,7 @@ The solver backends themselves are :mod:`ocbf_gym.backends`.
 from __future__ import annotations
 
 from ..backends import DEFAULT_BACKEND, REFERENCE_BACKEND, REGISTRY
-from .backoff import DUAL_RUNS, INFEASIBLE_RUN
+from .backoff import DUAL_RUNS
 from .core import MAX_HORIZON, MPC, SKIPPED
 from .settings import MPCSettings
 from .solution import MPCSolution
@@ -35,7 +35,6 @@ __all__ = [
     "BACKOFF_MAX",
     "DEFAULT_BACKEND",
     "DUAL_RUNS",
-    "INFEASIBLE_RUN",
     "MAX_HORIZON",
     "MPC",
     "REFERENCE_BACKEND",

@@ -23,9 +23,7 @@ solver failure: it returns an :class:`~ocbf_gym.mpc.solution.MPCSolution` with
    (``MPCSolution.fallback_backend`` names which answered, :attr:`MPC.n_backend_fallbacks`,
    :attr:`MPC.n_rescues`); after an answer of IPOPT's the next 1, 2, 4, ... (at most
    ``backoff_max``) solves skip the fast backend and go straight to the rescues and IPOPT
-   (failures come in runs, and a failing fast attempt is wasted time); after IPOPT failed
-   where no answer was feasible, the next 1, 2, 4, ... (at most ``backoff_max``) steps whose
-   answers are all infeasible fail without it (``INFEASIBLE_RUN`` in their status);
+   (failures come in runs, and a failing fast attempt is wasted time);
 5. with ``cold_retry``, a failed warm-started solve is repeated from the cold guess.
 
 The backoff is the memory of one closed loop (:class:`~ocbf_gym.mpc.backoff.Backoff`); loops
@@ -53,7 +51,7 @@ from ..certificates import TerminalIngredient
 from ..forms import CBFForm
 from ..objectives import FilterObjective, Objective, StageTerm, TrackingObjective
 from ..spec import ControlSpec
-from .backoff import INFEASIBLE_RUN, SKIPPED, Backoff
+from .backoff import SKIPPED, Backoff
 from .batch import FastAttempt, SolveRequest
 from .check import CheckBuffer, accepts, check_function, is_feasible
 from .settings import MPCSettings
@@ -344,7 +342,7 @@ class MPC:
         if backoff.skip_left > 0:
             backoff.skip_left -= 1
             self.n_backend_skips += 1
-            sol = self._solve_fallback(p, w0, backoff, feasible=False)
+            sol = self._solve_fallback(p, w0, feasible=False)
             return dataclasses.replace(sol, fallback_backend=sol.backend, primary_status=SKIPPED)
         t0 = time.perf_counter()
         buf, check, s = fast.buffer, fast.check, self.settings
@@ -372,7 +370,7 @@ class MPC:
             if ok:
                 buf, check, by = cross.buffer, cross.check, cross.name
         if not ok:
-            sol = self._solve_fallback(p, w0, backoff, feasible=feasible)
+            sol = self._solve_fallback(p, w0, feasible=feasible)
             self.n_backend_fallbacks += 1
             if sol.backend == _backends.REFERENCE_BACKEND:  # a rescued step costs no backoff
                 backoff.run = min(max(1, 2 * backoff.run), s.backoff_max)
@@ -384,8 +382,6 @@ class MPC:
                 primary_status=status,
             )
         backoff.run = 0
-        if backoff.infeasible_run:
-            backoff.feasible()
         elapsed = time.perf_counter() - t0
         lam_out = (buf.lam_x.copy(), buf.lam_g.copy())
         kkt = float(check.kkt[0])
@@ -401,17 +397,12 @@ class MPC:
             self._rescues[name] = build_fast(self._tr, _backends.get(name), own)
         return self._rescues[name]
 
-    def _solve_fallback(
-        self, p: np.ndarray, w0: np.ndarray, backoff: Backoff, *, feasible: bool
-    ) -> MPCSolution:
+    def _solve_fallback(self, p: np.ndarray, w0: np.ndarray, *, feasible: bool) -> MPCSolution:
         """The answer once the fast backend's are rejected (or skipped): the first rescue's
         from ``w0`` (zero multipliers) that passes the fast backends' test, else the
         reference's.  A ``feasible_only`` rescue runs only when ``feasible`` (a rejected
-        answer was feasible, so the problem is) or an earlier rescue's answer was.  In a run
-        of infeasible steps (``backoff``, :mod:`.backoff`) a step whose answers are all
-        infeasible fails with the last rescue's answer instead of the reference's."""
+        answer was feasible, so the problem is) or an earlier rescue's answer was."""
         s = self.settings
-        last = None
         for name in self._rescue_names:
             rescue = self._rescue_solver(name)
             if rescue is None or (_backends.get(name).feasible_only and not feasible):
@@ -421,7 +412,6 @@ class MPC:
             solver_ok, status, iterations = rescue.solve(w0, p)
             if accepts(solver_ok, check, s.check_tol, s.kkt_tol):
                 self.n_rescues += 1
-                backoff.feasible()
                 lam = (buf.lam_x.copy(), buf.lam_g.copy())
                 elapsed = time.perf_counter() - t0
                 return self._solution(
@@ -429,22 +419,7 @@ class MPC:
                     float(check.kkt[0]), lam, check,
                 )  # fmt: skip
             feasible = feasible or is_feasible(check, s.check_tol)
-            last = (rescue, status, iterations, time.perf_counter() - t0)
-        if last is not None and not feasible and backoff.infeasible_left > 0:
-            backoff.infeasible_left -= 1  # a run of infeasible steps: not the reference
-            rescue, status, iterations, elapsed = last
-            buf = rescue.buffer
-            lam = (buf.lam_x.copy(), buf.lam_g.copy())
-            return self._solution(
-                buf.x.copy(), p, f"{status}; {INFEASIBLE_RUN}", False, iterations, elapsed,
-                rescue.name, float(rescue.check.kkt[0]), lam, rescue.check,
-            )  # fmt: skip
-        sol = self._solve_reference(p, w0)
-        if sol.success:
-            backoff.feasible()
-        elif not feasible:
-            backoff.infeasible(s.backoff_max)
-        return sol
+        return self._solve_reference(p, w0)
 
     def _solve_reference(self, p: np.ndarray, w0: np.ndarray) -> MPCSolution:
         w, lam, status, ok, iterations, elapsed = self._reference.solve(p, w0)
