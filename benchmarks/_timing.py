@@ -154,10 +154,10 @@ def clock_reference() -> None:
     if getattr(inner, "clocked", False):
         return
 
-    def clocked(self, p, w0):
+    def clocked(self, p, w0, **kwargs):
         t0 = time.perf_counter()
         try:
-            return inner(self, p, w0)
+            return inner(self, p, w0, **kwargs)
         finally:
             acc = REFERENCE_CLOCK.setdefault(id(self), [0, 0.0])
             acc[0] += 1

@@ -23,7 +23,9 @@ solver failure: it returns an :class:`~ocbf_gym.mpc.solution.MPCSolution` with
    (``MPCSolution.fallback_backend`` names which answered, :attr:`MPC.n_backend_fallbacks`,
    :attr:`MPC.n_rescues`); after an answer of IPOPT's the next 1, 2, 4, ... (at most
    ``backoff_max``) solves skip the fast backend and go straight to the rescues and IPOPT
-   (failures come in runs, and a failing fast attempt is wasted time);
+   (failures come in runs, and a failing fast attempt is wasted time); where every answer
+   tried was infeasible, IPOPT runs with its heuristic for a likely infeasible problem
+   (:data:`~ocbf_gym.mpc.solvers.EXPECT_INFEASIBLE`);
 5. with ``cold_retry``, a failed warm-started solve is repeated from the cold guess.
 
 The backoff is the memory of one closed loop (:class:`~ocbf_gym.mpc.backoff.Backoff`); loops
@@ -342,7 +344,7 @@ class MPC:
         if backoff.skip_left > 0:
             backoff.skip_left -= 1
             self.n_backend_skips += 1
-            sol = self._solve_fallback(p, w0, feasible=False)
+            sol = self._solve_fallback(p, w0, feasible=False, tried=False)
             return dataclasses.replace(sol, fallback_backend=sol.backend, primary_status=SKIPPED)
         t0 = time.perf_counter()
         buf, check, s = fast.buffer, fast.check, self.settings
@@ -397,11 +399,15 @@ class MPC:
             self._rescues[name] = build_fast(self._tr, _backends.get(name), own)
         return self._rescues[name]
 
-    def _solve_fallback(self, p: np.ndarray, w0: np.ndarray, *, feasible: bool) -> MPCSolution:
-        """The answer once the fast backend's are rejected (or skipped): the first rescue's
-        from ``w0`` (zero multipliers) that passes the fast backends' test, else the
+    def _solve_fallback(
+        self, p: np.ndarray, w0: np.ndarray, *, feasible: bool, tried: bool = True
+    ) -> MPCSolution:
+        """The answer once the fast backend's are rejected (``tried``) or skipped: the first
+        rescue's from ``w0`` (zero multipliers) that passes the fast backends' test, else the
         reference's.  A ``feasible_only`` rescue runs only when ``feasible`` (a rejected
-        answer was feasible, so the problem is) or an earlier rescue's answer was."""
+        answer was feasible, so the problem is) or an earlier rescue's answer was; where
+        answers were tried and none was feasible, IPOPT expects an infeasible problem
+        (:data:`~ocbf_gym.mpc.solvers.EXPECT_INFEASIBLE`)."""
         s = self.settings
         for name in self._rescue_names:
             rescue = self._rescue_solver(name)
@@ -419,10 +425,15 @@ class MPC:
                     float(check.kkt[0]), lam, check,
                 )  # fmt: skip
             feasible = feasible or is_feasible(check, s.check_tol)
-        return self._solve_reference(p, w0)
+            tried = True
+        return self._solve_reference(p, w0, expect_infeasible=tried and not feasible)
 
-    def _solve_reference(self, p: np.ndarray, w0: np.ndarray) -> MPCSolution:
-        w, lam, status, ok, iterations, elapsed = self._reference.solve(p, w0)
+    def _solve_reference(
+        self, p: np.ndarray, w0: np.ndarray, *, expect_infeasible: bool = False
+    ) -> MPCSolution:
+        w, lam, status, ok, iterations, elapsed = self._reference.solve(
+            p, w0, expect_infeasible=expect_infeasible
+        )
         self._check.eval(w, p, None, None)
         ref = _backends.REFERENCE_BACKEND
         return self._solution(w, p, status, ok, iterations, elapsed, ref, float("nan"), lam)

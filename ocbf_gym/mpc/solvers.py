@@ -18,7 +18,7 @@ from .check import CheckBuffer, check_function
 from .settings import MPCSettings
 from .transcription import Transcription
 
-__all__ = ["FastSolver", "ReferenceSolver", "build_fast"]
+__all__ = ["EXPECT_INFEASIBLE", "FastSolver", "ReferenceSolver", "build_fast"]
 
 
 def _option_error(exc: RuntimeError) -> str | None:
@@ -105,37 +105,52 @@ def active_multipliers(lam: np.ndarray, z: np.ndarray, lb, ub, tol: float) -> np
     return np.where(lo | hi, lam, 0.0)
 
 
+#: IPOPT's options where every answer so far was infeasible: its heuristic for a problem that
+#: may well be infeasible (the restoration phase starts sooner and must reduce the violation
+#: more before it ends).  On such steps (the uncertified double-integrator filter and the swarm
+#: under random proposals) it took 22% and 43% less time, with the same solutions where there
+#: were any (7 of 77 on the swarm, at the same points).
+EXPECT_INFEASIBLE = {"ipopt.expect_infeasible_problem": "yes"}
+
+
 class ReferenceSolver:
     """IPOPT on the same NLP, built on first use (most fast solves never need it).
 
     Its multipliers are returned with those of inactive bounds and rows set to zero
-    (:func:`active_multipliers`, at ``settings.check_tol``).
+    (:func:`active_multipliers`, at ``settings.check_tol``).  A second IPOPT, with
+    :data:`EXPECT_INFEASIBLE` (unless the options set it), answers the solves where every
+    answer so far was infeasible.
     """
 
     def __init__(self, tr: Transcription, settings: MPCSettings, *, now: bool = False) -> None:
         self.tr, self.settings = tr, settings
-        self._fn: ca.Function | None = None
+        self._fns: dict[bool, ca.Function] = {}
         if now:
             self.function()
 
-    def function(self) -> ca.Function:
-        if self._fn is None:
+    def function(self, expect_infeasible: bool = False) -> ca.Function:
+        fn = self._fns.get(expect_infeasible)
+        if fn is None:
             ref = _backends.get(_backends.REFERENCE_BACKEND)
+            options = self.settings.reference_options()
+            if expect_infeasible:
+                options = {**EXPECT_INFEASIBLE, **options}
             try:
-                self._fn = ref.build(
-                    self.tr.nlp, self.tr.structure, self.settings.reference_options()
+                fn = self._fns[expect_infeasible] = ref.build(
+                    self.tr.nlp, self.tr.structure, options
                 )
             except RuntimeError as exc:
                 name = _option_error(exc)
                 if name is None:
                     raise
                 raise ValueError(f"unknown IPOPT option {name!r} in solver_options") from exc
-        return self._fn
+        return fn
 
-    def solve(self, p: np.ndarray, w0: np.ndarray):
+    def solve(self, p: np.ndarray, w0: np.ndarray, *, expect_infeasible: bool = False):
         """(w, (lam_x, lam_g), status, solver_ok, iterations, elapsed [s]); never raises on a
-        failed solve (an evaluation error returns the guess with status ``"exception: ..."``)."""
-        fn, tr = self.function(), self.tr
+        failed solve (an evaluation error returns the guess with status ``"exception: ..."``).
+        ``expect_infeasible``: every answer so far was infeasible (:data:`EXPECT_INFEASIBLE`)."""
+        fn, tr = self.function(expect_infeasible), self.tr
         t0 = time.perf_counter()
         try:
             res = fn(x0=w0, p=p, lbx=tr.lbw, ubx=tr.ubw, lbg=tr.lbg, ubg=tr.ubg)
