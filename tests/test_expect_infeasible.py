@@ -6,6 +6,7 @@ from __future__ import annotations
 import casadi as ca
 import gymnasium as gym
 import pytest
+from test_rescue import _plant  # the rescues' tests plant failing answers the same way
 
 import ocbf_gym  # noqa: F401  (registers the envs)
 from ocbf_gym import backends, forms
@@ -34,16 +35,6 @@ def _mpc(**settings):
 
     mpc._reference.solve = spy
     return mpc, args, good, seen
-
-
-def _plant(solver, point) -> None:
-    buf = solver.buffer
-
-    def run(w0):
-        buf.x[:] = point
-        return False, "planted failure", -1
-
-    solver.run = run
 
 
 def test_ipopt_expects_an_infeasible_problem_only_after_infeasible_answers():
