@@ -266,3 +266,39 @@ def test_fatrop_crossover_finishes_what_fatrop_left_short():
     assert by[0] in RESCUE
     assert by[1] == "sqp-qrqp-c" and set(by[1:]) <= {"sqp-qrqp-c", "fatrop-c"}
     assert mpc.n_backend_fallbacks == mpc.n_rescues == 1
+
+
+def test_fatrop_crossover_starts_only_from_an_answer_close_to_a_kkt_point():
+    """The crossover's Newton steps need a point close to a KKT point: from a rejected FATROP
+    answer that is feasible but far from optimal (the plan of zero inputs) it is not run; from
+    one a hair away from the solution it is, and it answers."""
+    env = gym.make("ocbf_gym/DoubleIntegrator-v0")
+    spec = env.unwrapped.control_spec()
+    mpc = MPC(spec, forms.DCBF(0.1), 8, settings=MPCSettings(backend="fatrop-c"))
+    inp = spec.decoder.decode(env.reset(seed=0)[0], 8)
+    args = (inp.x0, inp.x_ref, inp.barrier_params)
+    good = mpc.solve(*args)
+    assert good.success and good.backend == "fatrop-c"
+    far = mpc.rollout_guess(inp.x0, lambda x: np.zeros(2), inp.barrier_params)
+    cross = mpc._crossover
+    starts = []
+    start_from = cross.start_from
+    cross.start_from = lambda src, tol: starts.append(1) or start_from(src, tol)
+    buf = mpc._fast.buffer
+    for point in (far, good.w):
+
+        def run(w0, point=point):
+            buf.x[:] = point
+            return False, "planted", -1
+
+        mpc._fast.run = run
+        mpc.reset()
+        sol = mpc.solve(*args)
+        assert sol.success
+        if point is far:
+            mpc._fast.check.eval(far, buf.p, buf.lam_x, buf.lam_g)
+            assert mpc._fast.check.viol[0] <= 1e-6  # feasible, but far from optimal
+            assert mpc._fast.check.kkt[0] > backends.fatrop.CROSSOVER_KKT
+            assert not starts and sol.backend != "sqp-qrqp-c"
+        else:
+            assert starts and sol.backend == "sqp-qrqp-c"

@@ -112,6 +112,9 @@ class Backend:
         crossover: name of the fast backend to continue from a rejected answer (None: none).
         crossover_options: that backend's options as a crossover (over its defaults), as
             (name, value) pairs.
+        crossover_kkt: the crossover starts only from a rejected answer that is feasible
+            with a relative KKT error at most this (the point close to a KKT point that its
+            few Newton steps need; ``inf``: from any rejected answer).
         rescue: names of the backends that solve the problem from the guess, in turn, after
             the fast chain's answers were rejected, before the reference (empty: none).
         feasible_only: as a rescue, run only when a rejected answer was feasible (a solver
@@ -137,6 +140,7 @@ class Backend:
     dual_warm_start: bool = True
     crossover: str | None = None
     crossover_options: tuple[tuple[str, Any], ...] = ()
+    crossover_kkt: float = math.inf
     rescue: tuple[str, ...] = ()
     converged: frozenset[str] = IPOPT_OK
     feasible_only: bool = False

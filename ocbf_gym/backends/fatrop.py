@@ -26,7 +26,11 @@ known, the SQP's Newton steps converge in one or two QPs, where IPOPT would star
 the crossover gets two SQP iterations (:data:`CROSSOVER_OPTIONS`): on the crowd (Table 1) it
 answers as often with two as with ten, while on a safety filter's edge-of-viability steps,
 where FATROP's answer is not that close, ten iterations of qrqp cycling among active sets cost
-more (6-9 ms) than the rescue that follows (the SQP with DAQP, ~1.4 ms, :mod:`.sqp`).
+more (6-9 ms) than the rescue that follows (the SQP with DAQP, ~1.4 ms, :mod:`.sqp`).  And
+it starts only from an answer that is that close (:data:`CROSSOVER_KKT`: feasible, relative KKT
+error at most 1e-4, a hundred times the MPC's test): from the others it answered 1 of 254 on
+the swarm and 1 of 38 on the certified filter, at 1-9 ms each, while from the close ones it
+answered all 8 of the crowd's.
 """
 
 from __future__ import annotations
@@ -38,10 +42,12 @@ import casadi as ca
 from .base import Backend, OCPStructure, merge_options
 from .sqp import RESCUE
 
-__all__ = ["BACKEND", "BACKEND_C", "CROSSOVER_OPTIONS", "FATROP_DEFAULTS"]
+__all__ = ["BACKEND", "BACKEND_C", "CROSSOVER_KKT", "CROSSOVER_OPTIONS", "FATROP_DEFAULTS"]
 
 #: The crossover's options (over the generated SQP's defaults): two SQP iterations.
 CROSSOVER_OPTIONS = (("max_iter", 2),)
+#: The largest relative KKT error of a (feasible) rejected answer the crossover starts from.
+CROSSOVER_KKT = 1e-4
 #: FATROP's own options (the ``"fatrop"`` dict of CasADi's interface).
 FATROP_DEFAULTS = {"print_level": 0, "max_iter": 30, "tol": 1e-8, "mu_init": 1e-2}
 
@@ -75,6 +81,7 @@ BACKEND = Backend(
     dual_warm_start=False,
     crossover="sqp-qrqp",
     crossover_options=CROSSOVER_OPTIONS,
+    crossover_kkt=CROSSOVER_KKT,
     rescue=RESCUE,
 )
 BACKEND_C = Backend(
@@ -87,5 +94,6 @@ BACKEND_C = Backend(
     dual_warm_start=False,
     crossover="sqp-qrqp-c",
     crossover_options=CROSSOVER_OPTIONS,
+    crossover_kkt=CROSSOVER_KKT,
     rescue=RESCUE,
 )

@@ -14,7 +14,8 @@ solver failure: it returns an :class:`~ocbf_gym.mpc.solution.MPCSolution` with
    32, 64 solves of the loop (doubling with each such event of the episode) start from zero
    multipliers, until one of them is rejected (:mod:`~ocbf_gym.mpc.backoff`);
 3. if still rejected and the backend names a ``crossover`` (FATROP: the generated SQP), that
-   backend from the rejected answer and its active multipliers;
+   backend from the rejected answer and its active multipliers, when that answer is feasible
+   and close to a KKT point (``Backend.crossover_kkt``);
 4. if still rejected, the backend's *rescues* in turn (``Backend.rescue``: the SQP with DAQP,
    then, when one of the answers so far was feasible (the problem then is), the SQP with
    ProxQP; robust where the feasible set has almost no interior,
@@ -184,6 +185,7 @@ class MPC:
             options = {**self.settings.reference_options(), **dict(backend.crossover_options)}
             own = self.settings.replace(solver_options=options)
             self._crossover = build_fast(tr, _backends.get(backend.crossover), own)
+        self._crossover_kkt = backend.crossover_kkt
         self._rescue_names: tuple[str, ...] = ()
         if fast is not None and self.settings.rescue:
             self._rescue_names = tuple(n for n in backend.rescue if n != backend.name)
@@ -348,6 +350,7 @@ class MPC:
             return dataclasses.replace(sol, fallback_backend=sol.backend, primary_status=SKIPPED)
         t0 = time.perf_counter()
         buf, check, s = fast.buffer, fast.check, self.settings
+        cross_kkt = self._crossover_kkt
         if attempt is None:
             solver_ok, status, iterations = fast.solve(w0, p, lam)
         else:  # the batch's answer, as if the fast solver had just run here
@@ -365,7 +368,12 @@ class MPC:
             if ok:  # the shifted multipliers misled the solver
                 backoff.misled()
         by, cross = self.backend, self._crossover
-        if not ok and cross is not None:
+        if (
+            not ok
+            and cross is not None
+            and is_feasible(check, s.check_tol)
+            and float(check.kkt[0]) <= cross_kkt  # close enough for its Newton steps
+        ):
             solver_ok, status, iterations = cross.start_from(fast, s.check_tol)
             ok = accepts(solver_ok, cross.check, s.check_tol, s.kkt_tol)
             feasible = feasible or is_feasible(cross.check, s.check_tol)
