@@ -26,7 +26,9 @@ capability             what the MPC does with it
 ``crossover``          the fast backend that continues from this one's rejected answer (its
                        point and the multipliers of its active bounds) before the reference
                        answers: an active-set SQP finishes what an interior point left a
-                       little short of the MPC's KKT test
+                       little short of the MPC's KKT test; ``crossover_options`` are its
+                       options there, ``crossover_kkt`` how close to a KKT point (feasible,
+                       relative KKT error) the answer must be for it to start
 ``rescue``             the backends that solve the problem from the guess, in turn, when the
                        fast chain's answers are rejected, before the reference: robust where
                        the interior-point methods stall (:mod:`~ocbf_gym.backends.sqp`)
