@@ -90,18 +90,18 @@ SQP_STATIONARY = frozenset({"Solve_Succeeded", "Search_Direction_Becomes_Too_Sma
 #: every fast backend.
 RESCUE = ("sqp-daqp", "sqp-proxqp")
 
+#: The smallest eigenvalue the SQP with DAQP leaves in its clipped Hessian.  DAQP solves the
+#: dual of each QP, whose conditioning is the Hessian's: too small a margin and DAQP stalls
+#: (at 1e-6 on half of the certified DI filter's hard steps), too large and the clipped
+#: directions slow the SQP to its iteration cap (at 1e-3); 1e-4 answered all of them and the
+#: most of the swarm's (``benchmarks/rescue.py``).  The point it converges to is still checked
+#: against the exact Hessian's KKT conditions, so the margin shapes the steps only.
+DAQP_MARGIN = 1e-4
+
 #: The rescue SQP's own options (over :data:`SQP_DEFAULTS`): more SQP iterations than the fast
 #: backends (it runs only where they failed), CasADi's default smallest step, and every QP
 #: made convex (DAQP and ProxQP solve convex QPs; the Lagrangian of a curved barrier's row is
 #: indefinite, and without the clip the SQP takes other local minima than IPOPT).
-#: The smallest eigenvalue the SQP with DAQP leaves in its clipped Hessian.  DAQP solves the dual
-#: of each QP, whose conditioning is the Hessian's: with 1e-6 half of its rescues on the
-#: certified DI filter stalled (28 of 64 accepted), with 1e-3 and above the clipped directions
-#: slow the SQP to its iteration cap (14 of 64); 1e-4 took 64 of 64 there and the most on the
-#: swarm (263 of 341, 255 with 1e-6): ``benchmarks/rescue.py``.  The point it converges to is
-#: still checked against the exact Hessian's KKT conditions, so the margin shapes the steps only.
-DAQP_MARGIN = 1e-4
-
 RESCUE_DEFAULTS: dict[str, Any] = {
     "max_iter": 30,
     "min_step_size": 1e-10,

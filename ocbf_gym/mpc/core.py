@@ -181,9 +181,8 @@ class MPC:
             fast = build_fast(self._tr, backend, self.settings)
         self._fast: FastSolver | None = fast
         self._crossover = None
-        if fast is not None and backend.crossover is not None:  # with its own defaults
-            options = {**self.settings.reference_options(), **dict(backend.crossover_options)}
-            own = self.settings.replace(solver_options=options)
+        if fast is not None and backend.crossover is not None:
+            own = self._own_settings(dict(backend.crossover_options))
             self._crossover = build_fast(tr, _backends.get(backend.crossover), own)
         self._crossover_kkt = backend.crossover_kkt
         self._rescue_names: tuple[str, ...] = ()
@@ -350,7 +349,6 @@ class MPC:
             return dataclasses.replace(sol, fallback_backend=sol.backend, primary_status=SKIPPED)
         t0 = time.perf_counter()
         buf, check, s = fast.buffer, fast.check, self.settings
-        cross_kkt = self._crossover_kkt
         if attempt is None:
             solver_ok, status, iterations = fast.solve(w0, p, lam)
         else:  # the batch's answer, as if the fast solver had just run here
@@ -372,7 +370,7 @@ class MPC:
             not ok
             and cross is not None
             and is_feasible(check, s.check_tol)
-            and float(check.kkt[0]) <= cross_kkt  # close enough for its Newton steps
+            and float(check.kkt[0]) <= self._crossover_kkt  # close enough for its Newton steps
         ):
             solver_ok, status, iterations = cross.start_from(fast, s.check_tol)
             ok = accepts(solver_ok, cross.check, s.check_tol, s.kkt_tol)
@@ -403,9 +401,16 @@ class MPC:
         """The rescue ``name``'s solver, built at its first use (None: it cannot take the
         problem, warned once)."""
         if name not in self._rescues:
-            own = self.settings.replace(solver_options=self.settings.reference_options())
-            self._rescues[name] = build_fast(self._tr, _backends.get(name), own)
+            self._rescues[name] = build_fast(self._tr, _backends.get(name), self._own_settings())
         return self._rescues[name]
+
+    def _own_settings(self, options: dict | None = None) -> MPCSettings:
+        """The settings of a crossover or rescue solver: its backend's own defaults (the
+        user's fast-backend options are for the fast backend), ``options`` over them, and the
+        IPOPT options."""
+        return self.settings.replace(
+            solver_options={**self.settings.reference_options(), **(options or {})}
+        )
 
     def _solve_fallback(
         self, p: np.ndarray, w0: np.ndarray, *, feasible: bool, tried: bool = True
