@@ -44,12 +44,12 @@ def test_batched_predict_and_episode_start():
 
 
 def _always_fail(ctrl):
-    solve = ctrl.mpc.solve
+    solve = ctrl.mpc.solve_observation
 
     def failing(*args, **kwargs):
         return dataclasses.replace(solve(*args, **kwargs), success=False, status="forced")
 
-    ctrl.mpc.solve = failing
+    ctrl.mpc.solve_observation = failing
 
 
 def test_previous_plan_fallback_then_backup():

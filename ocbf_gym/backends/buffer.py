@@ -55,22 +55,23 @@ class NLPBuffer:
         n_p = fn.nnz_in(1)
         self.x0 = np.zeros(n_w)
         self.p = np.zeros(n_p)
-        self.lam_x0 = np.zeros(n_w)
-        self.lam_g0 = np.zeros(n_g)
+        # lam_x0, lam_g0 (and their scaled copies) are views of one array, and so are the
+        # outputs the scale divides (f, lam_x, lam_g, lam_p): one numpy call scales each
+        self._lam0 = np.zeros(n_w + n_g)
+        self.lam_x0, self.lam_g0 = self._lam0[:n_w], self._lam0[n_w:]
         self._bounds = [np.array(b, dtype=float) for b in (lbx, ubx, lbg, ubg)]
         if self.objective_scale == 1.0:
             self._lam0_scaled = None  # the solver reads lam_x0 / lam_g0 directly
             lam_in = [self.lam_x0, self.lam_g0]
         else:
-            self._lam0_scaled = (np.zeros(n_w), np.zeros(n_g))
-            lam_in = list(self._lam0_scaled)
+            self._lam0_scaled = np.zeros(n_w + n_g)
+            lam_in = [self._lam0_scaled[:n_w], self._lam0_scaled[n_w:]]
         ins = [self.x0, self.p, *self._bounds, *lam_in]
         self.x = np.zeros(n_w)
-        self.f = np.zeros(1)
         self.g = np.zeros(n_g)
-        self.lam_x = np.zeros(n_w)
-        self.lam_g = np.zeros(n_g)
-        self.lam_p = np.zeros(n_p)
+        self._scaled_out = np.zeros(1 + n_w + n_g + n_p)
+        cuts = np.cumsum([1, n_w, n_g])
+        self.f, self.lam_x, self.lam_g, self.lam_p = np.split(self._scaled_out, cuts)
         outs = [self.x, self.f, self.g, self.lam_x, self.lam_g, self.lam_p]
         self._buf, self._eval = fn.buffer()
         for i, arr in enumerate(ins):
@@ -87,17 +88,12 @@ class NLPBuffer:
             is ``label`` (``"generated"``) or ``label + "_failed"`` by the return code, and
             iterations -1; the caller's own checks decide.
         """
-        scale = self.objective_scale
         if self._lam0_scaled is None:
             self._eval()
-        else:
-            np.multiply(self.lam_x0, scale, out=self._lam0_scaled[0])
-            np.multiply(self.lam_g0, scale, out=self._lam0_scaled[1])
+        else:  # elementwise the same operations as one call per array
+            np.multiply(self._lam0, self.objective_scale, out=self._lam0_scaled)
             self._eval()
-            self.lam_x /= scale
-            self.lam_g /= scale
-            self.lam_p /= scale
-            self.f /= scale
+            self._scaled_out /= self.objective_scale
         if not self.has_stats:
             ok = self._buf.ret() == 0
             return ok, self._labels[0] if ok else self._labels[1], -1

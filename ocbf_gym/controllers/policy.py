@@ -168,10 +168,9 @@ class MPCController:
 
     def act(self, obs: np.ndarray, index: int = 0) -> np.ndarray:
         """Solve for one observation and return the applied input (n_u,), float64."""
-        inputs = self.spec.decoder.decode(obs, self.horizon)
         mem = self._memory.setdefault(index, PlanMemory())
         w0 = mem.warm_start(self.mpc) if self.warm_start else None
-        sol = self.mpc.solve(inputs.x0, inputs.x_ref, inputs.barrier_params, warm_start=w0)
+        sol = self.mpc.solve_observation(obs, None, w0)
         self.n_solves += 1
         mem.record(sol)
         if sol.success:
@@ -181,8 +180,9 @@ class MPCController:
             if self.fallback == "raise":
                 self.last_solution = sol
                 raise MPCFailure(sol)
+            x0 = self.spec.decoder.decode(obs, self.horizon).x0
             applied, how = mem.fallback(
-                sol, self.spec, inputs.x0, use_plan=self.fallback == "previous_plan"
+                sol, self.spec, x0, use_plan=self.fallback == "previous_plan"
             )
             self.n_fallbacks += 1
         sol = sol.annotated(how, np.asarray(applied, dtype=float))

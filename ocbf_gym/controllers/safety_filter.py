@@ -347,6 +347,13 @@ class SafetyFilterController:
             ValueError: for a proposed action that is not n_u finite real numbers (a caller
                 bug, not a solver failure).
         """
+        if self._certified is None:  # begin + complete in one, for the kernel's steady state
+            sys = self.spec.system
+            u_ref = as_proposed_action(proposed, sys.n_u)
+            u_clip = sys.clip_input(u_ref)
+            w0 = self._memory.warm_start(self.mpc) if self.warm_start else None
+            sol = self.mpc.solve_observation(obs, u_clip, w0, backoff=self._backoff)
+            return self._plain(obs, u_ref, u_clip, sol, None)
         return self.complete(self.begin(obs, proposed))
 
     def begin(self, obs: np.ndarray, proposed: np.ndarray) -> PendingFilter:
@@ -376,27 +383,36 @@ class SafetyFilterController:
         """The second half of :meth:`filter` for ``pending`` (from :meth:`begin` of this
         controller, this step): solve, with the first fast attempt's answer ``attempt``
         from a batch (None: solved here), fall back, correct, report."""
-        sys = self.spec.system
         obs, u_ref, u_clip, inputs = pending.obs, pending.u_ref, pending.u_clip, pending.inputs
-        if self._certified is not None:
-            cert = self._certified
-            sol, applied, how = cert.solve(
-                inputs.x0, u_clip, inputs.barrier_params, first=(pending.request, attempt)
-            )
-            certified = applied is not None
-            if applied is None:
-                # every mode failed: the certified tail (or, before any plan, the backup)
-                applied, how, certified = cert.tail(inputs.x0)
-            self.mpc = cert.mpc
-        else:
-            mem = self._memory
+        if self._certified is None:
             sol = self.mpc.finish(pending.request, backoff=self._backoff, attempt=attempt)
-            mem.record(sol)
-            if sol.success:
-                applied, how = sys.clip_input(sol.u0), None
-            else:
-                applied, how = mem.fallback(sol, self.spec, inputs.x0)
-            certified = False
+            return self._plain(obs, u_ref, u_clip, sol, inputs)
+        cert = self._certified
+        sol, applied, how = cert.solve(
+            inputs.x0, u_clip, inputs.barrier_params, first=(pending.request, attempt)
+        )
+        certified = applied is not None
+        if applied is None:
+            # every mode failed: the certified tail (or, before any plan, the backup)
+            applied, how, certified = cert.tail(inputs.x0)
+        self.mpc = cert.mpc
+        return self._result(obs, u_ref, u_clip, sol, applied, how, certified)
+
+    def _plain(self, obs, u_ref, u_clip, sol: MPCSolution, inputs) -> FilterResult:
+        """The result of the uncertified filter's solve ``sol``: its input, or the fallback
+        (``inputs``: the decoder's, or None to decode ``obs`` if a fallback needs x_0)."""
+        mem = self._memory
+        mem.record(sol)
+        if sol.success:
+            applied, how = self.spec.system.clip_input(sol.u0), None
+        else:
+            if inputs is None:
+                inputs = self.spec.decoder.decode(obs, self.horizon)
+            applied, how = mem.fallback(sol, self.spec, inputs.x0)
+        return self._result(obs, u_ref, u_clip, sol, applied, how, False)
+
+    def _result(self, obs, u_ref, u_clip, sol, applied, how, certified) -> FilterResult:
+        """The :class:`FilterResult` of applying ``applied`` (after the shield, if any)."""
         lookahead = None
         if self.spec.shield is not None and not certified:
             applied, evasion, lookahead = self.spec.shield.correct(
@@ -406,7 +422,7 @@ class SafetyFilterController:
         applied = np.asarray(applied, dtype=float)
         sol = sol.annotated(how, applied)
         d = applied - u_clip
-        relative = float((np.abs(d) / self._u_range).max(initial=0.0))
+        relative = float((np.abs(d) / self._u_range).max())  # n_u >= 1
         result = FilterResult._of(
             proposed=u_ref,
             applied=applied,

@@ -11,6 +11,7 @@ module                                 what it holds
 :mod:`~ocbf_gym.mpc.solution`          :class:`MPCSolution`, the result of one solve
 :mod:`~ocbf_gym.mpc.backoff`           the backoff of a closed loop after rejected answers
 :mod:`~ocbf_gym.mpc.batch`             one call of the compiled solver for many problems
+:mod:`~ocbf_gym.mpc.kernel`            a closed loop's steady-state step in one compiled call
 :mod:`~ocbf_gym.mpc.core`              :class:`MPC`, which owns the fallback chain
 =====================================  ==========================================================
 

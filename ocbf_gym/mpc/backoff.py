@@ -57,6 +57,15 @@ class Backoff:
         self.dual_run = 0
         self.dual_left = 0
 
+    def keeps_duals(self) -> bool:
+        """Whether the next warm start keeps its shifted multipliers: not while a run of
+        solves from zero multipliers lasts (this counts it down; a solve that skips the fast
+        backend does not count)."""
+        if self.dual_left > 0 and self.skip_left <= 0:
+            self.dual_left -= 1
+            return False
+        return True
+
     def misled(self) -> None:
         """A warm start's multipliers misled the fast solver: start the next run of solves
         from zero multipliers."""

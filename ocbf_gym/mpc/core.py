@@ -43,6 +43,7 @@ the backoff, which :meth:`MPC.reset` clears (controllers call it at every episod
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from typing import Any
 
@@ -57,6 +58,7 @@ from ..spec import ControlSpec
 from .backoff import SKIPPED, Backoff
 from .batch import FastAttempt, SolveRequest
 from .check import CheckBuffer, accepts, check_function, is_feasible
+from .kernel import StepKernel
 from .settings import MPCSettings
 from .solution import MPCSolution, assemble, stage_blocks
 from .solvers import FastSolver, ReferenceSolver, build_fast
@@ -189,6 +191,7 @@ class MPC:
         if fast is not None and self.settings.rescue:
             self._rescue_names = tuple(n for n in backend.rescue if n != backend.name)
         self._rescues: dict[str, FastSolver | None] = {}  # built at first use (rarely needed)
+        self._kernels: dict[bool, StepKernel | None] = {}  # by decoded reference, at first use
         # build IPOPT now when it is the backend, or when its options are given (a bad option
         # fails here, not at the first fallback)
         now = backend.reference or bool(self.settings.reference_options())
@@ -284,6 +287,99 @@ class MPC:
         request = self.prepare(x0, reference, barrier_params, warm_start=warm_start, extend=extend)
         return self.finish(request)
 
+    def solve_observation(
+        self,
+        obs: np.ndarray,
+        reference: np.ndarray | None = None,
+        warm_start: MPCSolution | np.ndarray | None = None,
+        *,
+        backoff: Backoff | None = None,
+    ) -> MPCSolution:
+        """:meth:`solve` from the inputs the spec's decoder reads off ``obs``.
+
+        The answer is the one of ``decode`` then :meth:`prepare` and :meth:`finish`, bit for
+        bit; the steady state of a closed loop (a warm start from the previous solution, a
+        :class:`~ocbf_gym.spec.SliceDecoder`, a generated fast solver not skipped by the
+        backoff) runs in one compiled call (:mod:`~ocbf_gym.mpc.kernel`).
+
+        Args:
+            obs: the observation (what ``spec.decoder`` reads).
+            reference: the objective's reference (a filter's proposed action); None: the
+                decoder's ``x_ref``.
+            warm_start, backoff: as :meth:`prepare`.
+
+        Raises:
+            ValueError: for an observation the decoder rejects, or inputs :meth:`prepare`
+                rejects.
+        """
+        backoff = self.backoff if backoff is None else backoff
+        if isinstance(warm_start, MPCSolution) and backoff.skip_left <= 0:
+            kernel = self._kernel(reference is None)
+            if kernel is not None:
+                sol = self._solve_kernel(kernel, obs, reference, warm_start, backoff)
+                if sol is not None:
+                    return sol
+        inputs = self.spec.decoder.decode(obs, self.horizon)
+        ref = inputs.x_ref if reference is None else reference
+        request = self.prepare(
+            inputs.x0, ref, inputs.barrier_params, warm_start=warm_start, backoff=backoff
+        )
+        return self.finish(request, backoff=backoff)
+
+    def _kernel(self, decoded_reference: bool) -> StepKernel | None:
+        kernel = self._kernels.get(decoded_reference, False)
+        if kernel is False:
+            kernel = StepKernel.build(
+                self._tr, self._fast, self.spec.decoder, self._warm, decoded_reference
+            )
+            self._kernels[decoded_reference] = kernel
+        return kernel
+
+    def _solve_kernel(self, k, obs, reference, warm, backoff) -> MPCSolution | None:
+        """The kernel's solve, or None (nothing changed) where the ordinary path must run:
+        inputs of another shape, a failed compiled call or a non-finite parameter."""
+        tr = self._tr
+        obs = np.asarray(obs)
+        w = warm.w
+        if obs.shape != (k.n_obs,) or w is None or w.shape != (tr.n_w,):
+            return None
+        if reference is not None:
+            reference = np.asarray(reference)
+            if reference.shape != (tr.n_ref,):
+                return None
+            k.reference[:] = reference
+        k.obs[:] = obs
+        k.w_prev[:] = w
+        lx, lg = warm.lam_x, warm.lam_g
+        has_lam = lx is not None and lg is not None and lx.shape == (tr.n_w,)
+        has_lam = has_lam and lg.shape == (tr.n_g,)  # as WarmStart.shifted_duals
+        use_lam = has_lam and backoff.keeps_duals()
+        if use_lam:
+            k.lam_x_prev[:] = lx
+            k.lam_g_prev[:] = lg
+        else:
+            k.lam_x_prev[:] = 0.0
+            k.lam_g_prev[:] = 0.0
+        t0 = time.perf_counter()
+        ran = k.run()
+        elapsed = time.perf_counter() - t0
+        if not ran or not math.isfinite(k.p_norm[0]):
+            if has_lam and not use_lam:
+                backoff.dual_left += 1  # undo keeps_duals: the ordinary path decides again
+            return None
+        s = self.settings
+        if not accepts(True, k.check, s.check_tol, s.kkt_tol):
+            lam = (k.lam_x0.copy(), k.lam_g0.copy()) if use_lam else None
+            request = SolveRequest(k.p.copy(), k.w0.copy(), lam, True)
+            return self.finish(request, backoff=backoff, attempt=k.attempt(elapsed))
+        self.n_solves += 1  # as _chain's accepted fast answer
+        backoff.run = 0
+        lam_out = (k.lam_x.copy(), k.lam_g.copy())
+        return self._solution(
+            k.x.copy(), k.p.copy(), k.status, True, -1, elapsed, self.backend,
+            float(k.kkt[0]), lam_out, k.check,
+        )  # fmt: skip
+
     def prepare(
         self,
         x0,
@@ -304,8 +400,7 @@ class MPC:
         p = self._tr.param_vector(x0, reference, barrier_params)
         w0, lam = self._warm.guess(p, warm_start, extend)
         backoff = self.backoff if backoff is None else backoff
-        if lam is not None and backoff.dual_left > 0 and backoff.skip_left <= 0:
-            backoff.dual_left -= 1
+        if lam is not None and not backoff.keeps_duals():
             lam = None
         return SolveRequest(p, w0, lam, warm_start is not None)
 

@@ -7,6 +7,9 @@ multipliers, gives an SQP the previous active set.
 
 from __future__ import annotations
 
+import functools
+
+import casadi as ca
 import numpy as np
 
 from ..checks import check_int
@@ -23,6 +26,7 @@ class WarmStart:
         self.tr = tr
         self._shift_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._x_bounds = (tr.lbw[tr.idx_x[0]], tr.ubw[tr.idx_x[0]])
+        self._step_buffer = None  # (arrays, eval, buffer) of step_function, at first use
 
     def initial(self, x0: np.ndarray, p: np.ndarray | None = None) -> np.ndarray:
         """Cold-start guess: hold x_0, zero input (clipped into bounds), the form's default
@@ -136,12 +140,10 @@ class WarmStart:
         src, ext = self._shift_index(steps)
         out = w[src]
         if len(ext):
-            lo, hi = self._x_bounds
             tail, u_last = w[tr.idx_x[-1]], w[tr.idx_u[-1]]
-            system = tr.spec.system
             for k in ext:
-                u = u_last if extend is None else system.clip_input(extend(tail))
-                tail = np.minimum(np.maximum(system.step(tail, u), lo), hi)
+                u = u_last if extend is None else tr.spec.system.clip_input(extend(tail))
+                tail = self.step(tail, u)
                 out[tr.idx_x[k]] = tail
                 out[tr.idx_u[k]] = u
             if extend is not None:
@@ -152,6 +154,35 @@ class WarmStart:
                     out[tr.idx_v[ext]] = relaxed
                 self._terminal_guess(out, out[tr.idx_x[-1]], p)
         return out
+
+    @functools.cached_property
+    def step_function(self) -> ca.Function:
+        """``shift_step(x, u) -> x_next``: how a shift extrapolates a plan beyond its last
+        state, the dynamics' CasADi expression (``System.step_expr``, what the MPC predicts
+        with) clipped into the state bounds.  Compiled code, not numpy: the step kernel
+        (:mod:`~ocbf_gym.mpc.kernel`) evaluates this very function inside its graph, so its
+        shift and :meth:`shifted`'s agree bit for bit."""
+        tr = self.tr
+        x, u = ca.SX.sym("x", tr.nx), ca.SX.sym("u", tr.nu)
+        lo, hi = (ca.DM(b) for b in self._x_bounds)
+        nxt = ca.fmin(ca.fmax(tr.spec.system.step_expr(x, u), lo), hi)
+        return ca.Function("shift_step", [x, u], [nxt], ["x", "u"], ["x_next"])
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """:attr:`step_function` at (x, u): (n_x,), (n_u,) -> (n_x,)."""
+        buf = self._step_buffer
+        if buf is None:
+            arrays = (np.zeros(self.tr.nx), np.zeros(self.tr.nu), np.zeros(self.tr.nx))
+            fb, ev = self.step_function.buffer()
+            for i, arr in enumerate(arrays[:2]):
+                fb.set_arg(i, memoryview(arr))
+            fb.set_res(0, memoryview(arrays[2]))
+            buf = self._step_buffer = (arrays, ev, fb)
+        (xb, ub, out), ev, _ = buf
+        xb[:] = x
+        ub[:] = u
+        ev()
+        return out.copy()
 
     def shifted_duals(self, solution: MPCSolution) -> tuple[np.ndarray, np.ndarray] | None:
         """The multipliers of ``solution`` shifted by one stage, or None if it has none.

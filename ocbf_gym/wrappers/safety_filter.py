@@ -162,6 +162,7 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
                 dtype=base.dtype,
             )
         self._obs: np.ndarray | None = None
+        self._action_shape = env.action_space.shape  # checked above; read once, not per step
         self.last_result: FilterResult | None = None
 
     # ------------------------------------------------------------------ API
@@ -204,7 +205,7 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         result = self.controller.filter(self._obs, action)
         self.last_result = result
         # float64, not the space's float32: the environment sees the exact solver output
-        return result.applied.reshape(self.env.action_space.shape)
+        return result.applied.reshape(self._action_shape)
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         applied = self.action(action)

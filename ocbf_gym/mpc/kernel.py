@@ -1,0 +1,172 @@
+"""``StepKernel``: the steady-state solve of a closed loop in one call of compiled code.
+
+Each step of a closed loop (a policy's ``predict``, a filter's ``step``) reads the parameter
+vector p off the observation, shifts the last plan and its multipliers by one stage, runs the
+fast solver and checks its answer.  Done with numpy, that is a few dozen small array operations,
+which cost more than a compiled solve of a small problem (a one-step filter's SQP runs in a
+few microseconds).  The kernel does all of it in one call of a CasADi function: ::
+
+    p    = [obs, reference, 0][p_index]                  (the decoder's layout, a gather)
+    w0   = [w_prev, step(x_N, u_last)][w_index]          (the shift by one stage)
+    lam0 = lam_prev[shift]                               (the shifted multipliers, or zeros)
+    x, lam = solver(w0, p, lam0)                         (the MPC's generated fast solver)
+    J, viol, kkt, h = check(x, p, lam)                   (the MPC's check)
+
+The extrapolated last state is :attr:`~ocbf_gym.mpc.warmstart.WarmStart.step_function`, the
+function :meth:`~ocbf_gym.mpc.warmstart.WarmStart.shifted` evaluates; the multipliers are
+scaled and unscaled with the same floating-point operations as
+:class:`~ocbf_gym.backends.NLPBuffer`.  So p, w0, the multipliers and the answer are those of
+:meth:`~ocbf_gym.mpc.MPC.prepare` then the fast solve, bit for bit: the kernel changes the
+cost of a step, not its result (tested).
+
+Only the common case runs here: a :class:`~ocbf_gym.spec.SliceDecoder`, a generated fast
+solver, a warm start from the previous solution.  Everything else, and every answer the check
+rejects, goes through :meth:`~ocbf_gym.mpc.MPC.prepare` and the fallback chain of
+:meth:`~ocbf_gym.mpc.MPC.finish` (which takes the kernel's answer as its first attempt).
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import casadi as ca
+import numpy as np
+
+from ..spec import SliceDecoder
+from .batch import FastAttempt
+from .solvers import FastSolver
+from .transcription import Transcription
+from .warmstart import WarmStart
+
+__all__ = ["StepKernel", "param_index"]
+
+
+def param_index(tr: Transcription, decoder: SliceDecoder, decoded_reference: bool) -> np.ndarray:
+    """Where each entry of p comes from in ``[obs, reference, 0]``.
+
+    Args:
+        tr: the problem (p = [x_0, reference, barrier parameters (n_barriers, N+1, n_params)]).
+        decoder: the observation's layout [state, reference entries, barrier parameters].
+        decoded_reference: True: the reference is the decoder's ``x_ref`` (zeros but at its
+            ``reference_indices``); False: the caller's reference vector (n_ref,).
+    """
+    n_obs = decoder.n_x + len(decoder.reference_indices) + decoder.n_barriers * decoder.n_params
+    zero = n_obs + (0 if decoded_reference else tr.n_ref)
+    idx = list(range(tr.nx))
+    if decoded_reference:
+        ref = [zero] * tr.nx
+        for j, i in enumerate(decoder.reference_indices):
+            ref[i] = tr.nx + j
+        idx += ref
+    else:
+        idx += [n_obs + j for j in range(tr.n_ref)]
+    start = decoder.n_x + len(decoder.reference_indices)
+    for b in range(tr.nb):
+        for _ in range(tr.horizon + 1):
+            idx += [start + b * tr.npar + j for j in range(tr.npar)]
+    return np.asarray(idx, dtype=np.intp)
+
+
+class StepKernel:
+    """The fused prepare, fast solve and check of one MPC (see the module docstring).
+
+    Built by :meth:`build`, which says None where it does not apply.  Call :meth:`run`, then
+    read the answer (``x``, ``lam_x``, ``lam_g``, the check's ``J``, ``viol``, ``kkt``, ``h``)
+    and its inputs (``p``, ``w0``, ``lam_x0``, ``lam_g0``) off the attributes, valid until
+    the next call.
+
+    Attributes:
+        n_obs: the observation's length.
+        n_runs: calls of :meth:`run` so far.
+        decoded_reference: whether p's reference is the decoder's ``x_ref`` (else the
+            caller's).
+    """
+
+    _OUT = ("p", "w0", "lam_x0", "lam_g0", "x", "f", "g", "lam_x", "lam_g", "lam_p", "J",
+            "viol", "kkt", "h", "p_norm")  # fmt: skip
+
+    def __init__(
+        self,
+        tr: Transcription,
+        fast: FastSolver,
+        decoder: SliceDecoder,
+        shift: np.ndarray,
+        step: ca.Function,
+        decoded_reference: bool,
+    ) -> None:
+        self.decoded_reference = decoded_reference
+        p_index = param_index(tr, decoder, decoded_reference)
+        n_obs = decoder.n_x + len(decoder.reference_indices) + decoder.n_barriers * decoder.n_params
+        self.n_obs = n_obs
+        n_ext = 0 if decoded_reference else tr.n_ref
+        obs, ext = ca.MX.sym("obs", n_obs), ca.MX.sym("reference", n_ext)
+        w_prev = ca.MX.sym("w_prev", tr.n_w)
+        tail = step(w_prev[tr.idx_x[-1].tolist()], w_prev[tr.idx_u[-1].tolist()])
+        lx_prev, lg_prev = ca.MX.sym("lam_x_prev", tr.n_w), ca.MX.sym("lam_g_prev", tr.n_g)
+        p = ca.vertcat(obs, ext, ca.MX(1, 1))[p_index.tolist()]
+        w_index = shift.copy()
+        w_index[tr.idx_x[-1]] = tr.n_w + np.arange(tr.nx)  # the extrapolated last state
+        w0 = ca.vertcat(w_prev, tail)[w_index.tolist()]
+        lam_x0 = lx_prev[shift.tolist()]
+        lam_g0 = lg_prev[tr.g_shift.tolist()] if tr.g_shift is not None else ca.MX(tr.n_g, 1)
+        scale = fast.buffer.objective_scale
+        lbw, ubw, lbg, ubg = (ca.DM(np.asarray(b, dtype=float)) for b in fast.bounds)
+        out = fast.buffer.fn(
+            x0=w0, p=p, lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg,
+            lam_x0=lam_x0 if scale == 1.0 else lam_x0 * scale,
+            lam_g0=lam_g0 if scale == 1.0 else lam_g0 * scale,
+        )  # fmt: skip
+        res = [out["x"], out["f"], out["g"], out["lam_x"], out["lam_g"], out["lam_p"]]
+        if scale != 1.0:
+            for i in (1, 3, 4, 5):  # f and the multipliers, as NLPBuffer.run unscales them
+                res[i] = res[i] / scale
+        chk = fast.check.fn(w=res[0], p=p, lam_x=res[3], lam_g=res[4])
+        outs = [p, w0, lam_x0, lam_g0, *res, chk["J"], chk["viol"], chk["kkt"], chk["h"]]
+        outs.append(ca.dot(p, p))  # finite exactly when p is (an overflow: the slow path)
+        outs = [ca.densify(o) for o in outs]  # structural zeros (p's zero slot) stay entries
+        fn = ca.Function("step_kernel", [obs, ext, w_prev, lx_prev, lg_prev], outs)
+        self._ins = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
+        self.obs, self.reference, self.w_prev, self.lam_x_prev, self.lam_g_prev = self._ins
+        arrays = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+        for name, arr in zip(self._OUT, arrays, strict=True):
+            setattr(self, name, arr)
+        self._outs = arrays
+        self._buf, self._eval = fn.buffer()
+        for i, arr in enumerate(self._ins):
+            self._buf.set_arg(i, memoryview(arr))
+        for i, arr in enumerate(arrays):
+            self._buf.set_res(i, memoryview(arr))
+        self._fn = fn
+        #: the check's outputs under :class:`~ocbf_gym.mpc.check.CheckBuffer`'s names
+        self.check = SimpleNamespace(f=self.J, viol=self.viol, kkt=self.kkt, h=self.h)
+        self.status = fast.buffer._labels[0]  # what NLPBuffer.run reports for return code 0
+        self.n_runs = 0
+
+    @classmethod
+    def build(
+        cls, tr: Transcription, fast: FastSolver | None, decoder, warm: WarmStart, decoded: bool
+    ) -> StepKernel | None:
+        """The kernel of an MPC, or None where it does not apply: no generated fast solver,
+        a decoder other than :class:`~ocbf_gym.spec.SliceDecoder` (its subclasses may read
+        the observation differently), or a decoded reference of another size than x."""
+        if fast is None or fast.impl != "generated" or type(decoder) is not SliceDecoder:
+            return None
+        if decoded and tr.n_ref != tr.nx:
+            return None
+        shift, _ = warm._shift_index(1)
+        return cls(tr, fast, decoder, shift, warm.step_function, decoded)
+
+    def run(self) -> bool:
+        """Evaluate with the current inputs; False when the solver's return code was not 0
+        (the outputs are then not to be read)."""
+        self.n_runs += 1
+        self._eval()
+        return self._buf.ret() == 0
+
+    def attempt(self, elapsed: float) -> FastAttempt:
+        """The answer as the first attempt of :meth:`~ocbf_gym.mpc.MPC.finish` (views of
+        the output arrays)."""
+        return FastAttempt(
+            self.x, self.f, self.g, self.lam_x, self.lam_g, self.lam_p, self.J, self.viol,
+            self.kkt, self.h, self.status, elapsed,
+        )  # fmt: skip
