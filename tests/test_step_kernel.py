@@ -4,6 +4,8 @@ path (decode, prepare, fast solve, finish)."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -37,15 +39,31 @@ def _filter_run(form, horizon: int, ordinary: bool, episodes: int = 6):
         while not done:
             _, _, term, trunc, _ = env.step(rng.uniform(-1.0, 1.0, 2).astype(np.float32))
             r = env.last_result
-            s = r.solution
-            log.append((r.applied, s.w, s.lam_x, s.lam_g, s.backend, s.fallback_backend))
+            log.append((r.applied, r.intervened, r.correction, *_fields(r.solution)))
             done = term or trunc
     return log, env.controller.mpc
 
 
+def _fields(sol, skip=("solve_time",)) -> list:
+    """Every field of an MPCSolution but those in ``skip`` (its wall time), the extra terms'
+    arrays unpacked."""
+    out = []
+    for f in dataclasses.fields(sol):
+        value = getattr(sol, f.name)
+        if f.name in skip:
+            continue
+        if f.name == "extra":
+            out += [value[k] for k in sorted(value)]
+        else:
+            out.append(value)
+    return out
+
+
 def _same(a, b) -> bool:
     if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
-        return a is not None and b is not None and np.array_equal(a, b)
+        return a is not None and b is not None and a.shape == b.shape and np.array_equal(a, b)
+    if isinstance(a, float) and isinstance(b, float) and np.isnan(a):
+        return np.isnan(b)
     return a == b
 
 
@@ -75,8 +93,8 @@ def test_the_policy_through_the_kernel_is_the_ordinary_solve_bit_for_bit():
         inputs = ctrl.spec.decoder.decode(obs, 8)
         prev = twin.solve(inputs.x0, inputs.x_ref, inputs.barrier_params, warm_start=prev)
         sol = ctrl.last_solution
-        assert np.array_equal(sol.w, prev.w) and np.array_equal(sol.lam_x, prev.lam_x)
-        assert np.array_equal(sol.u0, prev.u0) and sol.success == prev.success
+        skip = ("solve_time", "fallback", "applied")  # the last two are the controller's
+        assert all(map(_same, _fields(sol, skip), _fields(prev, skip)))
         obs, *_ = env.step(action)
     assert ctrl.mpc._kernel(True).n_runs >= 55  # every warm-started step but a few
 

@@ -374,6 +374,8 @@ class MPC:
             return self.finish(request, backoff=backoff, attempt=k.attempt(elapsed))
         self.n_solves += 1  # as _chain's accepted fast answer
         backoff.run = 0
+        if math.isfinite(k.J[0]):
+            return k.solution(elapsed, self.backend)
         lam_out = (k.lam_x.copy(), k.lam_g.copy())
         return self._solution(
             k.x.copy(), k.p.copy(), k.status, True, -1, elapsed, self.backend,

@@ -34,6 +34,7 @@ import numpy as np
 
 from ..spec import SliceDecoder
 from .batch import FastAttempt
+from .solution import MPCSolution
 from .solvers import FastSolver
 from .transcription import Transcription
 from .warmstart import WarmStart
@@ -71,9 +72,9 @@ class StepKernel:
     """The fused prepare, fast solve and check of one MPC (see the module docstring).
 
     Built by :meth:`build`, which says None where it does not apply.  Call :meth:`run`, then
-    read the answer (``x``, ``lam_x``, ``lam_g``, the check's ``J``, ``viol``, ``kkt``, ``h``)
-    and its inputs (``p``, ``w0``, ``lam_x0``, ``lam_g0``) off the attributes, valid until
-    the next call.
+    read the answer (``x``, ``lam_x``, ``lam_g``, the check's ``J``, ``viol``, ``kkt``, ``h``;
+    an accepted one as :meth:`solution`) and its inputs (``p``, ``w0``, ``lam_x0``,
+    ``lam_g0``) off the attributes, valid until the next call.
 
     Attributes:
         n_obs: the observation's length.
@@ -83,7 +84,7 @@ class StepKernel:
     """
 
     _OUT = ("p", "w0", "lam_x0", "lam_g0", "x", "f", "g", "lam_x", "lam_g", "lam_p", "J",
-            "viol", "kkt", "h", "p_norm")  # fmt: skip
+            "viol", "kkt", "h", "p_norm", "record")  # fmt: skip
 
     def __init__(
         self,
@@ -95,6 +96,7 @@ class StepKernel:
         decoded_reference: bool,
     ) -> None:
         self.decoded_reference = decoded_reference
+        self._tr = tr
         p_index = param_index(tr, decoder, decoded_reference)
         n_obs = decoder.n_x + len(decoder.reference_indices) + decoder.n_barriers * decoder.n_params
         self.n_obs = n_obs
@@ -123,6 +125,7 @@ class StepKernel:
         chk = fast.check.fn(w=res[0], p=p, lam_x=res[3], lam_g=res[4])
         outs = [p, w0, lam_x0, lam_g0, *res, chk["J"], chk["viol"], chk["kkt"], chk["h"]]
         outs.append(ca.dot(p, p))  # finite exactly when p is (an overflow: the slow path)
+        outs.append(self._record(tr, p, res[0], res[3], res[4], chk["h"]))
         outs = [ca.densify(o) for o in outs]  # structural zeros (p's zero slot) stay entries
         fn = ca.Function("step_kernel", [obs, ext, w_prev, lx_prev, lg_prev], outs)
         self._ins = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
@@ -141,6 +144,50 @@ class StepKernel:
         self.check = SimpleNamespace(f=self.J, viol=self.viol, kkt=self.kkt, h=self.h)
         self.status = fast.buffer._labels[0]  # what NLPBuffer.run reports for return code 0
         self.n_runs = 0
+
+    def _record(self, tr: Transcription, p, x, lam_x, lam_g, h) -> ca.MX:
+        """[u_0, x_0..x_N, u_0..u_{N-1}, v (n_barriers, N), h (n_barriers, N+1), w, lam_x,
+        lam_g], matrices row-major: an accepted answer's :class:`MPCSolution` arrays are views
+        of one copy of it (:meth:`solution`)."""
+        N, nx, nu, nb = tr.horizon, tr.nx, tr.nu, tr.nb
+        parts = [
+            ("u0", (nu,), x[tr.idx_u[0].tolist()]),
+            ("x", (N + 1, nx), ca.vertcat(p[:nx], x[tr.idx_x.ravel().tolist()])),
+            ("u", (N, nu), x[tr.idx_u.ravel().tolist()]),
+            ("v", (tr.idx_v.shape[1], N), x[tr.idx_v.T.ravel().tolist()]),
+            ("h", (nb, N + 1), h),
+            ("w", (tr.n_w,), x),
+            ("lam_x", (tr.n_w,), lam_x),
+            ("lam_g", (tr.n_g,), lam_g),
+        ]
+        self._layout, start = [], 0
+        for name, shape, _ in parts:
+            size = int(np.prod(shape))
+            self._layout.append((name, start, start + size, shape))
+            start += size
+        return ca.vertcat(*(ca.densify(e) for _, _, e in parts))
+
+    def solution(self, elapsed: float, backend: str) -> MPCSolution:
+        """The :class:`MPCSolution` of the accepted answer, as
+        :func:`~ocbf_gym.mpc.solution.assemble` builds it (the same values; its arrays are
+        views of one copy of the record).  Only for an answer whose cost and violation are
+        finite and that the check accepted."""
+        rec = self.record.copy()
+        arrays = {name: rec[a:b].reshape(shape) for name, a, b, shape in self._layout}
+        tr = self._tr
+        return MPCSolution._of(
+            variable=tr.form.variable,
+            extra=tr.split_extra(arrays["w"]) if tr.ne or tr.nt else {},
+            success=True,
+            status=self.status,
+            iterations=-1,
+            solve_time=elapsed,
+            cost=float(self.J[0]),
+            max_violation=float(self.viol[0]),
+            backend=backend,
+            kkt_error=float(self.kkt[0]),
+            **arrays,
+        )
 
     @classmethod
     def build(
