@@ -6,11 +6,10 @@ Three methods drive their own ``AdaptiveCruise-v0`` (v0 = 30 m/s) side by side i
 interleaved in blocks of ``--block`` steps (short enough that a load change hits every method,
 long enough that IPOPT's working set does not evict the fast method's between its steps):
 
-- ``qp path``: ``clf_cbf_qp.make_controller(env, name, settings=MPCSettings(backend="auto",
-  solver_options=SOLVER_OPTIONS))``; the default backend detects the QP
-  (:mod:`ocbf_gym.backends.qp`) and solves it with qrqp as generated C code, IPOPT (with the
-  controllers' ``SOLVER_OPTIONS``) answering any rejected QP;
-- ``ocbf_gym IPOPT``: ``make_controller(env, name)`` as it is today (IPOPT with
+- ``qp path``: ``clf_cbf_qp.make_controller(env, name)`` (the default): the default backend
+  detects the QP (:mod:`ocbf_gym.backends.qp`) and solves it with qrqp as generated C code,
+  IPOPT (with the controllers' ``SOLVER_OPTIONS``) answering any rejected QP;
+- ``ocbf_gym IPOPT``: ``make_controller(env, name, backend="ipopt")`` (IPOPT with
   ``SOLVER_OPTIONS``, cold-start retry);
 - ``plain IPOPT QP``: a Python loop calling a CasADi IPOPT solver (default options, printing
   off, primal warm start) on the same QP written directly (:class:`PlainQP`): u, the CLF slack
@@ -35,7 +34,6 @@ from _report import Report, add_out_argument, percentile
 import ocbf_gym  # noqa: F401
 from ocbf_gym import forms
 from ocbf_gym.controllers import clf_cbf_qp as acc
-from ocbf_gym.mpc import MPCSettings
 
 
 class PlainQP:
@@ -95,10 +93,7 @@ class PlainQP:
 def _method(kind: str, env, name: str):
     if kind == "plain IPOPT QP":
         return PlainQP(env.unwrapped.system, name)
-    settings = None
-    if kind == "qp path":
-        settings = MPCSettings(backend="auto", solver_options=acc.SOLVER_OPTIONS)
-    return acc.make_controller(env, name, settings=settings)
+    return acc.make_controller(env, name, backend="ipopt" if kind == "ocbf_gym IPOPT" else None)
 
 
 METHODS = ("qp path", "ocbf_gym IPOPT", "plain IPOPT QP")

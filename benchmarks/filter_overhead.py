@@ -27,12 +27,17 @@ from ocbf_gym.wrappers import SafetyFilter
 
 ENV_ID = "ocbf_gym/DoubleIntegrator-v0"
 ENV_KW = {"start_noise": 1.0, "max_episode_steps": 50}
+#: (form, horizon, certified): the default filter is certified on this task (it also keeps a
+#: braking path inside the box: an NLP); the target is on the paper's CBF-QP, the plain
+#: filter at N = 1, as in ``peers.py``.
 SETUPS = {
     "none": None,
-    "dcbf N=1 (CBF-QP)": ("dcbf", 1),
-    "dcbf N=8": ("dcbf", 8),
-    "ocbf-conservative N=8": (forms.OCBF("conservative", weight=1e3), 8),
-    "gocbf N=8": (forms.GOCBF(s0=1.0, weight=1e2), 8),
+    "dcbf N=1 (CBF-QP), plain": ("dcbf", 1, False),
+    "dcbf N=1, certified": ("dcbf", 1, True),
+    "dcbf N=8, certified": ("dcbf", 8, True),
+    "ocbf-conservative N=8, certified": (forms.OCBF("conservative", weight=1e3), 8, True),
+    "gocbf N=8, certified": (forms.GOCBF(s0=1.0, weight=1e2), 8, True),
+    "gocbf N=8, plain": (forms.GOCBF(s0=1.0, weight=1e2), 8, False),
 }
 OBSTACLE = np.array([-2.0, -2.25])
 
@@ -51,7 +56,9 @@ def measure(episodes: int, backend: str | None = None) -> dict[str, dict[str, di
         envs[name] = (
             env
             if setup is None
-            else SafetyFilter(env, form=setup[0], horizon=setup[1], backend=backend)
+            else SafetyFilter(
+                env, form=setup[0], horizon=setup[1], backend=backend, certified=setup[2]
+            )
         )
     out: dict[str, dict[str, dict[str, float]]] = {}
     for policy in ("random", "adversarial"):
@@ -145,7 +152,9 @@ def main(argv: list[str] | None = None) -> int:
     rep.add(
         f"{ENV_ID} {ENV_KW}, backend `{backend}`, {args.episodes} episodes per policy, the "
         "set-ups interleaved episode by episode.  Overhead: the median step time minus the "
-        "unfiltered env's."
+        "unfiltered env's.  *certified* is the default filter on this task (it also keeps a "
+        "braking path inside the box, an NLP); *plain* is the paper's filter "
+        "(`certified=False`), on which the target is (as in peers.md)."
     )
     res = measure(args.episodes, backend)
     rows = [
@@ -160,9 +169,9 @@ def main(argv: list[str] | None = None) -> int:
          "overhead (median) [ms]", "CPU median [ms]", "CPU p95 [ms]", "intervention rate"],
         rows,
     )  # fmt: skip
-    over = res["random"]["dcbf N=1 (CBF-QP)"]["overhead_median_ms"]
-    rep.target("one-step filter overhead per env.step (median, random proposals)", over, 0.05,
-               unit=" ms", lower=True)  # fmt: skip
+    over = res["random"]["dcbf N=1 (CBF-QP), plain"]["overhead_median_ms"]
+    what = "one-step CBF-QP filter overhead per env.step (median, random proposals)"
+    rep.target(what, over, 0.05, unit=" ms", lower=True)
     rep.write()
     return 0
 
