@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 
 from ocbf_gym.controllers import MPCController
+from ocbf_gym.envs.adaptive_cruise import AdaptiveCruiseEnv
 from ocbf_gym.envs.double_integrator import DoubleIntegratorEnv
+from ocbf_gym.envs.triple_integrator import TripleIntegratorEnv
 from ocbf_gym.forms import DCBF
 from ocbf_gym.mpc import MPC
 from ocbf_gym.mpc.kernel import StepKernel, param_index
@@ -73,7 +75,7 @@ def test_the_filter_through_the_kernel_is_the_ordinary_filter_bit_for_bit(form, 
     slow, ref_mpc = _filter_run(form, horizon, ordinary=True)
     kernel = mpc._kernel(False)
     assert kernel is not None and kernel.n_runs > len(fast) // 2  # the kernel did the work
-    assert ref_mpc._kernels.get(False) is None  # ... and the ordinary path never built one
+    assert not ref_mpc._kernels  # ... and the ordinary path never built one
     assert len(fast) == len(slow)
     for a, b in zip(fast, slow, strict=True):
         assert all(_same(x, y) for x, y in zip(a, b, strict=True))
@@ -151,3 +153,44 @@ def test_step_kernel_build_declines_other_decoders():
     d = spec.decoder
     other = Shifted(d.n_x, d.reference_indices, d.n_barriers, d.n_params)
     assert StepKernel.build(mpc.transcription, mpc.fast_solver, other, mpc._warm, True) is None
+
+
+def _certified_run(env, form, horizon: int, ordinary: bool, episodes: int = 4):
+    """(applied, certified, fallback, every solution field) of each step of a certified filter
+    under seeded random proposals."""
+    f = SafetyFilter(env, form=form, horizon=horizon)
+    assert f.certified
+    if ordinary:
+        _ordinary(f.controller)
+    log, space = [], f.action_space
+    for ep in range(episodes):
+        rng = np.random.default_rng(ep)
+        f.reset(seed=ep)
+        for _ in range(50):
+            _, _, term, trunc, _ = f.step(rng.uniform(space.low, space.high).astype(np.float32))
+            r = f.last_result
+            log.append((r.applied, r.certified, r.fallback, *_fields(r.solution)))
+            if term or trunc:
+                break
+    runs = sum(k.n_runs for m in f.controller._certified.mpcs for k in m._kernels.values() if k)
+    return log, runs
+
+
+@pytest.mark.parametrize(
+    ("make_env", "form", "horizon"),
+    [
+        (lambda: DoubleIntegratorEnv(start_noise=0.5), DCBF(0.1), 1),
+        (lambda: DoubleIntegratorEnv(start_noise=0.5), "gocbf", 8),
+        (lambda: TripleIntegratorEnv(), "dcbf", 4),  # two certificate modes
+        (lambda: AdaptiveCruiseEnv(), "dcbf", 3),
+    ],
+)
+def test_the_certified_filter_through_the_kernel_is_the_ordinary_filter_bit_for_bit(
+    make_env, form, horizon
+):
+    fast, runs = _certified_run(make_env(), form, horizon, ordinary=False)
+    slow, none = _certified_run(make_env(), form, horizon, ordinary=True)
+    assert runs > len(fast) // 2 and none == 0  # the kernel did the steady-state work
+    assert len(fast) == len(slow)
+    for a, b in zip(fast, slow, strict=True):
+        assert all(_same(x, y) for x, y in zip(a, b, strict=True))

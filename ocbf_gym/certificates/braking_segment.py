@@ -33,6 +33,7 @@ segment of a convex quadratic along a line; ``tests/test_certificates.py`` sampl
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import casadi as ca
@@ -63,7 +64,7 @@ class BrakingSegment(TerminalIngredient):
     # ---------------------------------------------------------------- the backup
     def backup(self, x: np.ndarray) -> np.ndarray:
         v = np.asarray(x, dtype=float)[list(self.velocity_indices)]
-        return -v / max(float(np.linalg.norm(v)), self.dt)
+        return -v / max(math.sqrt(float(v.dot(v))), self.dt)  # ||v||, as np.linalg.norm
 
     # ---------------------------------------------------------------- rows
     def _q(self, p, v, sqrt):
@@ -104,16 +105,21 @@ class BrakingSegment(TerminalIngredient):
         return p, self._q(p, v, np.sqrt)
 
     def variable_guess(self, x_N, params, form=None, horizon=1) -> np.ndarray:
-        """theta_j pointing from each centre to the closest point of the braking segment."""
-        p, q = self._segment(x_N)
+        """theta_j pointing from each centre to the closest point of the braking segment.
+
+        In Python floats (a guess per step on two-vectors: numpy's per-call cost would be
+        most of it)."""
+        x = np.asarray(x_N, dtype=float)
+        (i, j), (k, m) = self.position_indices, self.velocity_indices
+        px, py, vx, vy = float(x[i]), float(x[j]), float(x[k]), float(x[m])
+        half = (math.sqrt(vx**2 + vy**2 + self.eps**2) + self.dt) / 2
+        wx, wy = vx * half, vy * half  # q - p
+        a = wx * wx + wy * wy
         out = []
-        for prm in np.atleast_2d(np.asarray(params, dtype=float)):
-            c = prm[:2]
-            w = q - p
-            a = float(w @ w)
-            t = 0.0 if a <= 0 else min(1.0, max(0.0, -float((p - c) @ w) / a))
-            y = p + t * w - c
-            out.append(np.arctan2(y[1], y[0]))
+        for prm in np.atleast_2d(np.asarray(params, dtype=float)).tolist():
+            dx, dy = px - prm[0], py - prm[1]
+            t = 0.0 if a <= 0 else min(1.0, max(0.0, -(dx * wx + dy * wy) / a))
+            out.append(math.atan2(dy + t * wy, dx + t * wx))
         return np.asarray(out, dtype=float)
 
     def contains(self, system, barrier, x, params, form=None, horizon=1) -> float:

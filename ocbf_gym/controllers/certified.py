@@ -132,14 +132,15 @@ class CertifiedSolver:
         u_ref,
         bp,
         *,
-        first: tuple[SolveRequest, FastAttempt | None] | None = None,
+        first: tuple[SolveRequest, FastAttempt | None] | MPCSolution | None = None,
     ) -> tuple[MPCSolution, np.ndarray | None, str | None]:
         """Solve at state ``x0`` for the proposal ``u_ref`` (clipped) and barrier parameters
         ``bp``.
 
         Args:
             first: the current mode's request (:meth:`request`) and its fast attempt from a
-                batch (or None), instead of preparing it here.
+                batch (or None), instead of preparing it here; or that mode's solution,
+                solved elsewhere from exactly that request (:meth:`solve_steady`).
 
         Returns:
             (the last solution tried, the certified input to apply or None if no mode gave a
@@ -149,11 +150,14 @@ class CertifiedSolver:
         sol = None
         for m in order:
             mpc = self.mpcs[m]
-            if first is not None and m == order[0]:
-                req, attempt = first
+            if isinstance(first, MPCSolution) and m == order[0]:
+                sol = first
             else:
-                req, attempt = self.request(x0, u_ref, bp, m), None
-            sol = mpc.finish(req, backoff=self.backoffs[m], attempt=attempt)
+                if first is not None and m == order[0]:
+                    req, attempt = first
+                else:
+                    req, attempt = self.request(x0, u_ref, bp, m), None
+                sol = mpc.finish(req, backoff=self.backoffs[m], attempt=attempt)
             check_tol = mpc.settings.check_tol
             if sol.success or _feasible(sol, check_tol):
                 self.plan = CertifiedPlan(sol, m)
@@ -161,6 +165,18 @@ class CertifiedSolver:
                 how = None if sol.success else "feasible_point"
                 return sol, self.spec.system.clip_input(sol.u0), how
         return sol, None, None
+
+    def solve_steady(self, obs, u_ref) -> MPCSolution | None:
+        """The current mode's solve at ``obs`` when its warm start is the last certified plan
+        just made (the steady state), through :meth:`MPC.solve_observation
+        <ocbf_gym.mpc.MPC.solve_observation>` (one compiled call where it can): the solution
+        :meth:`request` then ``finish`` would give, for ``solve(first=...)``; else None."""
+        plan, m = self.plan, self.mode
+        if plan is None or plan.mode != m or plan.age != 0:
+            return None
+        return self.mpcs[m].solve_observation(
+            obs, u_ref, plan.solution, extend=self._backup(m), backoff=self.backoffs[m]
+        )
 
     def tail(self, x0) -> tuple[np.ndarray, str, bool]:
         """(input, label, certified) after every mode failed: the last certified plan's next

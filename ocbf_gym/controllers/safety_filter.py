@@ -203,7 +203,9 @@ class SafetyFilterController:
 
     :meth:`filter` is :meth:`begin` (decode, warm start: the first solve's inputs) then
     :meth:`complete` (the solve, fallbacks, result); between them a batch may compute the
-    first fast attempt of many controllers at once (:mod:`ocbf_gym.mpc.batch`).
+    first fast attempt of many controllers at once (:mod:`ocbf_gym.mpc.batch`).  :meth:`filter`
+    itself gets the same result through :meth:`~ocbf_gym.mpc.MPC.solve_observation` (one
+    compiled call in the steady state).
     """
 
     def __init__(
@@ -347,14 +349,17 @@ class SafetyFilterController:
             ValueError: for a proposed action that is not n_u finite real numbers (a caller
                 bug, not a solver failure).
         """
-        if self._certified is None:  # begin + complete in one, for the kernel's steady state
-            sys = self.spec.system
-            u_ref = as_proposed_action(proposed, sys.n_u)
-            u_clip = sys.clip_input(u_ref)
+        # begin + complete in one, through MPC.solve_observation (the kernel's steady state)
+        sys = self.spec.system
+        u_ref = as_proposed_action(proposed, sys.n_u)
+        u_clip = sys.clip_input(u_ref)
+        if self._certified is None:
             w0 = self._memory.warm_start(self.mpc) if self.warm_start else None
             sol = self.mpc.solve_observation(obs, u_clip, w0, backoff=self._backoff)
             return self._plain(obs, u_ref, u_clip, sol, None)
-        return self.complete(self.begin(obs, proposed))
+        inputs = self.spec.decoder.decode(obs, self.horizon)
+        first = self._certified.solve_steady(obs, u_clip)
+        return self._certified_result(obs, u_ref, u_clip, inputs, first)
 
     def begin(self, obs: np.ndarray, proposed: np.ndarray) -> PendingFilter:
         """The first half of :meth:`filter`: validate, decode, warm-start; the returned
@@ -387,10 +392,13 @@ class SafetyFilterController:
         if self._certified is None:
             sol = self.mpc.finish(pending.request, backoff=self._backoff, attempt=attempt)
             return self._plain(obs, u_ref, u_clip, sol, inputs)
+        return self._certified_result(obs, u_ref, u_clip, inputs, (pending.request, attempt))
+
+    def _certified_result(self, obs, u_ref, u_clip, inputs, first) -> FilterResult:
+        """The certified filter's result, its current mode's first solve given by ``first``
+        (:meth:`CertifiedSolver.solve <ocbf_gym.controllers.certified.CertifiedSolver.solve>`)."""
         cert = self._certified
-        sol, applied, how = cert.solve(
-            inputs.x0, u_clip, inputs.barrier_params, first=(pending.request, attempt)
-        )
+        sol, applied, how = cert.solve(inputs.x0, u_clip, inputs.barrier_params, first=first)
         certified = applied is not None
         if applied is None:
             # every mode failed: the certified tail (or, before any plan, the backup)

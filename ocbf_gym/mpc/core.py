@@ -191,7 +191,7 @@ class MPC:
         if fast is not None and self.settings.rescue:
             self._rescue_names = tuple(n for n in backend.rescue if n != backend.name)
         self._rescues: dict[str, FastSolver | None] = {}  # built at first use (rarely needed)
-        self._kernels: dict[bool, StepKernel | None] = {}  # by decoded reference, at first use
+        self._kernels: dict[tuple, StepKernel | None] = {}  # (decoded ref., extended), at 1st use
         # build IPOPT now when it is the backend, or when its options are given (a bad option
         # fails here, not at the first fallback)
         now = backend.reference or bool(self.settings.reference_options())
@@ -293,6 +293,7 @@ class MPC:
         reference: np.ndarray | None = None,
         warm_start: MPCSolution | np.ndarray | None = None,
         *,
+        extend=None,
         backoff: Backoff | None = None,
     ) -> MPCSolution:
         """:meth:`solve` from the inputs the spec's decoder reads off ``obs``.
@@ -306,7 +307,8 @@ class MPC:
             obs: the observation (what ``spec.decoder`` reads).
             reference: the objective's reference (a filter's proposed action); None: the
                 decoder's ``x_ref``.
-            warm_start, backoff: as :meth:`prepare`.
+            warm_start, extend, backoff: as :meth:`prepare` (``extend``, a certified
+                filter's backup, only for a ``warm_start`` that is a solution).
 
         Raises:
             ValueError: for an observation the decoder rejects, or inputs :meth:`prepare`
@@ -314,42 +316,52 @@ class MPC:
         """
         backoff = self.backoff if backoff is None else backoff
         if isinstance(warm_start, MPCSolution) and backoff.skip_left <= 0:
-            kernel = self._kernel(reference is None)
+            kernel = self._kernel(reference is None, extend is not None)
             if kernel is not None:
-                sol = self._solve_kernel(kernel, obs, reference, warm_start, backoff)
+                sol = self._solve_kernel(kernel, obs, reference, warm_start, backoff, extend)
                 if sol is not None:
                     return sol
         inputs = self.spec.decoder.decode(obs, self.horizon)
         ref = inputs.x_ref if reference is None else reference
         request = self.prepare(
-            inputs.x0, ref, inputs.barrier_params, warm_start=warm_start, backoff=backoff
+            inputs.x0,
+            ref,
+            inputs.barrier_params,
+            warm_start=warm_start,
+            extend=extend,
+            backoff=backoff,
         )
         return self.finish(request, backoff=backoff)
 
-    def _kernel(self, decoded_reference: bool) -> StepKernel | None:
-        kernel = self._kernels.get(decoded_reference, False)
+    def _kernel(self, decoded_reference: bool, extended: bool = False) -> StepKernel | None:
+        key = (decoded_reference, extended)
+        kernel = self._kernels.get(key, False)
         if kernel is False:
             kernel = StepKernel.build(
-                self._tr, self._fast, self.spec.decoder, self._warm, decoded_reference
+                self._tr, self._fast, self.spec.decoder, self._warm, decoded_reference, extended
             )
-            self._kernels[decoded_reference] = kernel
+            self._kernels[key] = kernel
         return kernel
 
-    def _solve_kernel(self, k, obs, reference, warm, backoff) -> MPCSolution | None:
+    def _solve_kernel(self, k, obs, reference, warm, backoff, extend=None) -> MPCSolution | None:
         """The kernel's solve, or None (nothing changed) where the ordinary path must run:
         inputs of another shape, a failed compiled call or a non-finite parameter."""
         tr = self._tr
         obs = np.asarray(obs)
         w = warm.w
-        if obs.shape != (k.n_obs,) or w is None or w.shape != (tr.n_w,):
+        if obs.shape != (k.n_obs,) or obs.dtype.kind not in "fiu":  # else: decode's errors
+            return None
+        if w is None or w.shape != (tr.n_w,):
             return None
         if reference is not None:
             reference = np.asarray(reference)
-            if reference.shape != (tr.n_ref,):
+            if reference.shape != (tr.n_ref,) or reference.dtype.kind not in "fiu":
                 return None
             k.reference[:] = reference
         k.obs[:] = obs
         k.w_prev[:] = w
+        if extend is not None:
+            k.opened[:] = self._warm.extension(w, extend, k.params(k.obs, reference))
         lx, lg = warm.lam_x, warm.lam_g
         has_lam = lx is not None and lg is not None and lx.shape == (tr.n_w,)
         has_lam = has_lam and lg.shape == (tr.n_g,)  # as WarmStart.shifted_duals

@@ -13,7 +13,12 @@ few microseconds).  The kernel does all of it in one call of a CasADi function: 
     J, viol, kkt, h = check(x, p, lam)                   (the MPC's check)
 
 The extrapolated last state is :attr:`~ocbf_gym.mpc.warmstart.WarmStart.step_function`, the
-function :meth:`~ocbf_gym.mpc.warmstart.WarmStart.shifted` evaluates; the multipliers are
+function :meth:`~ocbf_gym.mpc.warmstart.WarmStart.shifted` evaluates.  A certified filter's
+shift appends its backup instead (``extend``): that opened stage (its input, state and the
+terminal ingredient's variables) is computed in numpy by
+:meth:`~ocbf_gym.mpc.warmstart.WarmStart.extension`, with the functions ``shifted`` uses, and
+given to the kernel (*extended*), which sets the stage's form variable to its relaxing value
+as ``shifted`` does.  The multipliers are
 scaled and unscaled with the same floating-point operations as
 :class:`~ocbf_gym.backends.NLPBuffer`.  So p, w0, the multipliers and the answer are those of
 :meth:`~ocbf_gym.mpc.MPC.prepare` then the fast solve, bit for bit: the kernel changes the
@@ -81,6 +86,9 @@ class StepKernel:
         n_runs: calls of :meth:`run` so far.
         decoded_reference: whether p's reference is the decoder's ``x_ref`` (else the
             caller's).
+        extended: whether the shift's opened stage is given (``opened``, a certified
+            filter's warm start, :meth:`~ocbf_gym.mpc.warmstart.WarmStart.extension`);
+            else it is the last state under the last input, computed in the kernel.
     """
 
     _OUT = ("p", "w0", "lam_x0", "lam_g0", "x", "f", "g", "lam_x", "lam_g", "lam_p", "J",
@@ -91,24 +99,40 @@ class StepKernel:
         tr: Transcription,
         fast: FastSolver,
         decoder: SliceDecoder,
-        shift: np.ndarray,
-        step: ca.Function,
+        warm: WarmStart,
         decoded_reference: bool,
+        extended: bool = False,
     ) -> None:
         self.decoded_reference = decoded_reference
+        self.extended = extended
         self._tr = tr
-        p_index = param_index(tr, decoder, decoded_reference)
+        self.p_index = param_index(tr, decoder, decoded_reference)
         n_obs = decoder.n_x + len(decoder.reference_indices) + decoder.n_barriers * decoder.n_params
         self.n_obs = n_obs
         n_ext = 0 if decoded_reference else tr.n_ref
         obs, ext = ca.MX.sym("obs", n_obs), ca.MX.sym("reference", n_ext)
         w_prev = ca.MX.sym("w_prev", tr.n_w)
-        tail = step(w_prev[tr.idx_x[-1].tolist()], w_prev[tr.idx_u[-1].tolist()])
         lx_prev, lg_prev = ca.MX.sym("lam_x_prev", tr.n_w), ca.MX.sym("lam_g_prev", tr.n_g)
-        p = ca.vertcat(obs, ext, ca.MX(1, 1))[p_index.tolist()]
+        inputs = [obs, ext, w_prev, lx_prev, lg_prev]
+        p = ca.vertcat(obs, ext, ca.MX(1, 1))[self.p_index.tolist()]
+        shift, _ = warm._shift_index(1)
         w_index = shift.copy()
-        w_index[tr.idx_x[-1]] = tr.n_w + np.arange(tr.nx)  # the extrapolated last state
-        w0 = ca.vertcat(w_prev, tail)[w_index.tolist()]
+        n_w, nu, nx, nt = tr.n_w, tr.nu, tr.nx, tr.nt
+        if extended:  # the opened stage as WarmStart.extension computes it
+            opened = ca.MX.sym("opened", nu + nx + nt)
+            inputs.append(opened)
+            sources = [w_prev, opened]
+            w_index[tr.idx_u[-1]] = n_w + np.arange(nu)
+            w_index[tr.idx_x[-1]] = n_w + nu + np.arange(nx)
+            w_index[tr.idx_t] = n_w + nu + nx + np.arange(nt)
+            if tr.nv and warm.relaxed is not None:
+                sources.append(ca.MX(ca.DM(warm.relaxed)))
+                w_index[tr.idx_v[-1]] = n_w + nu + nx + nt
+        else:  # the last state extrapolated under the last input, as WarmStart.shifted does
+            tail = warm.step_function(w_prev[tr.idx_x[-1].tolist()], w_prev[tr.idx_u[-1].tolist()])
+            sources = [w_prev, tail]
+            w_index[tr.idx_x[-1]] = n_w + np.arange(nx)
+        w0 = ca.vertcat(*sources)[w_index.tolist()]
         lam_x0 = lx_prev[shift.tolist()]
         lam_g0 = lg_prev[tr.g_shift.tolist()] if tr.g_shift is not None else ca.MX(tr.n_g, 1)
         scale = fast.buffer.objective_scale
@@ -127,9 +151,10 @@ class StepKernel:
         outs.append(ca.dot(p, p))  # finite exactly when p is (an overflow: the slow path)
         outs.append(self._record(tr, p, res[0], res[3], res[4], chk["h"]))
         outs = [ca.densify(o) for o in outs]  # structural zeros (p's zero slot) stay entries
-        fn = ca.Function("step_kernel", [obs, ext, w_prev, lx_prev, lg_prev], outs)
+        fn = ca.Function("step_kernel", inputs, outs)
         self._ins = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
-        self.obs, self.reference, self.w_prev, self.lam_x_prev, self.lam_g_prev = self._ins
+        self.obs, self.reference, self.w_prev, self.lam_x_prev, self.lam_g_prev = self._ins[:5]
+        self.opened = self._ins[5] if extended else None
         arrays = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
         for name, arr in zip(self._OUT, arrays, strict=True):
             setattr(self, name, arr)
@@ -191,7 +216,13 @@ class StepKernel:
 
     @classmethod
     def build(
-        cls, tr: Transcription, fast: FastSolver | None, decoder, warm: WarmStart, decoded: bool
+        cls,
+        tr: Transcription,
+        fast: FastSolver | None,
+        decoder,
+        warm: WarmStart,
+        decoded: bool,
+        extended: bool = False,
     ) -> StepKernel | None:
         """The kernel of an MPC, or None where it does not apply: no generated fast solver,
         a decoder other than :class:`~ocbf_gym.spec.SliceDecoder` (its subclasses may read
@@ -200,8 +231,13 @@ class StepKernel:
             return None
         if decoded and tr.n_ref != tr.nx:
             return None
-        shift, _ = warm._shift_index(1)
-        return cls(tr, fast, decoder, shift, warm.step_function, decoded)
+        return cls(tr, fast, decoder, warm, decoded, extended)
+
+    def params(self, obs: np.ndarray, reference: np.ndarray | None) -> np.ndarray:
+        """p for ``obs`` and ``reference`` in numpy, as the kernel computes it (the same
+        gather): what a certified shift's terminal guess reads."""
+        parts = (obs,) if reference is None else (obs, reference)
+        return np.concatenate((*parts, (0.0,)))[self.p_index]
 
     def run(self) -> bool:
         """Evaluate with the current inputs; False when the solver's return code was not 0

@@ -46,20 +46,22 @@ class WarmStart:
         return w
 
     def _terminal_guess(self, w: np.ndarray, x_N: np.ndarray, p: np.ndarray | None) -> None:
+        if self.tr.nt:
+            w[self.tr.idx_t] = self.terminal_guess(x_N, p)
+
+    def terminal_guess(self, x_N: np.ndarray, p: np.ndarray | None) -> np.ndarray:
+        """The terminal ingredient's variables guessed at the last state ``x_N``, with the
+        barrier parameters of step N in ``p`` (None: zeros)."""
         tr = self.tr
-        if not tr.nt:
-            return
         params = (
             tr.barrier_params_at(p, tr.horizon) if p is not None else np.zeros((tr.nb, tr.npar))
         )
-        w[tr.idx_t] = tr.terminal.variable_guess(x_N, params, tr.form, tr.horizon)
+        return tr.terminal.variable_guess(x_N, params, tr.form, tr.horizon)
 
     def rollout(self, x0: np.ndarray, policy, p: np.ndarray | None = None) -> np.ndarray:
         """Guess following ``policy`` (``x -> u``) from x0 over the horizon, with the form's
         relaxing value (gamma = 1, omega = 0, S = 0) where it has one: feasible whenever the
         policy is a certificate's backup and x0 lies in its terminal set."""
-        from ..certificates import relaxing_value
-
         tr = self.tr
         w = self.initial(x0, p)
         system = tr.spec.system
@@ -69,9 +71,8 @@ class WarmStart:
             x = system.step(x, u)
             w[tr.idx_u[k]] = u
             w[tr.idx_x[k]] = np.clip(x, *self._x_bounds)
-        relaxed = relaxing_value(tr.form)
-        if tr.nv and relaxed is not None:
-            w[tr.idx_v] = relaxed
+        if tr.nv and self.relaxed is not None:
+            w[tr.idx_v] = self.relaxed
         self._terminal_guess(w, w[tr.idx_x[-1]], p)
         return w
 
@@ -142,18 +143,40 @@ class WarmStart:
         if len(ext):
             tail, u_last = w[tr.idx_x[-1]], w[tr.idx_u[-1]]
             for k in ext:
-                u = u_last if extend is None else tr.spec.system.clip_input(extend(tail))
+                u = u_last if extend is None else self.extend_input(extend, tail)
                 tail = self.step(tail, u)
                 out[tr.idx_x[k]] = tail
                 out[tr.idx_u[k]] = u
             if extend is not None:
-                from ..certificates import relaxing_value
-
-                relaxed = relaxing_value(tr.form)
-                if tr.nv and relaxed is not None:
-                    out[tr.idx_v[ext]] = relaxed
+                if tr.nv and self.relaxed is not None:
+                    out[tr.idx_v[ext]] = self.relaxed
                 self._terminal_guess(out, out[tr.idx_x[-1]], p)
         return out
+
+    def extension(self, w: np.ndarray, extend, p: np.ndarray) -> np.ndarray:
+        """The opened stage of :meth:`shifted` by one stage with ``extend``, as one vector
+        [u (n_u), x (n_x), terminal variables (n_t)]: what the step kernel of a certified
+        filter (:mod:`~ocbf_gym.mpc.kernel`) is given, computed by the same functions."""
+        tr = self.tr
+        u = self.extend_input(extend, w[tr.idx_x[-1]])
+        x = self.step(w[tr.idx_x[-1]], u)
+        parts = [u, x]
+        if tr.nt:
+            parts.append(self.terminal_guess(x, p))
+        return np.concatenate(parts)
+
+    def extend_input(self, extend, x: np.ndarray) -> np.ndarray:
+        """The input ``extend`` (a policy ``x -> u``) applies at ``x``, clipped into the
+        input bounds."""
+        return self.tr.spec.system.clip_input(extend(x))
+
+    @functools.cached_property
+    def relaxed(self) -> float | None:
+        """The form's relaxing value (gamma = 1, omega = 0, S = 0), which a shift with
+        ``extend`` gives the opened stage's variable; None for a form without one."""
+        from ..certificates import relaxing_value
+
+        return relaxing_value(self.tr.form)
 
     @functools.cached_property
     def step_function(self) -> ca.Function:
