@@ -12,12 +12,14 @@ Three comparisons, each measured side by side in one process, the set-ups interl
    before batching (the agents solved in turn, sharing one MPC's backoff), the same without
    the fallback chain's rescues (``MPCSettings(rescue=False)``: the filter as it was before
    both; the target compares with it), and the per-agent loop with per-agent backoff
-   (``batched=False``, the batched filter's reference for equal actions).
+   (``batched=False``, the batched filter's reference for equal actions).  Three episodes
+   (seeds 0-2) by default: an episode's IPOPT fallbacks, most of its time, vary from seed to
+   seed and with the last bits of a warm start, so one episode is a noisy sample.
 3. **Training**: PPO (``MlpPolicy``, ``device="cpu"``, one torch thread, 4096 steps, seed 0)
    with 8 envs through ``VecSafetyFilter`` (GOCBF N = 8) against 8 unfiltered envs, and with
    one env through ``SafetyFilter`` (DCBF N = 1, and GOCBF N = 8) against one unfiltered env.
 
-Usage:  python benchmarks/vector_filter.py [--rounds 3] [--swarm-seeds 1] [--ppo-repeats 1]
+Usage:  python benchmarks/vector_filter.py [--rounds 3] [--swarm-seeds 3] [--ppo-repeats 1]
 """
 
 from __future__ import annotations
@@ -240,7 +242,7 @@ def training(repeats: int, total: int) -> dict[str, float]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=3, help="vector-env rounds (100 steps each)")
-    ap.add_argument("--swarm-seeds", type=int, default=1, help="swarm episodes per set-up")
+    ap.add_argument("--swarm-seeds", type=int, default=3, help="swarm episodes per set-up")
     ap.add_argument("--ppo-repeats", type=int, default=1, help="PPO runs per set-up")
     ap.add_argument("--ppo-steps", type=int, default=4096)
     ap.add_argument("--skip", nargs="*", default=(), choices=("vector", "swarm", "training"))

@@ -43,7 +43,6 @@ the backoff, which :meth:`MPC.reset` clears (controllers call it at every episod
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from typing import Any
 
@@ -318,7 +317,7 @@ class MPC:
         if isinstance(warm_start, MPCSolution) and backoff.skip_left <= 0:
             kernel = self._kernel(reference is None, extend is not None)
             if kernel is not None:
-                sol = self._solve_kernel(kernel, obs, reference, warm_start, backoff, extend)
+                sol = kernel.solve(self, obs, reference, warm_start, backoff, extend)
                 if sol is not None:
                     return sol
         inputs = self.spec.decoder.decode(obs, self.horizon)
@@ -342,57 +341,6 @@ class MPC:
             )
             self._kernels[key] = kernel
         return kernel
-
-    def _solve_kernel(self, k, obs, reference, warm, backoff, extend=None) -> MPCSolution | None:
-        """The kernel's solve, or None (nothing changed) where the ordinary path must run:
-        inputs of another shape, a failed compiled call or a non-finite parameter."""
-        tr = self._tr
-        obs = np.asarray(obs)
-        w = warm.w
-        if obs.shape != (k.n_obs,) or obs.dtype.kind not in "fiu":  # else: decode's errors
-            return None
-        if w is None or w.shape != (tr.n_w,):
-            return None
-        if reference is not None:
-            reference = np.asarray(reference)
-            if reference.shape != (tr.n_ref,) or reference.dtype.kind not in "fiu":
-                return None
-            k.reference[:] = reference
-        k.obs[:] = obs
-        k.w_prev[:] = w
-        if extend is not None:
-            k.opened[:] = self._warm.extension(w, extend, k.params(k.obs, reference))
-        lx, lg = warm.lam_x, warm.lam_g
-        has_lam = lx is not None and lg is not None and lx.shape == (tr.n_w,)
-        has_lam = has_lam and lg.shape == (tr.n_g,)  # as WarmStart.shifted_duals
-        use_lam = has_lam and backoff.keeps_duals()
-        if use_lam:
-            k.lam_x_prev[:] = lx
-            k.lam_g_prev[:] = lg
-        else:
-            k.lam_x_prev[:] = 0.0
-            k.lam_g_prev[:] = 0.0
-        t0 = time.perf_counter()
-        ran = k.run()
-        elapsed = time.perf_counter() - t0
-        if not ran or not math.isfinite(k.p_norm[0]):
-            if has_lam and not use_lam:
-                backoff.dual_left += 1  # undo keeps_duals: the ordinary path decides again
-            return None
-        s = self.settings
-        if not accepts(True, k.check, s.check_tol, s.kkt_tol):
-            lam = (k.lam_x0.copy(), k.lam_g0.copy()) if use_lam else None
-            request = SolveRequest(k.p.copy(), k.w0.copy(), lam, True)
-            return self.finish(request, backoff=backoff, attempt=k.attempt(elapsed))
-        self.n_solves += 1  # as _chain's accepted fast answer
-        backoff.run = 0
-        if math.isfinite(k.J[0]):
-            return k.solution(elapsed, self.backend)
-        lam_out = (k.lam_x.copy(), k.lam_g.copy())
-        return self._solution(
-            k.x.copy(), k.p.copy(), k.status, True, -1, elapsed, self.backend,
-            float(k.kkt[0]), lam_out, k.check,
-        )  # fmt: skip
 
     def prepare(
         self,

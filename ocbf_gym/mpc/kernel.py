@@ -32,13 +32,16 @@ rejects, goes through :meth:`~ocbf_gym.mpc.MPC.prepare` and the fallback chain o
 
 from __future__ import annotations
 
+import math
+import time
 from types import SimpleNamespace
 
 import casadi as ca
 import numpy as np
 
 from ..spec import SliceDecoder
-from .batch import FastAttempt
+from .batch import FastAttempt, SolveRequest
+from .check import accepts
 from .solution import MPCSolution
 from .solvers import FastSolver
 from .transcription import Transcription
@@ -238,6 +241,60 @@ class StepKernel:
         gather): what a certified shift's terminal guess reads."""
         parts = (obs,) if reference is None else (obs, reference)
         return np.concatenate((*parts, (0.0,)))[self.p_index]
+
+    def solve(self, mpc, obs, reference, warm, backoff, extend=None) -> MPCSolution | None:
+        """``mpc``'s solve through this kernel (:meth:`MPC.solve_observation
+        <ocbf_gym.mpc.MPC.solve_observation>` with a solution ``warm`` to start from), or None
+        with nothing changed where the ordinary path must run: inputs of another shape or
+        kind, a failed compiled call, or a non-finite parameter (whose error the ordinary path
+        raises)."""
+        tr = self._tr
+        obs = np.asarray(obs)
+        w = warm.w
+        if obs.shape != (self.n_obs,) or obs.dtype.kind not in "fiu":  # else: decode's errors
+            return None
+        if w is None or w.shape != (tr.n_w,):
+            return None
+        if reference is not None:
+            reference = np.asarray(reference)
+            if reference.shape != (tr.n_ref,) or reference.dtype.kind not in "fiu":
+                return None
+            self.reference[:] = reference
+        self.obs[:] = obs
+        self.w_prev[:] = w
+        if extend is not None:
+            self.opened[:] = mpc._warm.extension(w, extend, self.params(self.obs, reference))
+        lx, lg = warm.lam_x, warm.lam_g
+        has_lam = lx is not None and lg is not None and lx.shape == (tr.n_w,)
+        has_lam = has_lam and lg.shape == (tr.n_g,)  # as WarmStart.shifted_duals
+        use_lam = has_lam and backoff.keeps_duals()
+        if use_lam:
+            self.lam_x_prev[:] = lx
+            self.lam_g_prev[:] = lg
+        else:
+            self.lam_x_prev[:] = 0.0
+            self.lam_g_prev[:] = 0.0
+        t0 = time.perf_counter()
+        ran = self.run()
+        elapsed = time.perf_counter() - t0
+        if not ran or not math.isfinite(self.p_norm[0]):
+            if has_lam and not use_lam:
+                backoff.dual_left += 1  # undo keeps_duals: the ordinary path decides again
+            return None
+        s = mpc.settings
+        if not accepts(True, self.check, s.check_tol, s.kkt_tol):
+            lam = (self.lam_x0.copy(), self.lam_g0.copy()) if use_lam else None
+            request = SolveRequest(self.p.copy(), self.w0.copy(), lam, True)
+            return mpc.finish(request, backoff=backoff, attempt=self.attempt(elapsed))
+        mpc.n_solves += 1  # as MPC._chain's accepted fast answer
+        backoff.run = 0
+        if math.isfinite(self.J[0]):
+            return self.solution(elapsed, mpc.backend)
+        lam_out = (self.lam_x.copy(), self.lam_g.copy())
+        return mpc._solution(
+            self.x.copy(), self.p.copy(), self.status, True, -1, elapsed, mpc.backend,
+            float(self.kkt[0]), lam_out, self.check,
+        )  # fmt: skip
 
     def run(self) -> bool:
         """Evaluate with the current inputs; False when the solver's return code was not 0
