@@ -17,7 +17,8 @@ Three comparisons, each measured side by side in one process, the set-ups interl
    seed and with the last bits of a warm start, so one episode is a noisy sample.
 3. **Training**: PPO (``MlpPolicy``, ``device="cpu"``, one torch thread, 4096 steps, seed 0)
    with 8 envs through ``VecSafetyFilter`` (GOCBF N = 8) against 8 unfiltered envs, and with
-   one env through ``SafetyFilter`` (DCBF N = 1, and GOCBF N = 8) against one unfiltered env.
+   one env through ``SafetyFilter`` (DCBF N = 1 certified and plain, the paper's CBF-QP; GOCBF
+   N = 8) against one unfiltered env.
 
 Usage:  python benchmarks/vector_filter.py [--rounds 3] [--swarm-seeds 3] [--ppo-repeats 1]
 """
@@ -205,6 +206,10 @@ def training(repeats: int, total: int) -> dict[str, float]:
             return VecMonitor(DummyVecEnv([make]))
         if name == "1 env, DCBF N=1":
             return VecMonitor(DummyVecEnv([lambda: SafetyFilter(make(), horizon=1)]))
+        if name == "1 env, DCBF N=1 (CBF-QP), plain":
+            return VecMonitor(
+                DummyVecEnv([lambda: SafetyFilter(make(), horizon=1, certified=False)])
+            )
         if name == "1 env, GOCBF N=8":
             return VecMonitor(DummyVecEnv([lambda: SafetyFilter(make(), GOCBF, 8)]))
         if name == "1 env, GOCBF N=8, plain":
@@ -220,6 +225,7 @@ def training(repeats: int, total: int) -> dict[str, float]:
     names = [
         "1 env, unfiltered",
         "1 env, DCBF N=1",
+        "1 env, DCBF N=1 (CBF-QP), plain",
         "1 env, GOCBF N=8",
         "1 env, GOCBF N=8, plain",
         "8 envs, unfiltered",
@@ -312,13 +318,15 @@ def main(argv: list[str] | None = None) -> int:
             ["set-up", "wall time [s]"],
             [[k, f"{v:.2f}"] for k, v in res.items()],
             note="The filters are certified (the default on this task) unless marked plain; "
-            "the targets are on the default filter.",
+            "the targets are on the default filter, but the CBF-QP's on the paper's CBF-QP "
+            "(plain: the certified DCBF N=1 filter also keeps a braking path inside the box, "
+            "an NLP), as in peers.md and filter_overhead.md.",
         )
         for what, num, den, goal in (
             ("PPO 8 envs, VecSafetyFilter GOCBF N=8 / unfiltered",
              "8 envs, VecSafetyFilter GOCBF N=8", "8 envs, unfiltered", 1.3),
-            ("PPO 1 env, CBF-QP (DCBF N=1) / unfiltered", "1 env, DCBF N=1",
-             "1 env, unfiltered", 1.15),
+            ("PPO 1 env, CBF-QP (DCBF N=1, plain) / unfiltered",
+             "1 env, DCBF N=1 (CBF-QP), plain", "1 env, unfiltered", 1.15),
             ("PPO 1 env, GOCBF N=8 / unfiltered", "1 env, GOCBF N=8", "1 env, unfiltered", 1.5),
         ):  # fmt: skip
             rep.target(what, res[num] / res[den], goal, lower=True)
