@@ -216,8 +216,8 @@ class VecSafetyFilter(VecEnvWrapper):
     SB3's twin of :class:`~ocbf_gym.wrappers.VectorSafetyFilter`: the same problem, fallbacks
     and certification as :class:`~ocbf_gym.wrappers.SafetyFilter`, and bit for bit the same
     actions and ``infos[i]["safety"]`` as one ``SafetyFilter`` inside each env, but the first
-    fast attempt of all envs runs in one mapped call of the compiled solver
-    (:mod:`ocbf_gym.mpc.batch`).
+    fast attempt of all envs runs together (:mod:`ocbf_gym.mpc.batch`: one mapped call of the
+    compiled solver, or one thread per CPU).
 
     **Spec**: read from each env of a ``DummyVecEnv`` (one task for all); a ``VecEnv`` whose
     envs live in other processes (``SubprocVecEnv``) needs ``spec=``.  Between the filter and

@@ -1,26 +1,33 @@
-"""Batched fast solves: one call of an MPC's compiled solver (and check) for many problems.
+"""Batched fast solves: the first fast attempt of many problems of one MPC at once.
 
 Loops that share one compiled MPC (the sub-envs of a vector env, the agents of a swarm) each
 prepare their solve (:meth:`~ocbf_gym.mpc.MPC.prepare`, a :class:`SolveRequest`); a
-:class:`BatchSolver` runs the first fast attempt of all of them in one call of the generated
-solver mapped over the batch (CasADi ``Function.map``, threaded), then the mapped check; each
-loop finishes its own solve from its :class:`FastAttempt` (:meth:`~ocbf_gym.mpc.MPC.finish`:
-the retry, the crossover, IPOPT and the backoff only where its fast answer was rejected).
+:class:`BatchSolver` runs the first fast attempt of all of them, on one thread in one call of
+the generated solver mapped over the batch (CasADi ``Function.map``) and of the mapped check,
+or on several threads (below); each loop finishes its own solve from its :class:`FastAttempt`
+(:meth:`~ocbf_gym.mpc.MPC.finish`: the retry, the crossover, IPOPT and the backoff only where
+its fast answer was rejected).
 
 **Same answers as solving alone.**  Each mapped call is the compiled solver on one problem's
 inputs, with the memory of its own, and the multipliers are scaled and unscaled with the same
 floating-point operations as :class:`~ocbf_gym.backends.NLPBuffer` does: a problem gets the
 answer bit for bit that its own solve gets, whatever the batch size, the other problems and
 the number of threads.  The mapped function reports one return code for the whole batch;
-when it is not 0 (some solve failed inside the generated code; a serial chunk of the map also
-stops at its first failure) the batch gives no attempts and every loop solves alone, so the
-per-solve return code still decides as it does for a single solve.
+when it is not 0 (some solve failed inside the generated code; the map also stops at its
+first failure) the batch gives no attempts and every loop solves alone, so the per-solve
+return code still decides as it does for a single solve.
 
-**Threads.**  A mapped call runs its problems on up to ``n_threads`` threads; starting a
-thread costs tens of microseconds, as much as a whole solve of a small SQP, so by default
-(``n_threads=None``) a batch runs on one thread until its solves are seen to cost more than
-:data:`THREAD_MIN_SOLVE` each (an estimate from the batches' wall times), then on one
-thread per CPU.  The answers do not depend on the threads.
+**Threads.**  A batch runs on up to ``n_threads`` threads; handing work to a thread costs tens
+of microseconds, as much as a whole solve of a small SQP, so by default (``n_threads=None``) a
+batch runs on one thread (the mapped call) until its solves are seen to cost more than
+:data:`THREAD_MIN_SOLVE` each (an estimate from the batches' wall times), then on one thread
+per CPU.  Threaded, each thread has its own buffered solver and check (a *lane*) and takes the
+next unsolved problem until none is left (:class:`_Lanes`): solve times are heavy-tailed (a
+hard step costs ten times a converging one), and a fixed split, as CasADi's thread map makes
+(contiguous chunks), leaves one thread waiting on another's hard problem.  A lane is the
+compiled solver called as a single solve calls it, so its answers are those bits too, and a
+problem whose return code is not 0 gets no attempt (its loop solves alone).  The answers do
+not depend on the threads.
 
 **Which MPCs.**  Only a generated (compiled) fast backend is batched (an interpreted ``nlpsol``
 keeps per-call statistics a map does not return); :meth:`BatchSolver.attempts` returns None
@@ -31,10 +38,13 @@ from __future__ import annotations
 
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from ..backends import NLPBuffer
 
 __all__ = ["THREAD_MIN_SOLVE", "BatchSolver", "FastAttempt", "SolveRequest"]
 
@@ -104,10 +114,9 @@ class _Mapped:
     """The solver and the check mapped over ``k`` problems, called through buffers on
     (k, n) arrays (row i: problem i; CasADi's column-major (n, k) is the same memory)."""
 
-    def __init__(self, fast: Any, k: int, threads: int) -> None:
+    def __init__(self, fast: Any, k: int) -> None:
         solver, check = fast.buffer.fn, fast.check.fn
-        self.threads = threads
-        msolver = solver.map(k, "thread", threads) if threads > 1 else solver.map(k)
+        msolver = solver.map(k)
         mcheck = check.map(k)
         self.scale = fast.buffer.objective_scale
         bounds = fast.bounds
@@ -158,12 +167,84 @@ class _Mapped:
         return True
 
 
+_POOL: ThreadPoolExecutor | None = None  # the lanes' worker threads, shared, made at first use
+
+
+def _pool() -> ThreadPoolExecutor:
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max(1, (os.cpu_count() or 1) - 1), "ocbf-batch")
+    return _POOL
+
+
+class _Lanes:
+    """``threads`` lanes (a buffered copy of the fast solver and its check each) that solve a
+    batch together, each taking the next unsolved problem (see the module docstring)."""
+
+    def __init__(self, fast: Any, tr: Any, threads: int) -> None:
+        from .check import CheckBuffer
+
+        b = fast.buffer
+        self.lanes = []
+        for _ in range(threads):
+            buf = NLPBuffer(
+                b.fn, *fast.bounds, has_stats=b.has_stats, objective_scale=b.objective_scale,
+                label=b._labels[0], converged=b.converged,
+            )  # fmt: skip
+            check = CheckBuffer(fast.check.fn, tr, inputs=(buf.x, buf.p, buf.lam_x, buf.lam_g))
+            self.lanes.append((buf, check))
+        self.threads = threads
+
+    def _work(self, lane: int, requests, rows, ok, order) -> None:
+        buf, check = self.lanes[lane]
+        for i in iter(lambda: next(order, None), None):
+            req = requests[i]
+            buf.x0[:] = req.w0
+            buf.p[:] = req.p
+            if req.lam is None:
+                buf.lam_x0[:] = 0.0
+                buf.lam_g0[:] = 0.0
+            else:
+                buf.lam_x0[:] = req.lam[0]
+                buf.lam_g0[:] = req.lam[1]
+            try:
+                solved = buf.run()[0]
+            except RuntimeError:  # an evaluation error: the loop's own solve reports it
+                continue
+            if not solved:
+                continue
+            check.eval(buf.x, buf.p, buf.lam_x, buf.lam_g)
+            out = (buf.x, buf.f, buf.g, buf.lam_x, buf.lam_g, buf.lam_p,
+                   check.f, check.viol, check.kkt, check.h)  # fmt: skip
+            for dst, src in zip(rows, out, strict=True):
+                dst[i] = src
+            ok[i] = True
+
+    def run(self, requests) -> tuple[list[np.ndarray], np.ndarray]:
+        """Solve and check every request: the output arrays (one row per request, as
+        :class:`FastAttempt`'s fields) and which rows hold an answer (return code 0)."""
+        k = len(requests)
+        b, c = self.lanes[0]
+        rows = [np.zeros((k, a.size)) for a in (b.x, b.f, b.g, b.lam_x, b.lam_g, b.lam_p)]
+        rows += [np.zeros((k, a.size)) for a in (c.f, c.viol, c.kkt, c.h)]
+        ok = np.zeros(k, dtype=bool)
+        order = iter(range(k))  # next() on it is atomic under the GIL: each row taken once
+        helpers = [
+            _pool().submit(self._work, lane, requests, rows, ok, order)
+            for lane in range(1, min(self.threads, k))
+        ]
+        self._work(0, requests, rows, ok, order)
+        for h in helpers:
+            h.result()
+        return rows, ok
+
+
 class BatchSolver:
     """The first fast attempt of many solves of one MPC in one mapped call.
 
     Args:
         mpc: the :class:`~ocbf_gym.mpc.MPC` whose requests are solved.
-        n_threads: most threads of a mapped call (None: one, or one per CPU once the solves
+        n_threads: most threads of a batch (None: one, or one per CPU once the solves
             cost more than :data:`THREAD_MIN_SOLVE`); the answers do not depend on it.
     """
 
@@ -179,9 +260,32 @@ class BatchSolver:
         self._solve_cost = 0.0  # running estimate of one solve's wall time [s]
         fast = mpc.fast_solver
         self._fast = fast if fast is not None and fast.impl == "generated" else None
-        self._mapped: dict[tuple[int, int], _Mapped] = {}
+        self._mapped: dict[int, _Mapped] = {}
+        self._lanes: dict[int, _Lanes] = {}
         self.n_batches = 0
         self.n_failed_batches = 0
+
+    def _threaded(self, requests: list[SolveRequest], threads: int) -> list[FastAttempt | None]:
+        """:meth:`attempts` on ``threads`` lanes (None for a problem whose return code was not
+        0: its loop solves alone)."""
+        k = len(requests)
+        lanes = self._lanes.get(threads)
+        if lanes is None:
+            lanes = self._lanes[threads] = _Lanes(self._fast, self.mpc.transcription, threads)
+        t0 = time.perf_counter()
+        rows, ok = lanes.run(requests)
+        share = (time.perf_counter() - t0) / k
+        self._record(share * min(threads, k), ok.all())
+        status = self._fast.buffer._labels[0]
+        return [
+            FastAttempt(*(r[i] for r in rows), status, share) if ok[i] else None for i in range(k)
+        ]
+
+    def _record(self, cost: float, ok: bool) -> None:
+        """Count a batch whose solves cost ``cost`` each (had they run alone) [s]."""
+        self._solve_cost = cost if not self.n_batches else 0.9 * self._solve_cost + 0.1 * cost
+        self.n_batches += 1
+        self.n_failed_batches += not ok
 
     def _threads(self, k: int) -> int:
         if self.n_threads is not None:
@@ -195,17 +299,20 @@ class BatchSolver:
         """Whether the MPC's fast solver is compiled code (else nothing is batched)."""
         return self._fast is not None
 
-    def attempts(self, requests: list[SolveRequest]) -> list[FastAttempt] | None:
+    def attempts(self, requests: list[SolveRequest]) -> list[FastAttempt | None] | None:
         """The fast attempt of each request (in order), or None: solve each alone (an MPC
-        without a compiled fast solver, or a batch whose return code was not 0)."""
+        without a compiled fast solver, or a one-thread batch whose return code was not 0);
+        threaded, None for each problem whose own return code was not 0."""
         fast = self._fast
         k = len(requests)
         if fast is None or k == 0:
             return None
         threads = self._threads(k)
-        mapped = self._mapped.get((k, threads))
+        if threads > 1:
+            return self._threaded(requests, threads)
+        mapped = self._mapped.get(k)
         if mapped is None:
-            mapped = self._mapped[k, threads] = _Mapped(fast, k, threads)
+            mapped = self._mapped[k] = _Mapped(fast, k)
         for i, req in enumerate(requests):
             mapped.x0[i] = req.w0
             mapped.p[i] = req.p
@@ -218,11 +325,8 @@ class BatchSolver:
         t0 = time.perf_counter()
         ok = mapped.run()
         share = (time.perf_counter() - t0) / k
-        cost = share * threads  # one solve's wall time, had it run alone
-        self._solve_cost = cost if not self.n_batches else 0.9 * self._solve_cost + 0.1 * cost
-        self.n_batches += 1
+        self._record(share, ok)  # one thread: a solve's wall time is its share
         if not ok:
-            self.n_failed_batches += 1
             return None
         status = fast.buffer._labels[0]  # what NLPBuffer.run reports for return code 0
         m = mapped

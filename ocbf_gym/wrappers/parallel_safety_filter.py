@@ -44,8 +44,8 @@ class ParallelSafetyFilter(BaseParallelWrapper):
     object (return one spec object for identical agents to compile once); each agent keeps its
     own warm start, fallback plan and backoff (an agent's rejected fast answers never send
     another agent's solves to IPOPT), so its actions do not depend on which agents share its
-    MPC.  **Batched**: each step the first fast attempt of every agent of one MPC runs in one
-    call of the compiled solver mapped over the agents (:mod:`ocbf_gym.mpc.batch`); the retry,
+    MPC.  **Batched**: each step the first fast attempt of every agent of one MPC runs
+    together (:mod:`ocbf_gym.mpc.batch`: one mapped call, or one thread per CPU); the retry,
     crossover and IPOPT run per agent where its answer was rejected.  The actions are those
     of the agents solved one after another (``batched=False``), bit for bit.
 

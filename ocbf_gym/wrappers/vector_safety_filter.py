@@ -3,12 +3,12 @@ per step for all sub-envs.
 
 Every sub-env of a vector env runs the same task, so their filter problems are one compiled
 MPC with different numbers.  Each step the filter prepares every sub-env's solve, runs the
-first fast attempt of all of them in one call of the compiled solver mapped over the batch
-(:mod:`ocbf_gym.mpc.batch`, threaded), and finishes each sub-env's solve from its answer: the
-retry, the crossover and IPOPT only for the sub-envs whose fast answer was rejected.  Each
-sub-env keeps its own warm starts, plans, certified plan and backoff
-(:meth:`~ocbf_gym.controllers.SafetyFilterController.twin`), so it applies bit for bit the
-actions that one :class:`~ocbf_gym.wrappers.SafetyFilter` per sub-env would
+first fast attempt of all of them together (:mod:`ocbf_gym.mpc.batch`: one call of the
+compiled solver mapped over the batch, or one thread per CPU for costly solves), and finishes
+each sub-env's solve from its answer: the retry, the crossover and IPOPT only for the sub-envs
+whose fast answer was rejected.  Each sub-env keeps its own warm starts, plans, certified plan
+and backoff (:meth:`~ocbf_gym.controllers.SafetyFilterController.twin`), so it applies bit for
+bit the actions that one :class:`~ocbf_gym.wrappers.SafetyFilter` per sub-env would
 (``tests/test_vector_filter.py``).
 """
 
