@@ -18,9 +18,10 @@ Three comparisons, each measured side by side in one process, the set-ups interl
 3. **Training**: PPO (``MlpPolicy``, ``device="cpu"``, one torch thread, 4096 steps, seed 0)
    with 8 envs through ``VecSafetyFilter`` (GOCBF N = 8) against 8 unfiltered envs, and with
    one env through ``SafetyFilter`` (DCBF N = 1 certified and plain, the paper's CBF-QP; GOCBF
-   N = 8) against one unfiltered env.
+   N = 8) against one unfiltered env; three runs per set-up by default (one run's wall time
+   varies by a third: the filters' IPOPT fallbacks depend on where the policy explores).
 
-Usage:  python benchmarks/vector_filter.py [--rounds 3] [--swarm-seeds 3] [--ppo-repeats 1]
+Usage:  python benchmarks/vector_filter.py [--rounds 3] [--swarm-seeds 3] [--ppo-repeats 3]
 """
 
 from __future__ import annotations
@@ -249,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=3, help="vector-env rounds (100 steps each)")
     ap.add_argument("--swarm-seeds", type=int, default=3, help="swarm episodes per set-up")
-    ap.add_argument("--ppo-repeats", type=int, default=1, help="PPO runs per set-up")
+    ap.add_argument("--ppo-repeats", type=int, default=3, help="PPO runs per set-up")
     ap.add_argument("--ppo-steps", type=int, default=4096)
     ap.add_argument("--skip", nargs="*", default=(), choices=("vector", "swarm", "training"))
     add_out_argument(ap, "vector_filter")
