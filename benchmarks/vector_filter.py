@@ -18,8 +18,8 @@ Three comparisons, each measured side by side in one process, the set-ups interl
 3. **Training**: PPO (``MlpPolicy``, ``device="cpu"``, one torch thread, 4096 steps, seed 0)
    with 8 envs through ``VecSafetyFilter`` (GOCBF N = 8) against 8 unfiltered envs, and with
    one env through ``SafetyFilter`` (DCBF N = 1 certified and plain, the paper's CBF-QP; GOCBF
-   N = 8) against one unfiltered env; three runs per set-up by default (one run's wall time
-   varies by a third: the filters' IPOPT fallbacks depend on where the policy explores).
+   N = 8) against one unfiltered env; three runs per set-up by default (one run's wall time,
+   the unfiltered one's too, varied by up to a third from run to run).
 
 Usage:  python benchmarks/vector_filter.py [--rounds 3] [--swarm-seeds 3] [--ppo-repeats 3]
 """
