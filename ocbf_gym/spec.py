@@ -127,12 +127,16 @@ class SliceDecoder(ObservationDecoder):
     def _ref_index(self) -> np.ndarray:
         return np.asarray(self.reference_indices, dtype=np.intp)
 
+    @property
+    def size(self) -> int:
+        """The observation's length: state, reference entries, barrier parameters."""
+        return self.n_x + len(self.reference_indices) + self.n_barriers * self.n_params
+
     def decode(self, obs: np.ndarray, horizon: int) -> MPCInputs:
         obs = np.asarray(obs, dtype=float).ravel()
         n_ref = len(self.reference_indices)
-        expected = self.n_x + n_ref + self.n_barriers * self.n_params
-        if obs.shape != (expected,):
-            raise ValueError(f"observation of shape {obs.shape}, expected ({expected},)")
+        if obs.shape != (self.size,):
+            raise ValueError(f"observation of shape {obs.shape}, expected ({self.size},)")
         x0 = obs[: self.n_x].copy()
         x_ref = np.zeros(self.n_x)
         x_ref[self._ref_index] = obs[self.n_x : self.n_x + n_ref]

@@ -46,7 +46,7 @@ from __future__ import annotations
 
 from . import auto, fatrop, ipopt, qp, sqp
 from .base import IPOPT_OK, Backend, OCPStructure, check_options, merge_options
-from .buffer import NLPBuffer
+from .buffer import NLPBuffer, bound_buffer
 from .cache import CACHE_MB, cache_dir, cache_info, cache_limit_bytes, clear_cache, prune_cache
 from .codegen import GeneratedSource, compile_source, generate_source, load_generated
 from .quiet import quiet_stdout
@@ -61,6 +61,7 @@ __all__ = [
     "GeneratedSource",
     "NLPBuffer",
     "OCPStructure",
+    "bound_buffer",
     "cache_dir",
     "cache_info",
     "cache_limit_bytes",

@@ -11,7 +11,19 @@ import numpy as np
 
 from .base import IPOPT_OK
 
-__all__ = ["NLPBuffer"]
+__all__ = ["NLPBuffer", "bound_buffer"]
+
+
+def bound_buffer(fn: ca.Function, inputs, outputs):
+    """``fn.buffer()`` with ``inputs`` and ``outputs`` (contiguous float64 numpy arrays, in
+    ``fn``'s order) bound to it: (buffer, eval), ``eval()`` reading the one and writing the
+    other.  The caller keeps the arrays alive as long as it calls ``eval``."""
+    buf, ev = fn.buffer()
+    for i, arr in enumerate(inputs):
+        buf.set_arg(i, memoryview(arr))
+    for i, arr in enumerate(outputs):
+        buf.set_res(i, memoryview(arr))
+    return buf, ev
 
 
 class NLPBuffer:
@@ -73,11 +85,7 @@ class NLPBuffer:
         cuts = np.cumsum([1, n_w, n_g])
         self.f, self.lam_x, self.lam_g, self.lam_p = np.split(self._scaled_out, cuts)
         outs = [self.x, self.f, self.g, self.lam_x, self.lam_g, self.lam_p]
-        self._buf, self._eval = fn.buffer()
-        for i, arr in enumerate(ins):
-            self._buf.set_arg(i, memoryview(arr))
-        for i, arr in enumerate(outs):
-            self._buf.set_res(i, memoryview(arr))
+        self._buf, self._eval = bound_buffer(fn, ins, outs)
         self._keep = (ins, outs)
 
     def run(self) -> tuple[bool, str, int]:

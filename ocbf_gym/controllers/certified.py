@@ -150,14 +150,12 @@ class CertifiedSolver:
         sol = None
         for m in order:
             mpc = self.mpcs[m]
-            if isinstance(first, MPCSolution) and m == order[0]:
+            if m != order[0] or first is None:
+                sol = mpc.finish(self.request(x0, u_ref, bp, m), backoff=self.backoffs[m])
+            elif isinstance(first, MPCSolution):
                 sol = first
             else:
-                if first is not None and m == order[0]:
-                    req, attempt = first
-                else:
-                    req, attempt = self.request(x0, u_ref, bp, m), None
-                sol = mpc.finish(req, backoff=self.backoffs[m], attempt=attempt)
+                sol = mpc.finish(first[0], backoff=self.backoffs[m], attempt=first[1])
             check_tol = mpc.settings.check_tol
             if sol.success or _feasible(sol, check_tol):
                 self.plan = CertifiedPlan(sol, m)

@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from ..backends import NLPBuffer
+from ..backends import bound_buffer
 
 __all__ = ["THREAD_MIN_SOLVE", "BatchSolver", "FastAttempt", "SolveRequest"]
 
@@ -134,19 +134,11 @@ class _Mapped:
         ins = [self.x0, self.p, *tiled, *lam_in]
         outs = [np.zeros((k, solver.nnz_out(i))) for i in range(6)]
         self.x, self.f, self.g, self.lam_x, self.lam_g, self.lam_p = outs
-        self._buf, self._eval = msolver.buffer()
-        for i, arr in enumerate(ins):
-            self._buf.set_arg(i, memoryview(arr))
-        for i, arr in enumerate(outs):
-            self._buf.set_res(i, memoryview(arr))
+        self._buf, self._eval = bound_buffer(msolver, ins, outs)
         cins = [self.x, self.p, self.lam_x, self.lam_g]
         couts = [np.zeros((k, check.nnz_out(i))) for i in range(4)]
         self.J, self.viol, self.kkt, self.h = couts
-        self._cbuf, self._ceval = mcheck.buffer()
-        for i, arr in enumerate(cins):
-            self._cbuf.set_arg(i, memoryview(arr))
-        for i, arr in enumerate(couts):
-            self._cbuf.set_res(i, memoryview(arr))
+        self._cbuf, self._ceval = bound_buffer(mcheck, cins, couts)
         self._keep = (msolver, mcheck, ins, outs, cins, couts)
 
     def run(self) -> bool:
@@ -182,38 +174,16 @@ class _Lanes:
     batch together, each taking the next unsolved problem (see the module docstring)."""
 
     def __init__(self, fast: Any, tr: Any, threads: int) -> None:
-        from .check import CheckBuffer
-
-        b = fast.buffer
-        self.lanes = []
-        for _ in range(threads):
-            buf = NLPBuffer(
-                b.fn, *fast.bounds, has_stats=b.has_stats, objective_scale=b.objective_scale,
-                label=b._labels[0], converged=b.converged,
-            )  # fmt: skip
-            check = CheckBuffer(fast.check.fn, tr, inputs=(buf.x, buf.p, buf.lam_x, buf.lam_g))
-            self.lanes.append((buf, check))
+        self.lanes = [fast.copy(tr) for _ in range(threads)]
         self.threads = threads
 
     def _work(self, lane: int, requests, rows, ok, order) -> None:
-        buf, check = self.lanes[lane]
+        solver = self.lanes[lane]
+        buf, check = solver.buffer, solver.check
         for i in iter(lambda: next(order, None), None):
             req = requests[i]
-            buf.x0[:] = req.w0
-            buf.p[:] = req.p
-            if req.lam is None:
-                buf.lam_x0[:] = 0.0
-                buf.lam_g0[:] = 0.0
-            else:
-                buf.lam_x0[:] = req.lam[0]
-                buf.lam_g0[:] = req.lam[1]
-            try:
-                solved = buf.run()[0]
-            except RuntimeError:  # an evaluation error: the loop's own solve reports it
-                continue
-            if not solved:
-                continue
-            check.eval(buf.x, buf.p, buf.lam_x, buf.lam_g)
+            if not solver.solve(req.w0, req.p, req.lam)[0]:
+                continue  # no attempt: the loop's own solve reports the failure
             out = (buf.x, buf.f, buf.g, buf.lam_x, buf.lam_g, buf.lam_p,
                    check.f, check.viol, check.kkt, check.h)  # fmt: skip
             for dst, src in zip(rows, out, strict=True):
@@ -224,7 +194,7 @@ class _Lanes:
         """Solve and check every request: the output arrays (one row per request, as
         :class:`FastAttempt`'s fields) and which rows hold an answer (return code 0)."""
         k = len(requests)
-        b, c = self.lanes[0]
+        b, c = self.lanes[0].buffer, self.lanes[0].check
         rows = [np.zeros((k, a.size)) for a in (b.x, b.f, b.g, b.lam_x, b.lam_g, b.lam_p)]
         rows += [np.zeros((k, a.size)) for a in (c.f, c.viol, c.kkt, c.h)]
         ok = np.zeros(k, dtype=bool)
@@ -240,7 +210,7 @@ class _Lanes:
 
 
 class BatchSolver:
-    """The first fast attempt of many solves of one MPC in one mapped call.
+    """The first fast attempt of many solves of one MPC at once.
 
     Args:
         mpc: the :class:`~ocbf_gym.mpc.MPC` whose requests are solved.

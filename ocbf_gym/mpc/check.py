@@ -21,6 +21,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from ..backends.buffer import bound_buffer
 from .transcription import Transcription
 
 __all__ = ["CheckBuffer", "accepts", "check_function", "is_feasible"]
@@ -80,11 +81,9 @@ class CheckBuffer:
         self.viol = np.zeros(1)
         self.kkt = np.zeros(1)
         self.h = np.zeros(tr.nb * (tr.horizon + 1))
-        self._buf, self._eval = fn.buffer()
-        for i, arr in enumerate((self.w, self.p, self.lam_x, self.lam_g)):
-            self._buf.set_arg(i, memoryview(arr))
-        for i, arr in enumerate((self.f, self.viol, self.kkt, self.h)):
-            self._buf.set_res(i, memoryview(arr))
+        self._buf, self._eval = bound_buffer(
+            fn, (self.w, self.p, self.lam_x, self.lam_g), (self.f, self.viol, self.kkt, self.h)
+        )
 
     def eval(self, w, p, lam_x, lam_g) -> None:
         """Evaluate at ``w`` with parameters ``p`` and multipliers (None: zeros)."""

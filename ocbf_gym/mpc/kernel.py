@@ -39,6 +39,7 @@ from types import SimpleNamespace
 import casadi as ca
 import numpy as np
 
+from ..backends.buffer import bound_buffer
 from ..spec import SliceDecoder
 from .batch import FastAttempt, SolveRequest
 from .check import accepts
@@ -59,7 +60,7 @@ def param_index(tr: Transcription, decoder: SliceDecoder, decoded_reference: boo
         decoded_reference: True: the reference is the decoder's ``x_ref`` (zeros but at its
             ``reference_indices``); False: the caller's reference vector (n_ref,).
     """
-    n_obs = decoder.n_x + len(decoder.reference_indices) + decoder.n_barriers * decoder.n_params
+    n_obs = decoder.size
     zero = n_obs + (0 if decoded_reference else tr.n_ref)
     idx = list(range(tr.nx))
     if decoded_reference:
@@ -110,8 +111,7 @@ class StepKernel:
         self.extended = extended
         self._tr = tr
         self.p_index = param_index(tr, decoder, decoded_reference)
-        n_obs = decoder.n_x + len(decoder.reference_indices) + decoder.n_barriers * decoder.n_params
-        self.n_obs = n_obs
+        self.n_obs = n_obs = decoder.size
         n_ext = 0 if decoded_reference else tr.n_ref
         obs, ext = ca.MX.sym("obs", n_obs), ca.MX.sym("reference", n_ext)
         w_prev = ca.MX.sym("w_prev", tr.n_w)
@@ -162,11 +162,7 @@ class StepKernel:
         for name, arr in zip(self._OUT, arrays, strict=True):
             setattr(self, name, arr)
         self._outs = arrays
-        self._buf, self._eval = fn.buffer()
-        for i, arr in enumerate(self._ins):
-            self._buf.set_arg(i, memoryview(arr))
-        for i, arr in enumerate(arrays):
-            self._buf.set_res(i, memoryview(arr))
+        self._buf, self._eval = bound_buffer(fn, self._ins, arrays)
         self._fn = fn
         #: the check's outputs under :class:`~ocbf_gym.mpc.check.CheckBuffer`'s names
         self.check = SimpleNamespace(f=self.J, viol=self.viol, kkt=self.kkt, h=self.h)

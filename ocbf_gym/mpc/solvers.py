@@ -3,6 +3,7 @@ reference (IPOPT) that answers when the fast one is rejected."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import re
 import time
@@ -65,6 +66,18 @@ class FastSolver:
         result = self.run(w0)
         self.check.eval(b.x, b.p, b.lam_x, b.lam_g)
         return result
+
+    def copy(self, tr: Transcription) -> FastSolver:
+        """The same compiled solver and check (of the problem ``tr``) through buffers of
+        their own: the same answers, memory of its own (another thread's lane,
+        :mod:`~ocbf_gym.mpc.batch`)."""
+        b = self.buffer
+        buf = _backends.NLPBuffer(
+            b.fn, *self.bounds, has_stats=b.has_stats, objective_scale=b.objective_scale,
+            label=b._labels[0], converged=b.converged,
+        )  # fmt: skip
+        check = CheckBuffer(self.check.fn, tr, inputs=(buf.x, buf.p, buf.lam_x, buf.lam_g))
+        return dataclasses.replace(self, buffer=buf, check=check)
 
     def start_from(self, src: FastSolver, tol: float) -> tuple[bool, str, int]:
         """Solve from ``src``'s last answer and check it (the crossover): its point, and its

@@ -12,6 +12,7 @@ import functools
 import casadi as ca
 import numpy as np
 
+from ..backends.buffer import bound_buffer
 from ..checks import check_int
 from .solution import MPCSolution
 from .transcription import Transcription
@@ -196,10 +197,7 @@ class WarmStart:
         buf = self._step_buffer
         if buf is None:
             arrays = (np.zeros(self.tr.nx), np.zeros(self.tr.nu), np.zeros(self.tr.nx))
-            fb, ev = self.step_function.buffer()
-            for i, arr in enumerate(arrays[:2]):
-                fb.set_arg(i, memoryview(arr))
-            fb.set_res(0, memoryview(arrays[2]))
+            fb, ev = bound_buffer(self.step_function, arrays[:2], arrays[2:])
             buf = self._step_buffer = (arrays, ev, fb)
         (xb, ub, out), ev, _ = buf
         xb[:] = x
