@@ -27,17 +27,24 @@ from ocbf_gym.wrappers import SafetyFilter
 
 ENV_ID = "ocbf_gym/DoubleIntegrator-v0"
 ENV_KW = {"start_noise": 1.0, "max_episode_steps": 50}
-#: (form, horizon, certified): the default filter is certified on this task (it also keeps a
-#: braking path inside the box: an NLP); the target is on the paper's CBF-QP, the plain
-#: filter at N = 1, as in ``peers.py``.
+#: (form, horizon, certified[, backend]): the default filter is certified on this task (it
+#: also keeps a braking path inside the box: an NLP with a separating line's cos and sin, on
+#: which the default backend's rule picks FATROP); the ``sqp-qrqp-convex-c`` rows are the
+#: convexified SQP on the same problems, the rule's other candidate.  The target is on the
+#: paper's CBF-QP, the plain filter at N = 1, as in ``peers.py``.
+GOCBF = forms.GOCBF(s0=1.0, weight=1e2)
+CONVEX = "sqp-qrqp-convex-c"
 SETUPS = {
     "none": None,
     "dcbf N=1 (CBF-QP), plain": ("dcbf", 1, False),
     "dcbf N=1, certified": ("dcbf", 1, True),
+    "dcbf N=1, certified, sqp-qrqp-convex-c": ("dcbf", 1, True, CONVEX),
     "dcbf N=8, certified": ("dcbf", 8, True),
+    "dcbf N=8, certified, sqp-qrqp-convex-c": ("dcbf", 8, True, CONVEX),
     "ocbf-conservative N=8, certified": (forms.OCBF("conservative", weight=1e3), 8, True),
-    "gocbf N=8, certified": (forms.GOCBF(s0=1.0, weight=1e2), 8, True),
-    "gocbf N=8, plain": (forms.GOCBF(s0=1.0, weight=1e2), 8, False),
+    "gocbf N=8, certified": (GOCBF, 8, True),
+    "gocbf N=8, certified, sqp-qrqp-convex-c": (GOCBF, 8, True, CONVEX),
+    "gocbf N=8, plain": (GOCBF, 8, False),
 }
 OBSTACLE = np.array([-2.0, -2.25])
 
@@ -57,7 +64,11 @@ def measure(episodes: int, backend: str | None = None) -> dict[str, dict[str, di
             env
             if setup is None
             else SafetyFilter(
-                env, form=setup[0], horizon=setup[1], backend=backend, certified=setup[2]
+                env,
+                form=setup[0],
+                horizon=setup[1],
+                backend=setup[3] if len(setup) > 3 else backend,
+                certified=setup[2],
             )
         )
     out: dict[str, dict[str, dict[str, float]]] = {}
@@ -84,6 +95,7 @@ def measure(episodes: int, backend: str | None = None) -> dict[str, dict[str, di
                 "steps": len(t),
                 "median_ms": 1e3 * float(np.median(t)),
                 "p95_ms": 1e3 * float(np.percentile(t, 95)),
+                "mean_ms": 1e3 * float(np.mean(t)),
                 "overhead_median_ms": 1e3 * (float(np.median(t)) - base),
                 "cpu_median_ms": 1e3 * float(np.median(cpu[name])),
                 "cpu_p95_ms": 1e3 * float(np.percentile(cpu[name], 95)),
@@ -153,19 +165,21 @@ def main(argv: list[str] | None = None) -> int:
         f"{ENV_ID} {ENV_KW}, backend `{backend}`, {args.episodes} episodes per policy, the "
         "set-ups interleaved episode by episode.  Overhead: the median step time minus the "
         "unfiltered env's.  *certified* is the default filter on this task (it also keeps a "
-        "braking path inside the box, an NLP); *plain* is the paper's filter "
-        "(`certified=False`), on which the target is (as in peers.md)."
+        "braking path inside the box, an NLP, which the default backend solves with FATROP); "
+        "*sqp-qrqp-convex-c*: the same problem on the convexified SQP; *plain* is the paper's "
+        "filter (`certified=False`), on which the target is (as in peers.md).  The mean "
+        "includes the tail (the rescues and IPOPT)."
     )
     res = measure(args.episodes, backend)
     rows = [
         [policy, name, r["steps"], f"{r['median_ms']:.3f}", f"{r['p95_ms']:.3f}",
-         f"{r['overhead_median_ms']:.3f}", f"{r['cpu_median_ms']:.3f}", f"{r['cpu_p95_ms']:.3f}",
-         f"{r['intervention_rate']:.2f}"]
+         f"{r['mean_ms']:.3f}", f"{r['overhead_median_ms']:.3f}", f"{r['cpu_median_ms']:.3f}",
+         f"{r['cpu_p95_ms']:.3f}", f"{r['intervention_rate']:.2f}"]
         for policy, table in res.items()
         for name, r in table.items()
     ]  # fmt: skip
     rep.table(
-        ["policy", "filter", "steps", "step median [ms]", "step p95 [ms]",
+        ["policy", "filter", "steps", "step median [ms]", "step p95 [ms]", "step mean [ms]",
          "overhead (median) [ms]", "CPU median [ms]", "CPU p95 [ms]", "intervention rate"],
         rows,
     )  # fmt: skip

@@ -206,6 +206,7 @@ def test_auto_rule_on_the_package_problems():
     ipopt = MPCSettings(backend="ipopt")
     certified = MPC.filter(di, forms.DCBF(0.1), 1, terminal=di.certificate, settings=ipopt)
     tr = certified.transcription
+    assert auto.linear_dynamics(tr.nlp, tr.structure) and not auto.polynomial_rows(tr.nlp)
     assert auto.choose(tr.nlp, tr.structure) == "fatrop-c"
     assert auto.polynomial_rows(MPC(di, forms.OCBF("conservative", 1e2), 8).transcription.nlp)
     assert auto.choose(cruise.nlp, cruise.structure) == "qp-qrqp-c"

@@ -213,3 +213,36 @@ def test_certified_false_is_the_papers_filter_and_needs_no_certificate():
     assert not crowd.certified
     _, info = crowd.reset(seed=0)
     assert "safety" not in info
+
+
+# ------------------------------------------------------------------ the convexified SQP
+@pytest.mark.parametrize(
+    "form, horizon", [("dcbf", 1), (forms.GOCBF(s0=1.0, weight=1e2), 8)], ids=["dcbf1", "gocbf8"]
+)
+def test_the_convexified_sqp_filters_as_ipopt_on_the_certified_double_integrator(form, horizon):
+    """The certified DI problem (a separating line: cos and sin in its rows, linear dynamics)
+    on the convexified SQP: at the states of its own closed loop (random proposals) each step
+    that both solved applies the input the same filter on IPOPT applies, within the 1e-4 every
+    backend is held to (tests/test_backends.py)."""
+    from ocbf_gym.controllers import SafetyFilterController
+
+    convex = "sqp-qrqp-convex-c"
+    env = SafetyFilter(gym.make(DI, start_noise=1.0), form=form, horizon=horizon, backend=convex)
+    assert env.controller.mpc.backend == convex and env.controller.mpc.backend_impl == "generated"
+    ref = SafetyFilterController(env.unwrapped.control_spec(), form, horizon, backend="ipopt")
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=0)
+    ref.reset()
+    compared, steps = [], 0
+    while True:
+        steps += 1
+        u = rng.uniform(-1.0, 1.0, 2)
+        expected = ref.filter(obs, u)
+        obs, _, terminated, truncated, _ = env.step(u)
+        got = env.last_result
+        if got.fallback is None and expected.fallback is None:
+            compared.append(float(np.max(np.abs(got.applied - expected.applied))))
+        if terminated or truncated:
+            break
+    assert len(compared) >= 0.9 * steps  # both solved nearly every step: the test compares
+    assert max(compared) <= 1e-4

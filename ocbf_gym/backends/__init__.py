@@ -1,30 +1,36 @@
 """Solver backends of the MPC, each a :class:`Backend` that declares what it is.
 
-=================  ============================================================================
-backend            what it is
-=================  ============================================================================
-``"auto"``         the default: a rule that names one of the fast backends below from the
-                   problem's structure (:mod:`~ocbf_gym.backends.auto`): ``"qp-qrqp-c"`` for a
-                   convex QP, ``"sqp-qrqp-c"`` for linear dynamics, ``"fatrop-c"`` otherwise
-``"ipopt"``        reference: IPOPT (``nlpsol``), tol 1e-8; the fallback of every fast backend
-``"sqp-qrqp-c"``   CasADi's SQP (exact Hessian, line search) with the active-set QP solver
-                   qrqp, as generated C code with the changes of
-                   :mod:`~ocbf_gym.backends.sqp_source`, compiled once per machine before the
-                   first solve and cached (:mod:`~ocbf_gym.backends.cache`)
-``"sqp-qrqp"``     the same SQP and QP solver, interpreted (without the source changes)
-``"sqp-hpipm"``    the SQP with the structure-exploiting interior-point QP solver HPIPM
-``"sqp-qpoases"``  the SQP with the dense active-set QP solver qpOASES
-``"sqp-daqp"``     the SQP with the dual active-set QP solver DAQP, interpreted: the first
-                   *rescue* every fast backend runs before IPOPT (:mod:`~ocbf_gym.backends.sqp`)
-``"sqp-proxqp"``   the SQP with the proximal augmented-Lagrangian QP solver ProxQP,
-                   interpreted: the second rescue
-``"fatrop-c"``     FATROP (structure-exploiting interior-point NLP solver), the problem's
-                   functions as generated C code (:mod:`~ocbf_gym.backends.fatrop`)
-``"fatrop"``       the same, interpreted
-``"qp-qrqp-c"``    a convex QP (affine rows, constant PSD Hessian) solved once by qrqp,
-                   generated C code (:mod:`~ocbf_gym.backends.qp`); other problems: IPOPT
-``"qp-qrqp"``      the same, interpreted
-=================  ============================================================================
+======================== ==========================================================================
+backend                  what it is
+======================== ==========================================================================
+``"auto"``               the default: a rule that names one of the fast backends below from
+                         the problem's structure (:mod:`~ocbf_gym.backends.auto`):
+                         ``"qp-qrqp-c"`` for a convex QP, ``"sqp-qrqp-c"`` for linear
+                         dynamics and polynomial rows, ``"fatrop-c"`` otherwise
+``"ipopt"``              reference: IPOPT (``nlpsol``), tol 1e-8; the fallback of every fast
+                         backend
+``"sqp-qrqp-c"``         CasADi's SQP (exact Hessian, line search) with the active-set QP solver
+                         qrqp, as generated C code with the changes of
+                         :mod:`~ocbf_gym.backends.sqp_source`, compiled once per machine before the
+                         first solve and cached (:mod:`~ocbf_gym.backends.cache`)
+``"sqp-qrqp-convex-c"``  the same, every QP made convex (the Hessian's negative eigenvalues
+                         clipped), for rows of changing curvature
+                         (:mod:`~ocbf_gym.backends.sqp`)
+``"sqp-qrqp"``           the same SQP and QP solver, interpreted (without the source changes)
+``"sqp-hpipm"``          the SQP with the structure-exploiting interior-point QP solver HPIPM
+``"sqp-qpoases"``        the SQP with the dense active-set QP solver qpOASES
+``"sqp-daqp"``           the SQP with the dual active-set QP solver DAQP, interpreted: the first
+                         *rescue* every fast backend runs before IPOPT
+                         (:mod:`~ocbf_gym.backends.sqp`)
+``"sqp-proxqp"``         the SQP with the proximal augmented-Lagrangian QP solver ProxQP,
+                         interpreted: the second rescue
+``"fatrop-c"``           FATROP (structure-exploiting interior-point NLP solver), the problem's
+                         functions as generated C code (:mod:`~ocbf_gym.backends.fatrop`)
+``"fatrop"``             the same, interpreted
+``"qp-qrqp-c"``          a convex QP (affine rows, constant PSD Hessian) solved once by qrqp,
+                         generated C code (:mod:`~ocbf_gym.backends.qp`); other problems: IPOPT
+``"qp-qrqp"``            the same, interpreted
+======================== ==========================================================================
 
 Every backend solves the same NLP (:mod:`ocbf_gym.mpc.transcription`).  A fast backend's
 answer is accepted only if the solver reports success *and* the point passes the MPC's own
@@ -84,6 +90,7 @@ REGISTRY: dict[str, Backend] = {
         auto.BACKEND,
         ipopt.BACKEND,
         sqp.QRQP_C,
+        sqp.QRQP_CONVEX_C,
         sqp.QRQP,
         sqp.HPIPM,
         sqp.QPOASES,

@@ -12,13 +12,16 @@ Why.  A QP needs no SQP around its QP solver (no line search, no Hessian of the 
 With linear dynamics and polynomial rows (the barriers of the paper, the forms' products)
 the curvature is the barrier's and changes slowly, the SQP's QPs change little from one
 iteration (and one step) to the next, and the warm-started active-set solver needs a few cheap
-changes per QP: nothing is faster.  With
-nonlinear dynamics (the unicycle's heading enters through cos and sin), or rows of other
-curvature (a certificate's separating line, a square root), the Lagrangian Hessian and the
-linearised rows change at every iteration, and an active-set QP solver cycles between nearly
-degenerate active sets (each change a refactorisation), while an interior-point method's
-iteration count hardly depends on the rows.  ``benchmarks/crowd.py`` measures both
-choices on both kinds of problem.
+changes per QP: nothing is faster.  Rows of other curvature (a certificate's separating line
+through cos and sin, a square root) make the exact Lagrangian Hessian indefinite at some
+iterations, and the active-set solver then cycles between nearly degenerate active sets.
+With every QP convexified (``"sqp-qrqp-convex-c"``) it does not, and its median step is
+two to three times below the interior point's on the certified double-integrator filter, but
+it leaves more steps to the rescues, so that its mean is the interior point's or worse
+(``benchmarks/filter_overhead.py``): FATROP, whose iteration count hardly depends on the
+rows, stays the choice, as for nonlinear dynamics (the unicycle's heading enters through cos
+and sin), where the SQP's answers are rejected more often still (``benchmarks/crowd.py``
+measures both choices there).
 
 The rule depends only on the expressions (never on a task's name), so a problem always gets the
 same backend and the determinism contract of each backend carries over.  Where backends differ

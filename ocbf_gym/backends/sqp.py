@@ -1,19 +1,24 @@
 """The SQP backends: CasADi's ``sqpmethod`` (exact Hessian, l1-merit line search) around a QP
 solver.
 
-=================  ===========================================================================
-backend            QP solver
-=================  ===========================================================================
-``"sqp-qrqp-c"``   qrqp (active set), the SQP as generated C code with the changes of
-                   :mod:`ocbf_gym.backends.sqp_source`, compiled once per machine (the
-                   default ``"auto"``'s choice for linear dynamics)
-``"sqp-qrqp"``     qrqp, interpreted
-``"sqp-hpipm"``    HPIPM (structure-exploiting interior point)
-``"sqp-qpoases"``  qpOASES (dense active set)
-``"sqp-daqp"``     DAQP (dual active set, strictly convex QPs), interpreted: the first
-                   *rescue* of the fast backends (see below)
-``"sqp-proxqp"``   ProxQP (proximal augmented Lagrangian), interpreted: the second rescue
-=================  ===========================================================================
+======================== ==========================================================================
+backend                  QP solver
+======================== ==========================================================================
+``"sqp-qrqp-c"``         qrqp (active set), the SQP as generated C code with the changes of
+                         :mod:`ocbf_gym.backends.sqp_source`, compiled once per machine (the
+                         default ``"auto"``'s choice for linear dynamics)
+``"sqp-qrqp-convex-c"``  the same generated SQP with every QP made convex (its Hessian's
+                         negative eigenvalues clipped, :data:`CONVEX_DEFAULTS`), for linear
+                         dynamics with rows of other curvature (a certificate's separating
+                         line, a square root): a lower median than FATROP there, more
+                         rescued steps (:mod:`~ocbf_gym.backends.auto`)
+``"sqp-qrqp"``           qrqp, interpreted
+``"sqp-hpipm"``          HPIPM (structure-exploiting interior point)
+``"sqp-qpoases"``        qpOASES (dense active set)
+``"sqp-daqp"``           DAQP (dual active set, strictly convex QPs), interpreted: the first
+                         *rescue* of the fast backends (see below)
+``"sqp-proxqp"``         ProxQP (proximal augmented Lagrangian), interpreted: the second rescue
+======================== ==========================================================================
 
 Defaults: residual tolerances 1e-8 (IPOPT's ``tol``; the closed loops must match IPOPT's to
 1e-4) and caps on the SQP (10) and qrqp (25) iterations, so that a solve that is going to fail
@@ -43,6 +48,7 @@ per QP.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
@@ -56,6 +62,7 @@ __all__ = [
     "PROXQP",
     "QRQP",
     "QRQP_C",
+    "QRQP_CONVEX_C",
     "RESCUE",
     "SQP_DEFAULTS",
     "SQP_STATIONARY",
@@ -119,6 +126,20 @@ def _make_qrqp(nlp: dict, structure: OCPStructure, options: dict) -> ca.Function
     return ca.nlpsol("mpc_sqp", "sqpmethod", nlp, _sqp("qrqp", qp, options))
 
 
+#: The options of ``"sqp-qrqp-convex-c"`` over :data:`SQP_DEFAULTS`.  Every QP convex: on
+#: a row whose curvature changes sign along the iterations (a separating line's cos and sin,
+#: a square root) the exact Lagrangian Hessian is indefinite and qrqp, a primal active-set
+#: method, then cycles between degenerate active sets; with the negative eigenvalues clipped
+#: (CasADi's margin, 1e-7) every QP has one solution.  The clip shapes the steps only: a
+#: KKT point of the clipped QPs is one of the problem's, and the MPC checks it against the
+#: exact conditions as every answer.
+CONVEX_DEFAULTS: dict[str, Any] = {"convexify_strategy": "eigen-clip"}
+
+
+def _make_qrqp_convex(nlp: dict, structure: OCPStructure, options: dict) -> ca.Function:
+    return _make_qrqp(nlp, structure, merge_options(CONVEX_DEFAULTS, options))
+
+
 def _make_hpipm(nlp: dict, structure: OCPStructure, options: dict) -> ca.Function:
     # "balance" with 30 iterations and 1e-9 residuals: the middle of HPIPM's modes ("speed"
     # stops short of the 1e-8 the MPC checks, "robust" spends iterations it does not need)
@@ -174,6 +195,12 @@ QRQP_C = Backend(
     generated=True,
     source_transform=_patch,
     rescue=RESCUE,
+)
+QRQP_CONVEX_C = dataclasses.replace(
+    QRQP_C,
+    name="sqp-qrqp-convex-c",
+    description="sqpmethod + qrqp, every QP convexified (eigen-clip), generated C, cc -O2",
+    make=_make_qrqp_convex,
 )
 QRQP = Backend(
     name="sqp-qrqp",
