@@ -12,6 +12,7 @@ module                                 what it holds
 :mod:`~ocbf_gym.mpc.backoff`           the backoff of a closed loop after rejected answers
 :mod:`~ocbf_gym.mpc.batch`             one call of the compiled solver for many problems
 :mod:`~ocbf_gym.mpc.kernel`            a closed loop's steady-state step in one compiled call
+:mod:`~ocbf_gym.mpc.infeasibility`     a proof from the affine rows that a step is infeasible
 :mod:`~ocbf_gym.mpc.core`              :class:`MPC`, which owns the fallback chain
 =====================================  ==========================================================
 
@@ -22,7 +23,7 @@ from __future__ import annotations
 
 from ..backends import DEFAULT_BACKEND, REFERENCE_BACKEND, REGISTRY
 from .backoff import DUAL_RUNS
-from .core import MAX_HORIZON, MPC, SKIPPED
+from .core import CERTIFICATE, MAX_HORIZON, MPC, SKIPPED
 from .settings import MPCSettings
 from .solution import MPCSolution
 
@@ -34,6 +35,7 @@ BACKOFF_MAX = MPCSettings().backoff_max
 __all__ = [
     "BACKENDS",
     "BACKOFF_MAX",
+    "CERTIFICATE",
     "DEFAULT_BACKEND",
     "DUAL_RUNS",
     "MAX_HORIZON",

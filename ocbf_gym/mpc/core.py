@@ -27,6 +27,11 @@ solver failure: it returns an :class:`~ocbf_gym.mpc.solution.MPCSolution` with
    (failures come in runs, and a failing fast attempt is wasted time); where every answer
    tried was infeasible, IPOPT runs with its heuristic for a likely infeasible problem
    (:data:`~ocbf_gym.mpc.solvers.EXPECT_INFEASIBLE`);
+   before the rescues, where every answer so far was infeasible (or none was tried), one LP
+   over the affine rows and the bounds (:mod:`~ocbf_gym.mpc.infeasibility`) may prove that no
+   point can pass the check: the solve then fails at once (status
+   :data:`~ocbf_gym.mpc.infeasibility.STATUS`, backend :data:`CERTIFICATE`, the guess as
+   its point), without the rescues, IPOPT or the backoff, whose answers could not succeed;
 5. with ``cold_retry``, a failed warm-started solve is repeated from the cold guess.
 
 The backoff is the memory of one closed loop (:class:`~ocbf_gym.mpc.backoff.Backoff`); loops
@@ -57,6 +62,8 @@ from ..spec import ControlSpec
 from .backoff import SKIPPED, Backoff
 from .batch import FastAttempt, SolveRequest
 from .check import CheckBuffer, accepts, check_function, is_feasible
+from .infeasibility import STATUS as INFEASIBLE_STATUS
+from .infeasibility import AffineCertificate
 from .kernel import StepKernel
 from .settings import MPCSettings
 from .solution import MPCSolution, assemble, stage_blocks
@@ -64,7 +71,11 @@ from .solvers import FastSolver, ReferenceSolver, build_fast
 from .transcription import Transcription, check_problem
 from .warmstart import WarmStart
 
-__all__ = ["MAX_HORIZON", "MPC", "SKIPPED", "Backoff"]
+__all__ = ["CERTIFICATE", "MAX_HORIZON", "MPC", "SKIPPED", "Backoff"]
+
+#: ``MPCSolution.backend`` of a solve the affine rows proved infeasible (no solver ran; the
+#: point is the chain's guess), :mod:`~ocbf_gym.mpc.infeasibility`.
+CERTIFICATE = "affine-lp"
 
 #: The longest horizon accepted (the problem is built symbolically stage by stage and compiled
 #: as C code, both growing linearly with N, so a horizon beyond this is a mistake).
@@ -100,6 +111,8 @@ class MPC:
         n_backend_skips: solves that skipped the fast backend after a recent rejection
             (backoff).
         n_rescues: solves the rescue answered.
+        n_infeasible_proved: solves the affine rows proved infeasible
+            (:mod:`~ocbf_gym.mpc.infeasibility`; also counted in ``n_backend_fallbacks``).
         backend_impl: how the backend runs: ``"interpreted"``, ``"generated"`` (compiled C),
             ``"interpreted (...)"`` (a generated backend without its compiled code, and why),
             ``"unsupported"`` (the backend cannot take this problem; IPOPT solves every step).
@@ -172,6 +185,7 @@ class MPC:
         self.n_backend_fallbacks = 0
         self.n_backend_skips = 0
         self.n_rescues = 0
+        self.n_infeasible_proved = 0
         self.backoff = Backoff()  # of the loop that calls solve()
         tr = self._tr
         self._blocks = stage_blocks(tr)
@@ -190,6 +204,7 @@ class MPC:
         if fast is not None and self.settings.rescue:
             self._rescue_names = tuple(n for n in backend.rescue if n != backend.name)
         self._rescues: dict[str, FastSolver | None] = {}  # built at first use (rarely needed)
+        self._certificate: AffineCertificate | None = None  # built at first use, as they are
         self._kernels: dict[tuple, StepKernel | None] = {}  # (decoded ref., extended), at 1st use
         # build IPOPT now when it is the backend, or when its options are given (a bad option
         # fails here, not at the first fallback)
@@ -385,7 +400,8 @@ class MPC:
         p, w0, lam = request.p, request.w0, request.lam
         backoff = self.backoff if backoff is None else backoff
         sol = self._chain(p, w0, lam, backoff, attempt)
-        if sol.success or not self.settings.cold_retry or not request.warm:
+        proved = sol.status == INFEASIBLE_STATUS  # no guess can help
+        if sol.success or not self.settings.cold_retry or not request.warm or proved:
             return sol
         retry = self._chain(p, self._warm.initial(p[: self._tr.nx], p), None, backoff, None)
         best = retry if retry.success else sol
@@ -437,7 +453,7 @@ class MPC:
         if not ok:
             sol = self._solve_fallback(p, w0, feasible=feasible)
             self.n_backend_fallbacks += 1
-            if sol.backend == _backends.REFERENCE_BACKEND:  # a rescued step costs no backoff
+            if sol.backend == _backends.REFERENCE_BACKEND:  # rescued or proved: no backoff
                 backoff.run = min(max(1, 2 * backoff.run), s.backoff_max)
                 backoff.skip_left = backoff.run
             return dataclasses.replace(
@@ -479,6 +495,10 @@ class MPC:
         answers were tried and none was feasible, IPOPT expects an infeasible problem
         (:data:`~ocbf_gym.mpc.solvers.EXPECT_INFEASIBLE`)."""
         s = self.settings
+        if not feasible:
+            proved = self._proved_infeasible(p, w0)
+            if proved is not None:
+                return proved
         for name in self._rescue_names:
             rescue = self._rescue_solver(name)
             if rescue is None or (_backends.get(name).feasible_only and not feasible):
@@ -497,6 +517,22 @@ class MPC:
             feasible = feasible or is_feasible(check, s.check_tol)
             tried = True
         return self._solve_reference(p, w0, expect_infeasible=tried and not feasible)
+
+    def _proved_infeasible(self, p: np.ndarray, w0: np.ndarray) -> MPCSolution | None:
+        """The failed solution at ``w0`` if the affine rows prove that no point at ``p``
+        passes the check (:mod:`~ocbf_gym.mpc.infeasibility`), else None."""
+        t0 = time.perf_counter()
+        if self._certificate is None:
+            self._certificate = AffineCertificate(self._tr)
+        if not self._certificate.proves_infeasible(p, self.settings.check_tol):
+            return None
+        self.n_infeasible_proved += 1
+        self._check.eval(w0, p, None, None)
+        elapsed = time.perf_counter() - t0
+        nan = float("nan")
+        return self._solution(
+            w0.copy(), p, INFEASIBLE_STATUS, False, 0, elapsed, CERTIFICATE, nan, (None, None)
+        )
 
     def _solve_reference(
         self, p: np.ndarray, w0: np.ndarray, *, expect_infeasible: bool = False

@@ -34,9 +34,10 @@ class MPCSolution:
         applied: the input a controller actually applied (equal to ``u0`` without a fallback).
         extra: variables of the MPC's extra stage terms by term name, each (N, n_var).
         fallback_backend: the backend that answered instead of the requested fast one (a
-            rescue, ``"sqp-daqp"`` or ``"sqp-proxqp"``, or the reference ``"ipopt"``) when
-            its answer was rejected (solver failure or failed check) or skipped (backoff);
-            None otherwise.
+            rescue, ``"sqp-daqp"`` or ``"sqp-proxqp"``, or the reference ``"ipopt"``; or
+            ``"affine-lp"`` where no solver ran because the affine rows proved the step
+            infeasible, :mod:`~ocbf_gym.mpc.infeasibility`) when its answer was rejected
+            (solver failure or failed check) or skipped (backoff); None otherwise.
         primary_status: status of the rejected fast solve when ``fallback_backend`` is set.
         kkt_error: relative first-order optimality error of the fast backend's point
             (stationarity of the Lagrangian and complementarity), NaN when not computed.

@@ -1,0 +1,98 @@
+"""``AffineCertificate``: a proof, from a step's affine rows alone, that no answer can pass.
+
+The rows of the NLP whose Jacobian does not depend on the decision vector w (the dynamics
+gaps of linear dynamics, affine stage rows) and the bounds on w (the input and state boxes)
+describe a polyhedron that holds every feasible point.  One linear program finds the smallest
+violation t* of that polyhedron that any w can reach, in the check's own measure (each bound's
+violation relative to max(1, |bound|), :mod:`~ocbf_gym.mpc.check`)::
+
+    min t  over (w, t >= 0)   s.t.   lo_i - t s_i <= a_i(p)' w + b_i(p) <= hi_i + t s_i,
+                                     s_i = max(1, |lo_i|) or max(1, |hi_i|) (per side)
+
+(every affine row and every bound on w, each finite side).  If t* exceeds ``check_tol`` by
+more than :data:`MARGIN`, every point violates some row by more than the check lets an answer
+through, whichever solver found it (:func:`~ocbf_gym.mpc.solution.assemble` requires
+``max_violation <= check_tol`` for success): the step is infeasible, and the fallback chain
+skips the rescues and IPOPT, which would spend milliseconds failing (IPOPT's restoration phase
+takes 3-8 ms to declare such a step infeasible).
+
+Where it matters: a safety filter whose state stands at the box's wall moving outwards (a
+learning agent pushes it there), where no input keeps x_1 inside the box.  The certificate
+runs only when every answer of the chain so far was infeasible, so a feasible step never pays
+for it; a solved LP is needed (otherwise: no certificate, the chain goes on as before).
+
+The LP is solved by HiGHS (dual simplex, deterministic), interpreted: it runs rarely.
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from .transcription import Transcription
+
+__all__ = ["MARGIN", "STATUS", "AffineCertificate"]
+
+#: How far t* must exceed ``check_tol`` for a certificate: ten times HiGHS's primal and
+#: dual feasibility tolerances (1e-7), so that the LP's own rounding cannot make one.
+MARGIN = 1e-6
+
+#: The status of a solution the certificate ended.
+STATUS = "Infeasible_Affine_Rows"
+
+
+class AffineCertificate:
+    """The LP of the module docstring for the problem ``tr``, built once.
+
+    Attributes:
+        n_rows: affine rows of g in the LP (each finite side of them and of the bounds on w
+            is one LP row).
+    """
+
+    def __init__(self, tr: Transcription) -> None:
+        w, p, g = tr.nlp["x"], tr.nlp["p"], tr.nlp["g"]
+        jac = ca.jacobian(g, w)
+        rows = [i for i in range(tr.n_g) if not ca.depends_on(jac[i, :], w)]
+        self.n_rows = len(rows)
+        n = tr.n_w
+        A = ca.densify(jac[rows, :]) if rows else ca.SX(0, n)
+        b = ca.substitute(g[rows], w, ca.SX.zeros(n)) if rows else ca.SX(0, 1)
+        lbg, ubg = np.asarray(tr.lbg, float)[rows], np.asarray(tr.ubg, float)[rows]
+        lbw, ubw = np.asarray(tr.lbw, float), np.asarray(tr.ubw, float)
+        eye = ca.SX.eye(n)
+        blocks, lower, upper = [], [], []  # LP rows [a', -+s] with one-sided bounds
+        for mat, off, lo, hi in ((A, b, lbg, ubg), (eye, ca.SX.zeros(n), lbw, ubw)):
+            for i in range(mat.shape[0]):
+                if np.isfinite(hi[i]):  # a' w + b - s t <= hi
+                    blocks.append(ca.horzcat(mat[i, :], -max(1.0, abs(hi[i]))))
+                    lower.append(-np.inf)
+                    upper.append(hi[i] - off[i])
+                if np.isfinite(lo[i]):  # a' w + b + s t >= lo
+                    blocks.append(ca.horzcat(mat[i, :], max(1.0, abs(lo[i]))))
+                    lower.append(lo[i] - off[i])
+                    upper.append(np.inf)
+        M = ca.vertcat(*blocks) if blocks else ca.SX(0, n + 1)
+        self._data = ca.Function("affine_lp_data", [p], [M, ca.vertcat(*lower), ca.vertcat(*upper)])
+        self._lp = ca.conic(
+            "affine_lp",
+            "highs",
+            {"a": M.sparsity()},
+            {"error_on_fail": False, "highs": {"output_flag": False, "threads": 1}},
+        )
+        self._cost = np.r_[np.zeros(n), 1.0]  # min t
+        self._lbx = np.r_[np.full(n, -np.inf), 0.0]
+        self._ubx = np.full(n + 1, np.inf)
+
+    def violation(self, p: np.ndarray) -> float:
+        """t* at the parameters ``p``: the smallest relative violation of the affine rows and
+        the bounds that any point reaches; NaN when the LP did not solve."""
+        M, lo, hi = self._data(p)
+        out = self._lp(g=self._cost, a=M, lba=lo, uba=hi, lbx=self._lbx, ubx=self._ubx)
+        if not self._lp.stats().get("success", False):
+            return float("nan")
+        return float(out["x"][-1])
+
+    def proves_infeasible(self, p: np.ndarray, check_tol: float) -> bool:
+        """Whether no point at ``p`` can pass a check with ``check_tol``: t* above it by more
+        than :data:`MARGIN` (NaN, an unsolved LP, proves nothing)."""
+        return self.violation(p) > check_tol + MARGIN

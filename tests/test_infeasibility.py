@@ -1,0 +1,118 @@
+"""The affine rows' proof of infeasibility (ocbf_gym.mpc.infeasibility) in the fallback chain.
+
+The LP's value is checked against the one derived by hand for the double integrator at its
+wall, a proved step against IPOPT's own verdict, and the filter's actions with the proof
+against those without it.  Each can fail: a wrong LP row shows in its value, a proof of a
+feasible step as IPOPT succeeding, a proof that changes what the filter does in the actions.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import ocbf_gym  # noqa: F401  (registers the envs)
+from ocbf_gym.controllers import SafetyFilterController
+from ocbf_gym.mpc import CERTIFICATE, MPC, MPCSettings
+from ocbf_gym.mpc.infeasibility import MARGIN, STATUS, AffineCertificate
+
+DI = "ocbf_gym/DoubleIntegrator-v0"
+
+
+@pytest.fixture(scope="module")
+def spec():
+    return gym.make(DI).unwrapped.control_spec()
+
+
+def _params(spec, mpc, x0):
+    obs, _ = gym.make(DI).reset(seed=0)
+    bp = spec.decoder.decode(obs, mpc.horizon).barrier_params
+    return mpc.prepare(np.asarray(x0, float), np.zeros(2), bp)
+
+
+def test_the_lp_value_is_the_smallest_relative_violation(spec):
+    """At p = 4.9 m, v = 2 m/s (moving out of the box |x_i| <= b = 5), N = 1: the position
+    p_1 = p + v dt + u dt^2 / 2 is smallest at u = -1.  Relaxing every row by t in the check's
+    measure (the input bound by t, the gap row p_1 - f = 0 by t, the box by b t) the least
+    t that fits is (p + v dt - dt^2 / 2 - b) / (b + 1 + dt^2 / 2)."""
+    mpc = MPC.filter(spec, "dcbf", 1)
+    cert = AffineCertificate(mpc.transcription)
+    dt, b = spec.system.dt, 5.0
+    request = _params(spec, mpc, [4.9, 0.0, 2.0, 0.0])
+    expected = (4.9 + 2.0 * dt - dt**2 / 2 - b) / (b + 1 + dt**2 / 2)
+    assert cert.violation(request.p) == pytest.approx(expected, abs=1e-9)
+    assert cert.proves_infeasible(request.p, 1e-6)
+    # braking saves it: 4.0 + 1.0 dt - dt^2 / 2 < b
+    request = _params(spec, mpc, [4.0, 0.0, 1.0, 0.0])
+    assert cert.violation(request.p) == pytest.approx(0.0, abs=1e-12)
+    assert not cert.proves_infeasible(request.p, 1e-6)
+    assert MARGIN > 0
+
+
+def test_a_proved_step_fails_at_once_and_ipopt_agrees(spec, monkeypatch):
+    """The plain filter at the wall: the solve fails with the proof's status, without the
+    rescues or IPOPT (both made to raise here), the filter applies the backup; IPOPT on the
+    same problem fails too."""
+    x0 = np.array([4.9, 0.0, 2.0, 0.0])
+    ctrl = SafetyFilterController(spec, "dcbf", 1, certified=False)
+    obs, _ = gym.make(DI).reset(seed=0)
+    obs = obs.copy()
+    obs[:4] = x0
+    mpc = ctrl.mpc
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("the rescues and IPOPT must not run on a proved step")
+
+    monkeypatch.setattr(mpc._reference, "solve", forbidden)
+    monkeypatch.setattr(type(mpc), "_rescue_solver", forbidden)
+    result = ctrl.filter(obs, np.array([1.0, 0.0]))
+    sol = result.solution
+    assert not sol.success and sol.status == STATUS
+    assert sol.backend == CERTIFICATE and sol.fallback_backend == CERTIFICATE
+    assert result.fallback == "backup"
+    np.testing.assert_array_equal(result.applied, spec.system.clip_input(spec.backup(x0)))
+    assert mpc.n_infeasible_proved == 1 and mpc.backoff.skip_left == 0
+    monkeypatch.undo()
+    ref = MPC.filter(spec, "dcbf", 1, settings=MPCSettings(backend="ipopt"))
+    inp = spec.decoder.decode(obs, 1)
+    assert not ref.solve(inp.x0, np.array([1.0, 0.0]), inp.barrier_params).success
+
+
+def _drifting_loop(episodes, proof: bool, monkeypatch) -> tuple[list, int]:
+    """The plain one-step filter driven by proposals that drift into the walls (Gaussian,
+    mean 0.3, std 1 per input, as benchmarks/filter_overhead.py classifies its failures):
+    (applied actions, steps proved infeasible)."""
+    if not proof:
+        monkeypatch.setattr(AffineCertificate, "proves_infeasible", lambda *a, **k: False)
+    env = gym.make(DI, start_noise=0.5)
+    ctrl = SafetyFilterController(env.unwrapped.control_spec(), "dcbf", 1, certified=False)
+    applied = []
+    for ep in episodes:
+        rng = np.random.default_rng(ep)
+        obs, _ = env.reset(seed=ep)
+        ctrl.reset()
+        while True:
+            u = np.clip(rng.normal(0.3, 1.0, 2), -1.5, 1.5)
+            result = ctrl.filter(obs, u)
+            applied.append(result.applied)
+            obs, _, terminated, truncated, _ = env.step(result.applied)
+            if terminated or truncated:
+                break
+    monkeypatch.undo()
+    return applied, ctrl.mpc.n_infeasible_proved
+
+
+def test_the_proof_changes_no_action_of_the_filter(monkeypatch):
+    """Where the proof ends a solve, IPOPT would have failed too (the filter then applies the
+    same backup), so the actions are those without it, bit for bit."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        with_proof, proved = _drifting_loop(range(6), True, monkeypatch)
+        without, none = _drifting_loop(range(6), False, monkeypatch)
+    assert proved > 0 and none == 0  # the drift reaches the walls: the test compares
+    assert len(with_proof) == len(without)
+    for a, b in zip(with_proof, without, strict=True):
+        np.testing.assert_array_equal(a, b)
