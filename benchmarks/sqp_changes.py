@@ -1,10 +1,11 @@
 """The generated SQP's changes (``ocbf_gym.backends.sqp_source``) against CasADi's own SQP.
 
-Three set-ups of the generated SQP (``"sqp-qrqp-c"``, compiled when built; the changes are
+Four set-ups of the generated SQP (``"sqp-qrqp-c"``, compiled when built; the changes are
 ``MPCSettings.codegen_changes``) drive the same closed loops, alternated loop by loop in one
-process: CasADi's generated ``sqpmethod`` as it is
-("casadi"), with the default change ("first_hessian": the first QP of a solve without the
-inequality multipliers), and with both changes ("+ qp_warm_start_last").  Closed loops: the
+process: CasADi's generated ``sqpmethod`` as it is ("casadi"), with "first_hessian" (the
+first QP of a solve without the inequality multipliers), with the default changes
+("first_hessian" and "zero_step", a step that does not move taken whole) and with every
+change ("+ qp_warm_start_last").  Closed loops: the
 double integrator of Sec. 5.1 (the paper's start, 100 steps, no goal termination) with DCBF
 gamma = 0.1, OCBF conservative W = 1e3 and GOCBF s0 = 1, W = 1e2 at N = 2, 8, 16, 32, and the
 crowd (``UnicycleCrowd-v0``, 80 steps, seeds 0-2) with 20 and 50 agents.  Written to
@@ -24,12 +25,14 @@ import sys
 
 from _timing import ab_main, sqp_controller
 
+from ocbf_gym.backends.sqp_source import DEFAULT_CHANGES
 from ocbf_gym.mpc import MPCSettings
 
 SETUPS = {
     "casadi": (),
     "first_hessian": ("first_hessian",),
-    "+ qp_warm_start_last": ("first_hessian", "qp_warm_start_last"),
+    "default": DEFAULT_CHANGES,
+    "+ qp_warm_start_last": (*DEFAULT_CHANGES, "qp_warm_start_last"),
 }
 
 

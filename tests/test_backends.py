@@ -485,6 +485,38 @@ def test_first_hessian_change_leaves_out_the_inequality_multipliers():
     )
 
 
+def test_zero_step_change_keeps_the_multipliers_of_a_step_that_does_not_move():
+    """The DI at rest in its box's corner, the proposal into both walls: zero input is the cold
+    guess and the answer, the SQP's step is zero, and without ``"zero_step"`` its damped
+    multipliers fail the MPC's KKT test (IPOPT answers); with it the fast answer is IPOPT's
+    input."""
+    from ocbf_gym.controllers import SafetyFilterController
+
+    env = _env()
+    spec = env.unwrapped.control_spec()
+    obs, _ = env.reset(seed=0)
+    assert np.array_equal(obs[:4], [-5.0, -5.0, 0.0, 0.0])
+    into_walls = np.array([-1.0, -1.0])
+
+    def first_answer(changes):
+        settings = MPCSettings(backend="sqp-qrqp-c", codegen_changes=changes)
+        ctrl = SafetyFilterController(spec, "dcbf", 1, certified=False, settings=settings)
+        if ctrl.mpc.backend_impl != "generated":
+            pytest.skip("no C compiler: the generated SQP runs interpreted, without the changes")
+        return ctrl.filter(obs, into_walls)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        without = first_answer(("first_hessian",))
+        with_change = first_answer(("first_hessian", "zero_step"))
+        ref = SafetyFilterController(spec, "dcbf", 1, certified=False, backend=REFERENCE_BACKEND)
+        expected = ref.filter(obs, into_walls)
+    assert without.solution.fallback_backend is not None
+    assert with_change.solution.fallback_backend is None and with_change.solution.success
+    assert with_change.solution.kkt_error <= 1e-6
+    np.testing.assert_allclose(with_change.applied, expected.applied, atol=TOL)
+
+
 def test_sqp_changes_apply_to_the_installed_casadi(monkeypatch):
     """Every change finds its anchor in this CasADi's generated SQP (else it would be skipped
     with a warning, silently losing the speed); unknown names are refused."""
@@ -495,7 +527,7 @@ def test_sqp_changes_apply_to_the_installed_casadi(monkeypatch):
         warnings.simplefilter("error")
         _, text = _compiled(solver, sqp_source.KNOWN_CHANGES)
     assert "if (iter_count == 0) casadi_copy(d_nlp.lam" in text
-    assert sqp_source.DEFAULT_CHANGES == ("first_hessian",)
+    assert sqp_source.DEFAULT_CHANGES == ("first_hessian", "zero_step")
     with pytest.raises(ValueError, match="unknown SQP change"):
         sqp_source.patch_sqp_source("", 2, 2, changes=("fast",))
     with pytest.warns(RuntimeWarning, match="skipped"):
@@ -512,6 +544,7 @@ def test_sqp_changes_apply_to_the_installed_casadi(monkeypatch):
     monkeypatch.setattr(codegen, "generate_source", spy)
     MPC(_env().unwrapped.control_spec(), forms.DCBF(0.1), 8, backend="sqp-qrqp-c")
     assert len(seen) == 1 and b"ocbf_gym: first QP" in seen[0]
+    assert b"ocbf_gym: zero step" in seen[0]
     assert b"if (iter_count == 0) casadi_copy" not in seen[0]  # the option stays off
     # without an exact Hessian there is nothing for first_hessian to change: no warning
     seen.clear()

@@ -21,6 +21,16 @@ never makes results depend on when a compile finished.
     (for linear dynamics: the cost's own Hessian, positive definite) the first QP is convex
     and the exact Hessian takes over at once.  A cold start (zero multipliers) is unchanged.
     ``benchmarks/sqp_changes.py`` measures it.
+``"zero_step"`` (on by default)
+    A step whose primal part vanishes (``||dx||_inf`` at most the SQP's ``min_step_size``) is
+    taken whole.  The point does not move, so the l1 merit function cannot decrease beyond
+    rounding, and CasADi's Armijo test then fails on the rounding of the constraint violation
+    alone (``sigma * 4e-16`` against zero), backtracks to its limit and accepts ``t = 0.64``,
+    which blends the multipliers as ``0.36 lam + 0.64 lam_QP``; the SQP then stops (its step
+    is below ``min_step_size``) with multipliers off by a third, and the MPC's KKT test
+    rejects a point that is optimal.  The full step gives the QP's multipliers.  Where it
+    matters: a cold start at the optimum itself (a filter at rest in a corner of its box,
+    the proposal pointing into the wall: zero input is both the guess and the answer).
 ``"qp_warm_start_last"`` (off)
     Warm-start the QP of every SQP iteration after the first from the previous QP's
     multipliers instead of CasADi's line-search blend ``(1 - t) lam + t lam_QP`` (whose
@@ -40,10 +50,10 @@ import warnings
 __all__ = ["DEFAULT_CHANGES", "KNOWN_CHANGES", "patch_sqp_source"]
 
 #: Every change :func:`patch_sqp_source` knows.
-KNOWN_CHANGES = ("first_hessian", "qp_warm_start_last")
+KNOWN_CHANGES = ("first_hessian", "zero_step", "qp_warm_start_last")
 
 #: The changes applied to the generated SQP unless the MPC's settings name others.
-DEFAULT_CHANGES: tuple[str, ...] = ("first_hessian",)
+DEFAULT_CHANGES: tuple[str, ...] = ("first_hessian", "zero_step")
 
 
 def patch_sqp_source(text: str, n_x: int, n_g: int, changes=None) -> str:
@@ -110,6 +120,28 @@ def _first_hessian(text: str, n_x: int, n_g: int) -> str | None:
     return text[:end_decl] + locals_ + text[end_decl:]
 
 
+def _zero_step(text: str, n_x: int, n_g: int) -> str | None:
+    loop = "    /* Line-search loop */\n"
+    armijo = re.compile(r"if \(l1_cand <= l1 \+ t \* [0-9.e+-]+\* tl1\)")
+    floor = re.compile(r"dx_norminf <= ([0-9.e+-]+)\) break;")
+    if text.count(loop) != 1 or len(armijo.findall(text)) != 1 or len(floor.findall(text)) != 1:
+        return None
+    start = text.index(loop)
+    fn_start = text.rfind("static int casadi_f", 0, start)
+    decl = text.find("  int ret;\n", fn_start, start)
+    if fn_start < 0 or decl < 0:
+        return None
+    step_floor = floor.search(text).group(1)
+    text = text.replace(
+        loop, f"    ocbf_dx_inf = casadi_norm_inf({n_x}, d->dx);  /* ocbf_gym: zero step */\n{loop}"
+    )
+    m = armijo.search(text)
+    accept = f"({m.group(0)[3:]} || ocbf_dx_inf <= {step_floor})"
+    text = text[: m.start()] + "if " + accept + text[m.end() :]
+    end_decl = decl + len("  int ret;\n")
+    return text[:end_decl] + "  casadi_real ocbf_dx_inf;\n" + text[end_decl:]
+
+
 def _qp_warm_start_last(text: str, n_x: int, n_g: int) -> str | None:
     anchor = f"/* Initial guess */\n    casadi_copy(d_nlp.lam, {n_x + n_g}, d->dlam);"
     if text.count(anchor) != 1:
@@ -119,4 +151,8 @@ def _qp_warm_start_last(text: str, n_x: int, n_g: int) -> str | None:
     return text.replace(anchor, new)
 
 
-_APPLY = {"first_hessian": _first_hessian, "qp_warm_start_last": _qp_warm_start_last}
+_APPLY = {
+    "first_hessian": _first_hessian,
+    "zero_step": _zero_step,
+    "qp_warm_start_last": _qp_warm_start_last,
+}
