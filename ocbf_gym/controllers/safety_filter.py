@@ -287,7 +287,7 @@ class SafetyFilterController:
             raise TypeError(f"warm_start must be True or False, got {warm_start!r}")
         self.spec = spec
         self.mpc = mpc
-        self._u_range = spec.system.u_ub - spec.system.u_lb
+        self._u_ranges = (spec.system.u_ub - spec.system.u_lb).tolist()
         self.certified = self._certified is not None
         self.intervention_tol = float(intervention_tol)
         self.warm_start = bool(warm_start)
@@ -429,13 +429,14 @@ class SafetyFilterController:
             how = evasion or how
         applied = np.asarray(applied, dtype=float)
         sol = sol.annotated(how, applied)
-        d = applied - u_clip
-        relative = float((np.abs(d) / self._u_range).max())  # n_u >= 1
+        # in Python floats: n_u is a handful, and numpy's per-call cost would be most of it
+        d = (applied - u_clip).tolist()
+        relative = max([abs(di) / ri for di, ri in zip(d, self._u_ranges, strict=True)])
         result = FilterResult._of(
             proposed=u_ref,
             applied=applied,
             intervened=relative > self.intervention_tol,
-            correction=math.sqrt(float(d @ d)),  # the 2-norm, as np.linalg.norm computes it
+            correction=math.sqrt(sum([di * di for di in d])),  # the 2-norm
             fallback=how,
             solution=sol,
             certified=certified,

@@ -187,7 +187,8 @@ class StepKernel:
         self._layout, start = [], 0
         for name, shape, _ in parts:
             size = int(np.prod(shape))
-            self._layout.append((name, start, start + size, shape))
+            flat = None if len(shape) == 1 else shape  # a slice is already its array
+            self._layout.append((name, start, start + size, flat))
             start += size
         return ca.vertcat(*(ca.densify(e) for _, _, e in parts))
 
@@ -197,7 +198,10 @@ class StepKernel:
         views of one copy of the record).  Only for an answer whose cost and violation are
         finite and that the check accepted."""
         rec = self.record.copy()
-        arrays = {name: rec[a:b].reshape(shape) for name, a, b, shape in self._layout}
+        arrays = {
+            name: rec[a:b] if shape is None else rec[a:b].reshape(shape)
+            for name, a, b, shape in self._layout
+        }
         tr = self._tr
         return MPCSolution._of(
             variable=tr.form.variable,
