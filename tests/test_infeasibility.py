@@ -116,3 +116,35 @@ def test_the_proof_changes_no_action_of_the_filter(monkeypatch):
     assert len(with_proof) == len(without)
     for a, b in zip(with_proof, without, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_a_point_bounds_the_lp_value_and_spares_the_lp(spec, monkeypatch):
+    """t* is the least violation any point reaches: at random points the violation is at
+    least t*, at the LP's own minimiser it is t*; a point within the bound makes the proof
+    return without the LP (the unicycle at rest holds its dynamics and its box)."""
+    mpc = MPC.filter(spec, "dcbf", 8)
+    cert = AffineCertificate(mpc.transcription)
+    request = _params(spec, mpc, [4.9, 0.0, 2.0, 0.0])
+    t_star = cert.violation(request.p)
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        w = rng.uniform(-6.0, 6.0, mpc.transcription.n_w)
+        assert cert.violation_at(w, request.p) >= t_star - 1e-12
+    assert cert.violation_at(request.w0, request.p) >= t_star
+    from ocbf_gym.envs import unicycle_swarm_v0
+
+    penv = unicycle_swarm_v0.parallel_env(n_agents=2)
+    obs, _ = penv.reset(seed=0)
+    agent = penv.agents[0]
+    uspec = penv.control_spec(agent)
+    umpc = MPC.filter(uspec, "dcbf", 8)
+    ucert = AffineCertificate(umpc.transcription)
+    inputs = uspec.decoder.decode(obs[agent], 8)
+    ureq = umpc.prepare(inputs.x0, np.zeros(uspec.system.n_u), inputs.barrier_params)
+    cold = umpc._warm.initial(inputs.x0, ureq.p)
+
+    def no_lp(p):
+        raise AssertionError("a point within the bound must spare the LP")
+
+    monkeypatch.setattr(ucert, "violation", no_lp)
+    assert not ucert.proves_infeasible(ureq.p, 1e-6, (cold,))

@@ -524,7 +524,8 @@ class MPC:
         t0 = time.perf_counter()
         if self._certificate is None:
             self._certificate = AffineCertificate(self._tr)
-        if not self._certificate.proves_infeasible(p, self.settings.check_tol):
+        cold = self._warm.initial(p[: self._tr.nx], p)  # at rest: often the dynamics' point
+        if not self._certificate.proves_infeasible(p, self.settings.check_tol, (w0, cold)):
             return None
         self.n_infeasible_proved += 1
         self._check.eval(w0, p, None, None)

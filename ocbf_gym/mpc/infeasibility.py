@@ -9,7 +9,11 @@ violation relative to max(1, |bound|), :mod:`~ocbf_gym.mpc.check`)::
     min t  over (w, t >= 0)   s.t.   lo_i - t s_i <= a_i(p)' w + b_i(p) <= hi_i + t s_i,
                                      s_i = max(1, |lo_i|) or max(1, |hi_i|) (per side)
 
-(every affine row and every bound on w, each finite side).  If t* exceeds ``check_tol`` by
+(every affine row and every bound on w, each finite side).  t* is at most the violation of any
+one point, so the LP runs only where the points at hand (the chain's guess, the cold guess)
+violate those rows by more than it could prove: on a problem whose rows a point holds (the
+unicycle at rest satisfies its dynamics and its box) the proof costs one compiled evaluation
+per point instead of the LP.  If t* exceeds ``check_tol`` by
 more than :data:`MARGIN`, every point violates some row by more than the check lets an answer
 through, whichever solver found it (:func:`~ocbf_gym.mpc.solution.assemble` requires
 ``max_violation <= check_tol`` for success): the step is infeasible, and the fallback chain
@@ -61,18 +65,25 @@ class AffineCertificate:
         lbw, ubw = np.asarray(tr.lbw, float), np.asarray(tr.ubw, float)
         eye = ca.SX.eye(n)
         blocks, lower, upper = [], [], []  # LP rows [a', -+s] with one-sided bounds
+        viol = [ca.SX(0.0)]  # the check's measure of the same rows at a point w
         for mat, off, lo, hi in ((A, b, lbg, ubg), (eye, ca.SX.zeros(n), lbw, ubw)):
             for i in range(mat.shape[0]):
+                value = ca.mtimes(mat[i, :], w) + off[i]
                 if np.isfinite(hi[i]):  # a' w + b - s t <= hi
-                    blocks.append(ca.horzcat(mat[i, :], -max(1.0, abs(hi[i]))))
+                    scale = max(1.0, abs(hi[i]))
+                    blocks.append(ca.horzcat(mat[i, :], -scale))
                     lower.append(-np.inf)
                     upper.append(hi[i] - off[i])
+                    viol.append((value - hi[i]) / scale)
                 if np.isfinite(lo[i]):  # a' w + b + s t >= lo
-                    blocks.append(ca.horzcat(mat[i, :], max(1.0, abs(lo[i]))))
+                    scale = max(1.0, abs(lo[i]))
+                    blocks.append(ca.horzcat(mat[i, :], scale))
                     lower.append(lo[i] - off[i])
                     upper.append(np.inf)
+                    viol.append((lo[i] - value) / scale)
         M = ca.vertcat(*blocks) if blocks else ca.SX(0, n + 1)
         self._data = ca.Function("affine_lp_data", [p], [M, ca.vertcat(*lower), ca.vertcat(*upper)])
+        self._violation_at = ca.Function("affine_violation", [w, p], [ca.mmax(ca.vertcat(*viol))])
         self._lp = ca.conic(
             "affine_lp",
             "highs",
@@ -92,7 +103,17 @@ class AffineCertificate:
             return float("nan")
         return float(out["x"][-1])
 
-    def proves_infeasible(self, p: np.ndarray, check_tol: float) -> bool:
+    def violation_at(self, w: np.ndarray, p: np.ndarray) -> float:
+        """The affine rows' and the bounds' largest relative violation at the point ``w`` (an
+        upper bound on :meth:`violation`)."""
+        return float(self._violation_at(w, p))
+
+    def proves_infeasible(self, p: np.ndarray, check_tol: float, points=()) -> bool:
         """Whether no point at ``p`` can pass a check with ``check_tol``: t* above it by more
-        than :data:`MARGIN` (NaN, an unsolved LP, proves nothing)."""
-        return self.violation(p) > check_tol + MARGIN
+        than :data:`MARGIN` (NaN, an unsolved LP, proves nothing).  ``points``: decision
+        vectors at hand; where one of them is within that bound, t* is too, and the LP does
+        not run."""
+        bound = check_tol + MARGIN
+        if any(self.violation_at(w, p) <= bound for w in points):
+            return False
+        return self.violation(p) > bound
