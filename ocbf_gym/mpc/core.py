@@ -493,7 +493,9 @@ class MPC:
         reference's.  A ``feasible_only`` rescue runs only when ``feasible`` (a rejected
         answer was feasible, so the problem is) or an earlier rescue's answer was; where
         answers were tried and none was feasible, IPOPT expects an infeasible problem
-        (:data:`~ocbf_gym.mpc.solvers.EXPECT_INFEASIBLE`)."""
+        (:data:`~ocbf_gym.mpc.solvers.EXPECT_INFEASIBLE`).  Before all of them, where no
+        answer so far was feasible, the affine rows may prove that none can be
+        (:meth:`_proved_infeasible`): the solve then fails at once."""
         s = self.settings
         if not feasible:
             proved = self._proved_infeasible(p, w0)
