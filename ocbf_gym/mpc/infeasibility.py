@@ -25,7 +25,8 @@ learning agent pushes it there), where no input keeps x_1 inside the box.  The c
 runs only when every answer of the chain so far was infeasible, so a feasible step never pays
 for it; a solved LP is needed (otherwise: no certificate, the chain goes on as before).
 
-The LP is solved by HiGHS (dual simplex, deterministic), interpreted: it runs rarely.
+The LP is solved by HiGHS (dual simplex without presolve, deterministic), interpreted: it
+runs rarely.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
+from ..backends.buffer import bound_buffer
 from .transcription import Transcription
 
 __all__ = ["MARGIN", "STATUS", "AffineCertificate"]
@@ -83,12 +85,16 @@ class AffineCertificate:
                     viol.append((lo[i] - value) / scale)
         M = ca.vertcat(*blocks) if blocks else ca.SX(0, n + 1)
         self._data = ca.Function("affine_lp_data", [p], [M, ca.vertcat(*lower), ca.vertcat(*upper)])
-        self._violation_at = ca.Function("affine_violation", [w, p], [ca.mmax(ca.vertcat(*viol))])
+        at = ca.Function("affine_violation", [w, p], [ca.mmax(ca.vertcat(*viol))])
+        self._at_w, self._at_p, self._at_out = np.zeros(n), np.zeros(p.shape[0]), np.zeros(1)
+        self._at_buf, self._at_eval = bound_buffer(
+            at, [self._at_w, self._at_p], [self._at_out]
+        )  # a buffer: a point's test costs microseconds, not a Python call's tens
+        # HiGHS without presolve: on these LPs of a few dozen rows presolve costs more than
+        # it saves (the same t*, 1.4-1.8x faster)
+        highs = {"output_flag": False, "threads": 1, "presolve": "off"}
         self._lp = ca.conic(
-            "affine_lp",
-            "highs",
-            {"a": M.sparsity()},
-            {"error_on_fail": False, "highs": {"output_flag": False, "threads": 1}},
+            "affine_lp", "highs", {"a": M.sparsity()}, {"error_on_fail": False, "highs": highs}
         )
         self._cost = np.r_[np.zeros(n), 1.0]  # min t
         self._lbx = np.r_[np.full(n, -np.inf), 0.0]
@@ -106,7 +112,10 @@ class AffineCertificate:
     def violation_at(self, w: np.ndarray, p: np.ndarray) -> float:
         """The affine rows' and the bounds' largest relative violation at the point ``w`` (an
         upper bound on :meth:`violation`)."""
-        return float(self._violation_at(w, p))
+        self._at_w[:] = w
+        self._at_p[:] = p
+        self._at_eval()
+        return float(self._at_out[0])
 
     def proves_infeasible(self, p: np.ndarray, check_tol: float, points=()) -> bool:
         """Whether no point at ``p`` can pass a check with ``check_tol``: t* above it by more
