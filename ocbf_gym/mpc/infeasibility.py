@@ -9,16 +9,17 @@ violation relative to max(1, |bound|), :mod:`~ocbf_gym.mpc.check`)::
     min t  over (w, t >= 0)   s.t.   lo_i - t s_i <= a_i(p)' w + b_i(p) <= hi_i + t s_i,
                                      s_i = max(1, |lo_i|) or max(1, |hi_i|) (per side)
 
-(every affine row and every bound on w, each finite side).  t* is at most the violation of any
-one point, so the LP runs only where the points at hand (the chain's guess, the cold guess)
-violate those rows by more than it could prove: on a problem whose rows a point holds (the
-unicycle at rest satisfies its dynamics and its box) the proof costs one compiled evaluation
-per point instead of the LP.  If t* exceeds ``check_tol`` by
+(every affine row and every bound on w, each finite side).  If t* exceeds ``check_tol`` by
 more than :data:`MARGIN`, every point violates some row by more than the check lets an answer
 through, whichever solver found it (:func:`~ocbf_gym.mpc.solution.assemble` requires
 ``max_violation <= check_tol`` for success): the step is infeasible, and the fallback chain
 skips the rescues and IPOPT, which would spend milliseconds failing (IPOPT's restoration phase
 takes 3-8 ms to declare such a step infeasible).
+
+t* is at most the violation of any one point, so the LP runs only where the points at hand
+(the chain's guess, the cold guess) violate those rows by more than that bound: on a problem
+whose rows a point holds (the unicycle at rest satisfies its dynamics and its box) the proof
+costs one compiled evaluation per point instead of the LP.
 
 Where it matters: a safety filter whose state stands at the box's wall moving outwards (a
 learning agent pushes it there), where no input keeps x_1 inside the box.  The certificate
