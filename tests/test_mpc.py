@@ -263,3 +263,23 @@ def test_cold_retry_solves_a_failed_warm_start_again_from_the_cold_guess(spec):
     assert pickle.loads(pickle.dumps(retry)).settings.cold_retry
     with pytest.raises(TypeError, match="cold_retry must be True or False"):
         MPCSettings(cold_retry="yes")
+
+
+def test_a_generated_solve_that_stops_early_reports_the_guess(spec, monkeypatch):
+    """Generated code that returns early (a nonzero return code) leaves its outputs as the
+    previous call wrote them: the failed solve reports the guess with zero multipliers, so
+    that the fallback chain's "was an answer feasible?" is about this problem."""
+    mpc = MPC(spec, forms.DCBF(0.1), 8, backend="sqp-qrqp-c")
+    if mpc.backend_impl != "generated":
+        pytest.skip("no C compiler: the backend runs interpreted")
+    first = mpc.solve(np.array([-5.0, -5.0, 0.0, 0.0]), np.zeros(4), OBSTACLE)
+    assert first.success and first.fallback_backend is None
+    fast = mpc._fast
+    np.testing.assert_array_equal(fast.buffer.x, first.w)  # the outputs of that call
+    monkeypatch.setattr(fast.buffer, "run", lambda: (False, "generated_failed", -1))
+    guess = mpc.initial_guess(np.array([-3.0, -3.5, 0.2, 0.1]))
+    assert not np.array_equal(guess, first.w)
+    ok, status, _ = fast.run(guess)
+    assert not ok and status == "generated_failed"
+    np.testing.assert_array_equal(fast.buffer.x, guess)
+    assert not fast.buffer.lam_x.any() and not fast.buffer.lam_g.any()

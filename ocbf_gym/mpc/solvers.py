@@ -95,13 +95,23 @@ class FastSolver:
         return result
 
     def run(self, w0: np.ndarray) -> tuple[bool, str, int]:
-        """Solve with the buffer's current inputs: (solver_ok, status, iterations); an
-        evaluation error is a failed solve whose point is the guess ``w0``."""
+        """Solve with the buffer's current inputs: (solver_ok, status, iterations).  An
+        evaluation error, or generated code that stopped early (a nonzero return code: it
+        returns before writing its outputs, which then still hold the previous call's), is a
+        failed solve whose point is the guess ``w0`` with zero multipliers, so that what the
+        chain infers from the point (is the problem feasible?) is about this problem."""
+        b = self.buffer
         try:
-            return self.buffer.run()
+            result = b.run()
         except RuntimeError as exc:
-            self.buffer.x[:] = w0
-            return False, f"exception: {exc}", -1
+            result = (False, f"exception: {exc}", -1)
+        else:
+            if result[0] or b.has_stats:
+                return result
+        b.x[:] = w0
+        b.lam_x[:] = 0.0
+        b.lam_g[:] = 0.0
+        return result
 
 
 def active_multipliers(lam: np.ndarray, z: np.ndarray, lb, ub, tol: float) -> np.ndarray:
