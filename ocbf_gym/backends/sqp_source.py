@@ -89,6 +89,18 @@ def patch_sqp_source(text: str, n_x: int, n_g: int, changes=None) -> str:
     return text
 
 
+_DECL = "  int ret;\n"  # the last declaration of the generated solver function
+
+
+def _locals_at(text: str, pos: int) -> int:
+    """Where the declarations of the generated function holding ``pos`` end (-1: not
+    found); a change's own variables go there (C90: declarations first).  A change that
+    edits ``text`` after this point (its body) keeps the position valid."""
+    fn_start = text.rfind("static int casadi_f", 0, pos)
+    decl = text.find(_DECL, fn_start, pos) if fn_start >= 0 else -1
+    return decl + len(_DECL) if decl >= 0 else -1
+
+
 def _first_hessian(text: str, n_x: int, n_g: int) -> str | None:
     if n_g == 0:
         return text  # no constraint rows: nothing to leave out
@@ -98,9 +110,8 @@ def _first_hessian(text: str, n_x: int, n_g: int) -> str | None:
     start = text.index(head)
     line = re.compile(rf"\n(\s*)d->arg\[3\] = d_nlp\.lam\+{n_x};\n")
     m = line.search(text, start, start + 300)
-    fn_start = text.rfind("static int casadi_f", 0, start)
-    decl = text.find("  int ret;\n", fn_start, start)
-    if m is None or fn_start < 0 or decl < 0:
+    decl = _locals_at(text, start)
+    if m is None or decl < 0:
         return None
     ind = m.group(1)
     body = (
@@ -115,9 +126,7 @@ def _first_hessian(text: str, n_x: int, n_g: int) -> str | None:
         f"{ind}}}\n"
     )
     text = text[: m.start()] + body + text[m.end() :]
-    locals_ = f"  casadi_int ocbf_i;\n  casadi_real ocbf_lam_h[{n_g}];\n"
-    end_decl = decl + len("  int ret;\n")
-    return text[:end_decl] + locals_ + text[end_decl:]
+    return text[:decl] + f"  casadi_int ocbf_i;\n  casadi_real ocbf_lam_h[{n_g}];\n" + text[decl:]
 
 
 def _zero_step(text: str, n_x: int, n_g: int) -> str | None:
@@ -126,10 +135,8 @@ def _zero_step(text: str, n_x: int, n_g: int) -> str | None:
     floor = re.compile(r"dx_norminf <= ([0-9.e+-]+)\) break;")
     if text.count(loop) != 1 or len(armijo.findall(text)) != 1 or len(floor.findall(text)) != 1:
         return None
-    start = text.index(loop)
-    fn_start = text.rfind("static int casadi_f", 0, start)
-    decl = text.find("  int ret;\n", fn_start, start)
-    if fn_start < 0 or decl < 0:
+    decl = _locals_at(text, text.index(loop))
+    if decl < 0:
         return None
     step_floor = floor.search(text).group(1)
     text = text.replace(
@@ -138,8 +145,7 @@ def _zero_step(text: str, n_x: int, n_g: int) -> str | None:
     m = armijo.search(text)
     accept = f"({m.group(0)[3:]} || ocbf_dx_inf <= {step_floor})"
     text = text[: m.start()] + "if " + accept + text[m.end() :]
-    end_decl = decl + len("  int ret;\n")
-    return text[:end_decl] + "  casadi_real ocbf_dx_inf;\n" + text[end_decl:]
+    return text[:decl] + "  casadi_real ocbf_dx_inf;\n" + text[decl:]
 
 
 def _qp_warm_start_last(text: str, n_x: int, n_g: int) -> str | None:

@@ -250,6 +250,10 @@ class MPC:
         """Cold-start guess: hold x_0, zero input (clipped into bounds), the form's default."""
         return self._warm.initial(x0)
 
+    def _cold_guess(self, p: np.ndarray) -> np.ndarray:
+        """The cold-start guess of the solve with parameters ``p`` (x_0 is p's head)."""
+        return self._warm.initial(p[: self._tr.nx], p)
+
     def rollout_guess(self, x0: np.ndarray, policy, barrier_params=None) -> np.ndarray:
         """Guess that follows ``policy`` (``x -> u``) from ``x0`` over the horizon (see
         :meth:`~ocbf_gym.mpc.warmstart.WarmStart.rollout`)."""
@@ -403,7 +407,7 @@ class MPC:
         proved = sol.status == INFEASIBLE_STATUS  # no guess can help
         if sol.success or not self.settings.cold_retry or not request.warm or proved:
             return sol
-        retry = self._chain(p, self._warm.initial(p[: self._tr.nx], p), None, backoff, None)
+        retry = self._chain(p, self._cold_guess(p), None, backoff, None)
         best = retry if retry.success else sol
         return dataclasses.replace(best, solve_time=sol.solve_time + retry.solve_time)
 
@@ -526,7 +530,7 @@ class MPC:
         t0 = time.perf_counter()
         if self._certificate is None:
             self._certificate = AffineCertificate(self._tr)
-        cold = self._warm.initial(p[: self._tr.nx], p)  # at rest: often the dynamics' point
+        cold = self._cold_guess(p)  # at rest: often a point of the dynamics
         if not self._certificate.proves_infeasible(p, self.settings.check_tol, (w0, cold)):
             return None
         self.n_infeasible_proved += 1

@@ -103,14 +103,13 @@ class FastSolver:
         b = self.buffer
         try:
             result = b.run()
+            written = result[0] or b.has_stats  # interpreted solvers write on failure too
         except RuntimeError as exc:
-            result = (False, f"exception: {exc}", -1)
-        else:
-            if result[0] or b.has_stats:
-                return result
-        b.x[:] = w0
-        b.lam_x[:] = 0.0
-        b.lam_g[:] = 0.0
+            result, written = (False, f"exception: {exc}", -1), False
+        if not written:
+            b.x[:] = w0
+            b.lam_x[:] = 0.0
+            b.lam_g[:] = 0.0
         return result
 
 
