@@ -1,6 +1,6 @@
 """ocbf_gym beside the libraries a user would otherwise pick: do-mpc and cbfpy.
 
-    python benchmarks/peers.py [--repeats 3] [--episodes 10] [--out -]
+    python benchmarks/peers.py [--repeats 3] [--episodes 30] [--out -]
 
 **DI MPC** (Sec. 5.1: ``DoubleIntegrator-v0``, the paper's start, 100 steps, DCBF gamma = 0.1,
 N = 8): ``MPCController`` with the default backend and with IPOPT, the naive ``casadi.Opti`` +
@@ -247,7 +247,7 @@ def one_step_filter(episodes: int) -> tuple[list[list], dict]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--episodes", type=int, default=10)
+    ap.add_argument("--episodes", type=int, default=30)
     add_out_argument(ap, "peers")
     args = ap.parse_args()
     warnings.simplefilter("ignore", RuntimeWarning)

@@ -17,6 +17,11 @@ import numpy as np
 
 from .checks import as_real
 
+try:  # the clip ufunc itself: ndarray.clip's Python wrapper costs as much as the clip
+    from numpy._core.umath import clip as _clip
+except ImportError:  # numpy < 2
+    from numpy.core.umath import clip as _clip
+
 __all__ = [
     "AdaptiveCruise",
     "DoubleIntegrator2D",
@@ -111,8 +116,8 @@ class System(ABC):
 
     def clip_input(self, u: np.ndarray) -> np.ndarray:
         """``u`` clipped into [u_lb, u_ub]."""
-        # the method, not np.clip: the function's dispatch costs twice the clip (hot path)
-        return np.asarray(u, dtype=float).clip(self.u_lb, self.u_ub)
+        # the ufunc, not np.clip or the method: their dispatch costs more than the clip
+        return _clip(np.asarray(u, dtype=float), self.u_lb, self.u_ub)
 
     def __getstate__(self) -> dict:
         # CasADi functions are rebuilt on demand rather than pickled.

@@ -194,3 +194,36 @@ def test_the_certified_filter_through_the_kernel_is_the_ordinary_filter_bit_for_
     assert len(fast) == len(slow)
     for a, b in zip(fast, slow, strict=True):
         assert all(_same(x, y) for x, y in zip(a, b, strict=True))
+
+
+def test_a_warm_start_is_read_as_given_not_as_the_kernel_last_wrote_it():
+    """The kernel copies its own last answer's [w, lam_x, lam_g] in one operation; a warm
+    start that shares its w but carries other multipliers (``dataclasses.replace``) or whose
+    arrays were changed in place is read as it is, as the ordinary path reads it."""
+    env = DoubleIntegratorEnv()
+    obs, _ = env.reset(seed=0)
+    fast = MPCController.from_env(env, horizon=4, form=DCBF(0.1))
+    twin = MPC(fast.spec, DCBF(0.1), 4)
+    inputs = fast.spec.decoder.decode(obs, 4)
+    kernel = None
+
+    def other_lam(sol):
+        return dataclasses.replace(sol, lam_x=np.zeros_like(sol.lam_x))
+
+    def moved(sol):
+        sol.w[:] = sol.w + 0.05  # the arrays the kernel's record copy holds, changed
+        return sol
+
+    for variant in (other_lam, moved):
+        sol = fast.mpc.solve_observation(obs)
+        sol = fast.mpc.solve_observation(obs, warm_start=sol)  # the kernel's last answer
+        kernel = fast.mpc._kernel(True)
+        assert kernel._last[0] is sol.w
+        warm = variant(sol)
+        runs = kernel.n_runs
+        got = fast.mpc.solve_observation(obs, warm_start=warm)
+        ref = twin.solve(inputs.x0, inputs.x_ref, inputs.barrier_params, warm_start=warm)
+        assert kernel.n_runs == runs + 1  # the kernel solved it
+        assert np.array_equal(kernel.w_prev, warm.w)
+        skip = ("solve_time",)
+        assert all(map(_same, _fields(got, skip), _fields(ref, skip)))

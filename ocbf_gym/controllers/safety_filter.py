@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from operator import truediv
 from typing import Any
 
 import numpy as np
@@ -58,6 +59,10 @@ def as_proposed_action(proposed: Any, n_u: int) -> np.ndarray:
         ValueError: for anything else (a dict, an object or complex array, a wrong size, NaN),
             naming the value: a malformed proposal is a caller's bug, not a solver failure.
     """
+    if type(proposed) is np.ndarray and proposed.shape == (n_u,) and proposed.dtype.kind == "f":
+        u = proposed.astype(float)  # the common case (a policy's action), checked as below
+        if all(map(math.isfinite, u.tolist())):
+            return u
     arr = np.asarray(proposed) if not isinstance(proposed, (dict, str, bytes)) else None
     if arr is None or arr.dtype.kind not in "biuf":
         raise ValueError(
@@ -65,7 +70,8 @@ def as_proposed_action(proposed: Any, n_u: int) -> np.ndarray:
             f"got {proposed!r}"
         )
     u = arr.astype(float).ravel()
-    if u.shape != (n_u,) or not np.isfinite(u).all():
+    # math.isfinite over a list: n_u is a handful, and np.isfinite(u).all() costs 5x more
+    if u.shape != (n_u,) or not all(map(math.isfinite, u.tolist())):
         raise ValueError(f"proposed action must be {n_u} finite numbers, got {proposed!r}")
     return u
 
@@ -126,6 +132,7 @@ class FilterResult:
         task without a shield).
         """
         sol = self.solution
+        var, v = sol.variable, sol.v  # gamma / S / omega, as MPCSolution's properties read them
         info = {
             "proposed": self.proposed,
             "applied": self.applied,
@@ -137,9 +144,9 @@ class FilterResult:
             "solve_time": sol.solve_time,
             "iterations": sol.iterations,
             "variable": sol.variable,
-            "gamma": sol.gamma,
-            "S": sol.S,
-            "omega": sol.omega,
+            "gamma": v if var == "gamma" else None,
+            "S": v if var == "S" else None,
+            "omega": v if var == "omega" else None,
             "h": sol.h,
             "h0": sol.h[:, 0].copy() if sol.h.size else np.zeros(0),
             "fallback": self.fallback,
@@ -431,12 +438,12 @@ class SafetyFilterController:
         sol = sol.annotated(how, applied)
         # in Python floats: n_u is a handful, and numpy's per-call cost would be most of it
         d = (applied - u_clip).tolist()
-        relative = max([abs(di) / ri for di, ri in zip(d, self._u_ranges, strict=True)])
+        relative = max(map(abs, map(truediv, d, self._u_ranges)))
         result = FilterResult._of(
             proposed=u_ref,
             applied=applied,
             intervened=relative > self.intervention_tol,
-            correction=math.sqrt(sum([di * di for di in d])),  # the 2-norm
+            correction=math.hypot(*d),  # the 2-norm
             fallback=how,
             solution=sol,
             certified=certified,

@@ -42,7 +42,6 @@ import numpy as np
 from ..backends.buffer import bound_buffer
 from ..spec import SliceDecoder
 from .batch import FastAttempt, SolveRequest
-from .check import accepts
 from .solution import MPCSolution
 from .solvers import FastSolver
 from .transcription import Transcription
@@ -112,6 +111,7 @@ class StepKernel:
         self._tr = tr
         self.p_index = param_index(tr, decoder, decoded_reference)
         self.n_obs = n_obs = decoder.size
+        self._shapes = ((n_obs,), (tr.n_w,), (tr.n_ref,))
         n_ext = 0 if decoded_reference else tr.n_ref
         obs, ext = ca.MX.sym("obs", n_obs), ca.MX.sym("reference", n_ext)
         w_prev = ca.MX.sym("w_prev", tr.n_w)
@@ -156,9 +156,20 @@ class StepKernel:
         outs = [ca.densify(o) for o in outs]  # structural zeros (p's zero slot) stay entries
         fn = ca.Function("step_kernel", inputs, outs)
         self._ins = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
+        # w_prev, lam_x_prev and lam_g_prev are views of one array, laid out as the record's
+        # tail [w, lam_x, lam_g]: the kernel's own last answer is copied in one operation
+        n_w, n_g = tr.n_w, tr.n_g
+        self._wl = np.zeros(2 * n_w + n_g)
+        self._lam_prev = self._wl[n_w:]
+        self._ins[2:5] = [self._wl[:n_w], self._wl[n_w : 2 * n_w], self._wl[2 * n_w :]]
         self.obs, self.reference, self.w_prev, self.lam_x_prev, self.lam_g_prev = self._ins[:5]
+        self._last: tuple | None = None  # (w, lam_x, lam_g, record tail) of the last answer
         self.opened = self._ins[5] if extended else None
         arrays = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+        # J, viol and kkt are views of one array: one ``tolist`` reads the three
+        self._jvk = np.zeros(3)
+        for i, name in enumerate(("J", "viol", "kkt")):
+            arrays[self._OUT.index(name)] = self._jvk[i : i + 1]
         for name, arr in zip(self._OUT, arrays, strict=True):
             setattr(self, name, arr)
         self._outs = arrays
@@ -168,6 +179,13 @@ class StepKernel:
         self.check = SimpleNamespace(f=self.J, viol=self.viol, kkt=self.kkt, h=self.h)
         self.status = fast.buffer._labels[0]  # what NLPBuffer.run reports for return code 0
         self.n_runs = 0
+        #: an accepted answer's fields that do not change from answer to answer
+        self._state = MPCSolution.defaults() | {
+            "variable": tr.form.variable,
+            "success": True,
+            "status": self.status,
+            "iterations": -1,
+        }
 
     def _record(self, tr: Transcription, p, x, lam_x, lam_g, h) -> ca.MX:
         """[u_0, x_0..x_N, u_0..u_{N-1}, v (n_barriers, N), h (n_barriers, N+1), w, lam_x,
@@ -190,6 +208,7 @@ class StepKernel:
             flat = None if len(shape) == 1 else shape  # a slice is already its array
             self._layout.append((name, start, start + size, flat))
             start += size
+        self._tail = self._layout[-3][1]  # where [w, lam_x, lam_g] starts
         return ca.vertcat(*(ca.densify(e) for _, _, e in parts))
 
     def solution(self, elapsed: float, backend: str) -> MPCSolution:
@@ -198,24 +217,16 @@ class StepKernel:
         views of one copy of the record).  Only for an answer whose cost and violation are
         finite and that the check accepted."""
         rec = self.record.copy()
-        arrays = {
-            name: rec[a:b] if shape is None else rec[a:b].reshape(shape)
-            for name, a, b, shape in self._layout
-        }
+        state = self._state.copy()  # the fields that are the same for every accepted answer
+        for name, a, b, shape in self._layout:
+            state[name] = rec[a:b] if shape is None else rec[a:b].reshape(shape)
         tr = self._tr
-        return MPCSolution._of(
-            variable=tr.form.variable,
-            extra=tr.split_extra(arrays["w"]) if tr.ne or tr.nt else {},
-            success=True,
-            status=self.status,
-            iterations=-1,
-            solve_time=elapsed,
-            cost=float(self.J[0]),
-            max_violation=float(self.viol[0]),
-            backend=backend,
-            kkt_error=float(self.kkt[0]),
-            **arrays,
-        )
+        state["extra"] = tr.split_extra(state["w"]) if tr.ne or tr.nt else {}
+        state["solve_time"] = elapsed
+        state["cost"], state["max_violation"], state["kkt_error"] = self._jvk.tolist()
+        state["backend"] = backend
+        self._last = (state["w"], state["lam_x"], state["lam_g"], rec[self._tail :])
+        return MPCSolution._of_state(state)
 
     @classmethod
     def build(
@@ -251,29 +262,39 @@ class StepKernel:
         tr = self._tr
         obs = np.asarray(obs)
         w = warm.w
-        if obs.shape != (self.n_obs,) or obs.dtype.kind not in "fiu":  # else: decode's errors
+        shapes = self._shapes  # (n_obs,), (n_w,), (n_ref,)
+        if obs.shape != shapes[0] or obs.dtype.kind not in "fiu":  # else: decode's errors
             return None
-        if w is None or w.shape != (tr.n_w,):
+        if w is None or w.shape != shapes[1]:
             return None
         if reference is not None:
             reference = np.asarray(reference)
-            if reference.shape != (tr.n_ref,) or reference.dtype.kind not in "fiu":
+            if reference.shape != shapes[2] or reference.dtype.kind not in "fiu":
                 return None
             self.reference[:] = reference
         self.obs[:] = obs
-        self.w_prev[:] = w
+        lx, lg = warm.lam_x, warm.lam_g
+        last = self._last
+        if last is not None and w is last[0] and lx is last[1] and lg is last[2]:
+            has_lam = True  # this kernel's last answer: w and its multipliers are one slice
+            use_lam = backoff.keeps_duals()
+            if use_lam:
+                self._wl[:] = last[3]
+            else:
+                self.w_prev[:] = w
+                self._lam_prev[:] = 0.0
+        else:
+            self.w_prev[:] = w
+            has_lam = lx is not None and lg is not None and lx.shape == (tr.n_w,)
+            has_lam = has_lam and lg.shape == (tr.n_g,)  # as WarmStart.shifted_duals
+            use_lam = has_lam and backoff.keeps_duals()
+            if use_lam:
+                self.lam_x_prev[:] = lx
+                self.lam_g_prev[:] = lg
+            else:
+                self._lam_prev[:] = 0.0
         if extend is not None:
             self.opened[:] = mpc._warm.extension(w, extend, self.params(self.obs, reference))
-        lx, lg = warm.lam_x, warm.lam_g
-        has_lam = lx is not None and lg is not None and lx.shape == (tr.n_w,)
-        has_lam = has_lam and lg.shape == (tr.n_g,)  # as WarmStart.shifted_duals
-        use_lam = has_lam and backoff.keeps_duals()
-        if use_lam:
-            self.lam_x_prev[:] = lx
-            self.lam_g_prev[:] = lg
-        else:
-            self.lam_x_prev[:] = 0.0
-            self.lam_g_prev[:] = 0.0
         t0 = time.perf_counter()
         ran = self.run()
         elapsed = time.perf_counter() - t0
@@ -282,13 +303,14 @@ class StepKernel:
                 backoff.dual_left += 1  # undo keeps_duals: the ordinary path decides again
             return None
         s = mpc.settings
-        if not accepts(True, self.check, s.check_tol, s.kkt_tol):
+        J, viol, kkt = self._jvk.tolist()
+        if not (viol <= s.check_tol and kkt <= s.kkt_tol):  # as check.accepts (NaN: False)
             lam = (self.lam_x0.copy(), self.lam_g0.copy()) if use_lam else None
             request = SolveRequest(self.p.copy(), self.w0.copy(), lam, True)
             return mpc.finish(request, backoff=backoff, attempt=self.attempt(elapsed))
         mpc.n_solves += 1  # as MPC._chain's accepted fast answer
         backoff.run = 0
-        if math.isfinite(self.J[0]):
+        if math.isfinite(J):
             return self.solution(elapsed, mpc.backend)
         lam_out = (self.lam_x.copy(), self.lam_g.copy())
         return mpc._solution(

@@ -85,6 +85,22 @@ class MPCSolution:
         state.update(fields)
         return sol
 
+    @classmethod
+    def defaults(cls) -> dict:
+        """The fields with defaults at their defaults (a new dict, fresh mutable defaults)."""
+        state = dict(_DEFAULTS)
+        for name, factory in _FACTORIES:
+            state[name] = factory()
+        return state
+
+    @classmethod
+    def _of_state(cls, state: dict) -> MPCSolution:
+        """The solution whose fields are ``state`` (every field, a dict the solution takes
+        over), built as :meth:`_of` builds it."""
+        sol = object.__new__(cls)
+        sol.__dict__.update(state)
+        return sol
+
     def annotated(self, fallback: str | None, applied: np.ndarray) -> MPCSolution:
         """This solution with ``fallback`` and ``applied`` set by the controller that used it.
 

@@ -163,6 +163,7 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
             )
         self._obs: np.ndarray | None = None
         self._action_shape = env.action_space.shape  # checked above; read once, not per step
+        self._flat_action = self._action_shape == (n_u,)
         self.last_result: FilterResult | None = None
 
     # ------------------------------------------------------------------ API
@@ -205,6 +206,8 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         result = self.controller.filter(self._obs, action)
         self.last_result = result
         # float64, not the space's float32: the environment sees the exact solver output
+        if self._flat_action:
+            return result.applied  # already of the space's shape (n_u,)
         return result.applied.reshape(self._action_shape)
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
@@ -214,10 +217,13 @@ class SafetyFilter(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
         self._obs = obs
         info = dict(info)
         info["safety"] = result.as_info(timing=self.report_timing)
-        cost = intervention_cost(result, self.intervention_penalty, self.penalty_type)
-        if cost:
-            reward = float(reward) - cost
-        return self._augment(obs, result), reward, terminated, truncated, info
+        if self.intervention_penalty:
+            cost = intervention_cost(result, self.intervention_penalty, self.penalty_type)
+            if cost:
+                reward = float(reward) - cost
+        if self.observe_intervention:
+            obs = self._augment(obs, result)
+        return obs, reward, terminated, truncated, info
 
 
 def filter_below(env: Any) -> SafetyFilter | None:
