@@ -166,9 +166,9 @@ class StepKernel:
         self._last: tuple | None = None  # (w, lam_x, lam_g, record tail) of the last answer
         self.opened = self._ins[5] if extended else None
         arrays = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
-        # J, viol and kkt are views of one array: one ``tolist`` reads the three
-        self._jvk = np.zeros(3)
-        for i, name in enumerate(("J", "viol", "kkt")):
+        # J, viol, kkt and p_norm are views of one array: one ``tolist`` reads the four
+        self._jvk = np.zeros(4)
+        for i, name in enumerate(("J", "viol", "kkt", "p_norm")):
             arrays[self._OUT.index(name)] = self._jvk[i : i + 1]
         for name, arr in zip(self._OUT, arrays, strict=True):
             setattr(self, name, arr)
@@ -223,7 +223,7 @@ class StepKernel:
         tr = self._tr
         state["extra"] = tr.split_extra(state["w"]) if tr.ne or tr.nt else {}
         state["solve_time"] = elapsed
-        state["cost"], state["max_violation"], state["kkt_error"] = self._jvk.tolist()
+        state["cost"], state["max_violation"], state["kkt_error"], _ = self._jvk.tolist()
         state["backend"] = backend
         self._last = (state["w"], state["lam_x"], state["lam_g"], rec[self._tail :])
         return MPCSolution._of_state(state)
@@ -296,14 +296,15 @@ class StepKernel:
         if extend is not None:
             self.opened[:] = mpc._warm.extension(w, extend, self.params(self.obs, reference))
         t0 = time.perf_counter()
-        ran = self.run()
+        self.n_runs += 1  # self.run(), inline
+        self._eval()
         elapsed = time.perf_counter() - t0
-        if not ran or not math.isfinite(self.p_norm[0]):
+        J, viol, kkt, p_norm = self._jvk.tolist()
+        if self._buf.ret() != 0 or not math.isfinite(p_norm):
             if has_lam and not use_lam:
                 backoff.dual_left += 1  # undo keeps_duals: the ordinary path decides again
             return None
         s = mpc.settings
-        J, viol, kkt = self._jvk.tolist()
         if not (viol <= s.check_tol and kkt <= s.kkt_tol):  # as check.accepts (NaN: False)
             lam = (self.lam_x0.copy(), self.lam_g0.copy()) if use_lam else None
             request = SolveRequest(self.p.copy(), self.w0.copy(), lam, True)

@@ -108,8 +108,9 @@ class MPCSolution:
         nobody else holds), so it fills the two fields in place instead of copying the other
         twenty: a copy costs as much as a tenth of a fast solve.
         """
-        object.__setattr__(self, "fallback", fallback)
-        object.__setattr__(self, "applied", applied)
+        state = self.__dict__  # as object.__setattr__ would set them, in one lookup
+        state["fallback"] = fallback
+        state["applied"] = applied
         return self
 
     @property
