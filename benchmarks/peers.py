@@ -37,6 +37,11 @@ import os
 import time
 import warnings
 
+# cbfpy's recommended configuration (it warns without it): single-threaded XLA and BLAS, set
+# before numpy and JAX load; on these problem sizes no solver here uses BLAS threads anyway
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import gymnasium as gym
 import numpy as np
 from _report import Report, add_out_argument, percentile

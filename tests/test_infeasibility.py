@@ -148,3 +148,37 @@ def test_a_point_bounds_the_lp_value_and_spares_the_lp(spec, monkeypatch):
 
     monkeypatch.setattr(ucert, "violation", no_lp)
     assert not ucert.proves_infeasible(ureq.p, 1e-6, (cold,))
+
+
+def test_a_proved_step_skips_the_retry_from_zero_multipliers(monkeypatch):
+    """A warm-started step whose answer is infeasible and that the affine rows prove
+    infeasible fails without the fast solve's retry from zero multipliers (which could not
+    pass either); unproved steps still get it."""
+    env = gym.make(DI, start_noise=0.5)
+    ctrl = SafetyFilterController(env.unwrapped.control_spec(), "dcbf", 1, certified=False)
+    fast = ctrl.mpc._fast
+    calls = []
+    solve = fast.solve
+    monkeypatch.setattr(fast, "solve", lambda *a, **k: calls.append(a) or solve(*a, **k))
+    retried = {"proved": 0, "other": 0}
+    proved_steps = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for ep in range(6):
+            rng = np.random.default_rng(ep)
+            obs, _ = env.reset(seed=ep)
+            ctrl.reset()
+            while True:
+                calls.clear()
+                result = ctrl.filter(obs, np.clip(rng.normal(0.3, 1.0, 2), -1.5, 1.5))
+                retry = any(len(a) == 2 for a in calls)  # fast.solve(w0, p): zero multipliers
+                if result.solution.status == STATUS:
+                    proved_steps += 1
+                    retried["proved"] += retry
+                else:
+                    retried["other"] += retry
+                obs, _, terminated, truncated, _ = env.step(result.applied)
+                if terminated or truncated:
+                    break
+    assert proved_steps > 0 and retried["proved"] == 0
+    assert retried["other"] > 0  # the retry itself still runs where nothing is proved

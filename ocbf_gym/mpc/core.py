@@ -10,7 +10,9 @@ solver failure: it returns an :class:`~ocbf_gym.mpc.solution.MPCSolution` with
 1. the fast solver from the warm start (the last plan shifted, with its shifted multipliers);
 2. if rejected (:func:`~ocbf_gym.mpc.check.accepts`) and it had multipliers, once more from
    zero multipliers (the shifted ones can mislead an SQP; skipped for a backend that ignores
-   initial multipliers, ``Backend.dual_warm_start``); if that is accepted, the next 8, 16,
+   initial multipliers, ``Backend.dual_warm_start``, and where the rejected answer was
+   infeasible and the affine rows prove, as in 4, that no answer can pass); if that is
+   accepted, the next 8, 16,
    32, 64 solves of the loop (doubling with each such event of the episode) start from zero
    multipliers, until one of them is rejected (:mod:`~ocbf_gym.mpc.backoff`);
 3. if still rejected and the backend names a ``crossover`` (FATROP: the generated SQP), that
@@ -436,7 +438,12 @@ class MPC:
         feasible = ok or is_feasible(check, s.check_tol)
         if not ok and lam is None and backoff.dual_run:
             backoff.end_dual_run()  # zero multipliers fared no better
-        if not ok and lam is not None and fast.dual_warm_start:
+        proved, proof_ran = None, False
+        if not ok and not feasible and lam is not None and fast.dual_warm_start:
+            # before the retry: where the affine rows prove that no point passes, the retry
+            # (the whole fast solve again) cannot pass either, and the step fails as below
+            proved, proof_ran = self._proved_infeasible(p, w0), True
+        if proved is None and not ok and lam is not None and fast.dual_warm_start:
             solver_ok, status, iterations = fast.solve(w0, p)
             ok = accepts(solver_ok, check, s.check_tol, s.kkt_tol)
             feasible = feasible or is_feasible(check, s.check_tol)
@@ -455,7 +462,7 @@ class MPC:
             if ok:
                 buf, check, by = cross.buffer, cross.check, cross.name
         if not ok:
-            sol = self._solve_fallback(p, w0, feasible=feasible)
+            sol = proved or self._solve_fallback(p, w0, feasible=feasible, prove=not proof_ran)
             self.n_backend_fallbacks += 1
             if sol.backend == _backends.REFERENCE_BACKEND:  # rescued or proved: no backoff
                 backoff.run = min(max(1, 2 * backoff.run), s.backoff_max)
@@ -490,7 +497,13 @@ class MPC:
         )
 
     def _solve_fallback(
-        self, p: np.ndarray, w0: np.ndarray, *, feasible: bool, tried: bool = True
+        self,
+        p: np.ndarray,
+        w0: np.ndarray,
+        *,
+        feasible: bool,
+        tried: bool = True,
+        prove: bool = True,
     ) -> MPCSolution:
         """The answer once the fast backend's are rejected (``tried``) or skipped: the first
         rescue's from ``w0`` (zero multipliers) that passes the fast backends' test, else the
@@ -499,9 +512,10 @@ class MPC:
         answers were tried and none was feasible, IPOPT expects an infeasible problem
         (:data:`~ocbf_gym.mpc.solvers.EXPECT_INFEASIBLE`).  Before all of them, where no
         answer so far was feasible, the affine rows may prove that none can be
-        (:meth:`_proved_infeasible`): the solve then fails at once."""
+        (:meth:`_proved_infeasible`; ``prove=False``: that was already asked at this ``p``
+        and ``w0``): the solve then fails at once."""
         s = self.settings
-        if not feasible:
+        if not feasible and prove:
             proved = self._proved_infeasible(p, w0)
             if proved is not None:
                 return proved
