@@ -156,13 +156,21 @@ class CertifiedSolver:
                 sol = first
             else:
                 sol = mpc.finish(first[0], backoff=self.backoffs[m], attempt=first[1])
-            check_tol = mpc.settings.check_tol
-            if sol.success or _feasible(sol, check_tol):
-                self.plan = CertifiedPlan(sol, m)
-                self.mode = m
-                how = None if sol.success else "feasible_point"
-                return sol, self.spec.system.clip_input(sol.u0), how
+            got = self.certify(sol, m)
+            if got is not None:
+                return sol, *got
         return sol, None, None
+
+    def certify(self, sol: MPCSolution, mode: int | None = None) -> tuple | None:
+        """(the input to apply, None or ``"feasible_point"``) if ``sol``, a solve of ``mode``
+        (default the current one), gives a certified plan (solved, or a feasible point),
+        which it then becomes; else None."""
+        m = self.mode if mode is None else mode
+        if sol.success or _feasible(sol, self.mpcs[m].settings.check_tol):
+            self.plan = CertifiedPlan(sol, m)
+            self.mode = m
+            return self.spec.system.clip_input(sol.u0), None if sol.success else "feasible_point"
+        return None
 
     def solve_steady(self, obs, u_ref) -> MPCSolution | None:
         """The current mode's solve at ``obs`` when its warm start is the last certified plan

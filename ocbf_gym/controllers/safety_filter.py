@@ -364,8 +364,13 @@ class SafetyFilterController:
             w0 = self._memory.warm_start(self.mpc) if self.warm_start else None
             sol = self.mpc.solve_observation(obs, u_clip, w0, backoff=self._backoff)
             return self._plain(obs, u_ref, u_clip, sol, None)
+        cert = self._certified
+        first = cert.solve_steady(obs, u_clip)
+        got = None if first is None else cert.certify(first)
+        if got is not None:  # the steady state: no other mode, no tail, no decoding
+            self.mpc = cert.mpc
+            return self._result(obs, u_ref, u_clip, first, *got, True)
         inputs = self.spec.decoder.decode(obs, self.horizon)
-        first = self._certified.solve_steady(obs, u_clip)
         return self._certified_result(obs, u_ref, u_clip, inputs, first)
 
     def begin(self, obs: np.ndarray, proposed: np.ndarray) -> PendingFilter:
