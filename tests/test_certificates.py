@@ -246,3 +246,33 @@ def test_the_convexified_sqp_filters_as_ipopt_on_the_certified_double_integrator
             break
     assert len(compared) >= 0.9 * steps  # both solved nearly every step: the test compares
     assert max(compared) <= 1e-4
+
+
+@pytest.mark.parametrize(
+    ("env_id", "form", "horizon"), [(DI, "gocbf", 4), (TI, "dcbf", 3), (ACC, "dcbf", 3)]
+)
+def test_the_compiled_opened_stage_is_the_numpy_backup_step_and_guess(env_id, form, horizon):
+    """WarmStart.opened_function (the certified shift's new stage in CasADi, from each
+    ingredient's backup_expr / variable_guess_expr) against the numpy backup, dynamics step
+    and variable guess it replaces, at random states and parameters."""
+    from ocbf_gym.mpc import MPC
+
+    env = gym.make(env_id).unwrapped
+    spec = env.control_spec()
+    modes = spec.certificate if isinstance(spec.certificate, tuple) else (spec.certificate,)
+    rng = np.random.default_rng(0)
+    for mode in modes:
+        mpc = MPC.filter(spec, form, horizon, terminal=mode)
+        warm, tr = mpc._warm, mpc.transcription
+        assert warm.opens_compiled(mode.backup)
+        assert not warm.opens_compiled(np.zeros_like)  # another policy: the numpy path
+        lo, hi = tr.lbw[tr.idx_x[0]], tr.ubw[tr.idx_x[0]]
+        for i in range(100):
+            x = rng.uniform(np.maximum(lo, -10.0), np.minimum(hi, 10.0))
+            x *= 1.0 if i % 2 else 0.01  # and near rest, where a backup saturates or not
+            p = rng.uniform(-3.0, 3.0, tr.n_p)
+            got = warm._opened(x, p)
+            u = spec.system.clip_input(mode.backup(x))
+            x1 = warm.step(x, u)
+            parts = [u, x1] + ([warm.terminal_guess(x1, p)] if tr.nt else [])
+            np.testing.assert_allclose(got, np.concatenate(parts), rtol=1e-12, atol=1e-12)

@@ -93,6 +93,20 @@ class TerminalIngredient(ABC):
         the barrier parameters (n_barriers, n_params) (default zeros)."""
         return np.zeros(self.n_var(len(params)))
 
+    def backup_expr(self, x):
+        """:attr:`backup` as a CasADi expression of the state ``x`` (n_x,), before the clip
+        into the input bounds; None (the default) where only the numpy one exists.  With it
+        (and :meth:`variable_guess_expr` for an ingredient with variables) a certified
+        filter's warm start opens its new stage in compiled code
+        (:attr:`~ocbf_gym.mpc.warmstart.WarmStart.opened_function`)."""
+        return None
+
+    def variable_guess_expr(self, x_N, params, form=None, horizon: int = 1):
+        """:meth:`variable_guess` as CasADi expressions of ``x_N`` (n_x,) and the barrier
+        parameters (a list of one row of n_params expressions per instance); None (the
+        default) where only the numpy one exists."""
+        return None
+
     def contains(self, system: System, barrier: Barrier, x, params, form=None, horizon=1) -> float:
         """The margin of ``x`` in the terminal set, numerically (>= 0: inside).
 

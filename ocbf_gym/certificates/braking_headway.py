@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import casadi as ca
 import numpy as np
 
 from .base import Row, TerminalIngredient, terminal_decay
@@ -67,6 +68,9 @@ class BrakingHeadway(TerminalIngredient):
     def backup(self, x: np.ndarray) -> np.ndarray:
         return self.system.u_lb.copy()
 
+    def backup_expr(self, x):
+        return ca.DM(self.system.u_lb)
+
     def _kappa(self, form, horizon) -> float:
         g = terminal_decay(form, horizon)
         return 0.0 if g >= 1.0 else self.system.dt / g
@@ -93,6 +97,10 @@ class BrakingHeadway(TerminalIngredient):
     def variable_guess(self, x_N, params, form=None, horizon=1) -> np.ndarray:
         k = self._kappa(form, horizon)
         return np.array([max(0.0, float(x_N[1]) - self.v_c - k * self.b)])
+
+    def variable_guess_expr(self, x_N, params, form=None, horizon=1):
+        k = self._kappa(form, horizon)
+        return ca.fmax(0.0, x_N[1] - self.v_c - k * self.b)
 
     def contains(self, system, barrier, x, params, form=None, horizon=1) -> float:
         """m(x) [m] (>= 0: inside)."""

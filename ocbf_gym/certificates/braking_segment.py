@@ -66,6 +66,11 @@ class BrakingSegment(TerminalIngredient):
         v = np.asarray(x, dtype=float)[list(self.velocity_indices)]
         return -v / max(math.sqrt(float(v.dot(v))), self.dt)  # ||v||, as np.linalg.norm
 
+    def backup_expr(self, x):
+        k, m = self.velocity_indices
+        v = ca.vertcat(x[k], x[m])
+        return -v / ca.fmax(ca.sqrt(x[k] * x[k] + x[m] * x[m]), self.dt)
+
     # ---------------------------------------------------------------- rows
     def _q(self, p, v, sqrt):
         nu = sqrt(v[0] ** 2 + v[1] ** 2 + self.eps**2)
@@ -121,6 +126,20 @@ class BrakingSegment(TerminalIngredient):
             t = 0.0 if a <= 0 else min(1.0, max(0.0, -(dx * wx + dy * wy) / a))
             out.append(math.atan2(dy + t * wy, dx + t * wx))
         return np.asarray(out, dtype=float)
+
+    def variable_guess_expr(self, x_N, params, form=None, horizon=1):
+        """:meth:`variable_guess` in CasADi (the same operations)."""
+        (i, j), (k, m) = self.position_indices, self.velocity_indices
+        px, py, vx, vy = x_N[i], x_N[j], x_N[k], x_N[m]
+        half = (ca.sqrt(vx**2 + vy**2 + self.eps**2) + self.dt) / 2
+        wx, wy = vx * half, vy * half
+        a = wx * wx + wy * wy
+        out = []
+        for prm in params:
+            dx, dy = px - prm[0], py - prm[1]
+            t = ca.if_else(a <= 0, 0.0, ca.fmin(1.0, ca.fmax(0.0, -(dx * wx + dy * wy) / a)))
+            out.append(ca.atan2(dy + t * wy, dx + t * wx))
+        return ca.vertcat(*out)
 
     def contains(self, system, barrier, x, params, form=None, horizon=1) -> float:
         """min of the box margins [m] and, per disk, of min over the segment of h_j minus

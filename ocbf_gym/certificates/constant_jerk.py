@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import casadi as ca
 import numpy as np
 
 from ..checks import check_int
@@ -67,6 +68,9 @@ class ConstantJerk(TerminalIngredient):
 
     def backup(self, x: np.ndarray) -> np.ndarray:
         return np.array([self.sigma * self.u_bound])
+
+    def backup_expr(self, x):
+        return ca.DM([self.sigma * self.u_bound])
 
     def _rollout(self, s):
         x, v, a = s[0], s[1], s[2]

@@ -15,10 +15,12 @@ few microseconds).  The kernel does all of it in one call of a CasADi function: 
 The extrapolated last state is :attr:`~ocbf_gym.mpc.warmstart.WarmStart.step_function`, the
 function :meth:`~ocbf_gym.mpc.warmstart.WarmStart.shifted` evaluates.  A certified filter's
 shift appends its backup instead (``extend``): that opened stage (its input, state and the
-terminal ingredient's variables) is computed in numpy by
+terminal ingredient's variables) is computed inside the graph by
+:attr:`~ocbf_gym.mpc.warmstart.WarmStart.opened_function`, the function ``shifted``
+evaluates, where the ingredient gives its backup in CasADi; otherwise in numpy by
 :meth:`~ocbf_gym.mpc.warmstart.WarmStart.extension`, with the functions ``shifted`` uses, and
-given to the kernel (*extended*), which sets the stage's form variable to its relaxing value
-as ``shifted`` does.  The multipliers are
+given to the kernel (*extended*); either way the kernel sets the stage's form variable to its
+relaxing value as ``shifted`` does.  The multipliers are
 scaled and unscaled with the same floating-point operations as
 :class:`~ocbf_gym.backends.NLPBuffer`.  So p, w0, the multipliers and the answer are those of
 :meth:`~ocbf_gym.mpc.MPC.prepare` then the fast solve, bit for bit: the kernel changes the
@@ -121,9 +123,14 @@ class StepKernel:
         shift, _ = warm._shift_index(1)
         w_index = shift.copy()
         n_w, nu, nx, nt = tr.n_w, tr.nu, tr.nx, tr.nt
+        #: the opened stage computed in the graph (WarmStart.opened_function), not given
+        self.opens_inside = extended and warm.opened_function is not None
         if extended:  # the opened stage as WarmStart.extension computes it
-            opened = ca.MX.sym("opened", nu + nx + nt)
-            inputs.append(opened)
+            if self.opens_inside:
+                opened = warm.opened_function(w_prev[tr.idx_x[-1].tolist()], p)
+            else:
+                opened = ca.MX.sym("opened", nu + nx + nt)
+                inputs.append(opened)
             sources = [w_prev, opened]
             w_index[tr.idx_u[-1]] = n_w + np.arange(nu)
             w_index[tr.idx_x[-1]] = n_w + nu + np.arange(nx)
@@ -164,7 +171,8 @@ class StepKernel:
         self._ins[2:5] = [self._wl[:n_w], self._wl[n_w : 2 * n_w], self._wl[2 * n_w :]]
         self.obs, self.reference, self.w_prev, self.lam_x_prev, self.lam_g_prev = self._ins[:5]
         self._last: tuple | None = None  # (w, lam_x, lam_g, record tail) of the last answer
-        self.opened = self._ins[5] if extended else None
+        self.opened = self._ins[5] if extended and not self.opens_inside else None
+        self._backup = tr.terminal.backup if self.opens_inside else None
         arrays = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
         # J, viol, kkt and p_norm are views of one array: one ``tolist`` reads the four
         self._jvk = np.zeros(4)
@@ -267,6 +275,8 @@ class StepKernel:
             return None
         if w is None or w.shape != shapes[1]:
             return None
+        if self.opens_inside and extend != self._backup:
+            return None  # the graph opens the stage with the ingredient's backup, not this one
         if reference is not None:
             reference = np.asarray(reference)
             if reference.shape != shapes[2] or reference.dtype.kind not in "fiu":
@@ -293,7 +303,7 @@ class StepKernel:
                 self.lam_g_prev[:] = lg
             else:
                 self._lam_prev[:] = 0.0
-        if extend is not None:
+        if extend is not None and not self.opens_inside:
             self.opened[:] = mpc._warm.extension(w, extend, self.params(self.obs, reference))
         t0 = time.perf_counter()
         self.n_runs += 1  # self.run(), inline

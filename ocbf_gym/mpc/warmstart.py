@@ -20,6 +20,22 @@ from .transcription import Transcription
 __all__ = ["WarmStart"]
 
 
+class _Buffered:
+    """A CasADi Function of two inputs and one output called through a bound buffer."""
+
+    def __init__(self, fn: ca.Function) -> None:
+        self._ins = (np.zeros(fn.nnz_in(0)), np.zeros(fn.nnz_in(1)))
+        self._out = np.zeros(fn.nnz_out(0))
+        self._buf, self._eval = bound_buffer(fn, self._ins, [self._out])
+        self._fn = fn  # the buffer does not keep its function alive
+
+    def __call__(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        self._ins[0][:] = a
+        self._ins[1][:] = b
+        self._eval()
+        return self._out.copy()
+
+
 class WarmStart:
     """Guesses of the decision vector w (and its multipliers) for the problem ``tr``."""
 
@@ -27,7 +43,8 @@ class WarmStart:
         self.tr = tr
         self._shift_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._x_bounds = (tr.lbw[tr.idx_x[0]], tr.ubw[tr.idx_x[0]])
-        self._step_buffer = None  # (arrays, eval, buffer) of step_function, at first use
+        self._step_call: _Buffered | None = None  # step_function, at first use
+        self._opened_call: _Buffered | None = None  # opened_function, at first use
 
     def initial(self, x0: np.ndarray, p: np.ndarray | None = None) -> np.ndarray:
         """Cold-start guess: hold x_0, zero input (clipped into bounds), the form's default
@@ -141,7 +158,16 @@ class WarmStart:
         w = solution.w
         src, ext = self._shift_index(steps)
         out = w[src]
-        if len(ext):
+        if len(ext) == 1 and p is not None and self.opens_compiled(extend):
+            k, (nu, nx) = ext[0], (tr.nu, tr.nx)
+            opened = self._opened(w[tr.idx_x[-1]], p)
+            out[tr.idx_u[k]] = opened[:nu]
+            out[tr.idx_x[k]] = opened[nu : nu + nx]
+            if tr.nv and self.relaxed is not None:
+                out[tr.idx_v[ext]] = self.relaxed
+            if tr.nt:
+                out[tr.idx_t] = opened[nu + nx :]
+        elif len(ext):
             tail, u_last = w[tr.idx_x[-1]], w[tr.idx_u[-1]]
             for k in ext:
                 u = u_last if extend is None else self.extend_input(extend, tail)
@@ -159,6 +185,8 @@ class WarmStart:
         [u (n_u), x (n_x), terminal variables (n_t)]: what the step kernel of a certified
         filter (:mod:`~ocbf_gym.mpc.kernel`) is given, computed by the same functions."""
         tr = self.tr
+        if self.opens_compiled(extend):
+            return self._opened(w[tr.idx_x[-1]], p)
         u = self.extend_input(extend, w[tr.idx_x[-1]])
         x = self.step(w[tr.idx_x[-1]], u)
         parts = [u, x]
@@ -179,6 +207,56 @@ class WarmStart:
 
         return relaxing_value(self.tr.form)
 
+    def opens_compiled(self, extend) -> bool:
+        """Whether a one-stage shift with ``extend`` opens its stage with
+        :attr:`opened_function`: ``extend`` is the terminal ingredient's own backup and the
+        ingredient gives it (and its variables' guess) in CasADi."""
+        term = self.tr.terminal
+        return (
+            extend is not None
+            and term is not None
+            and extend == term.backup
+            and self.opened_function is not None
+        )
+
+    @functools.cached_property
+    def opened_function(self) -> ca.Function | None:
+        """``opened_stage(x_N, p) -> [u, x, t]``: the stage a shift by one stage with the
+        terminal ingredient's backup opens after the plan's last state x_N (n_x,), for the
+        parameters p (n_p,): the backup's input clipped into the input bounds, the next state
+        (:attr:`step_function`) and the ingredient's variables guessed there with step N's
+        barrier parameters; None where the ingredient has no CasADi backup
+        (:meth:`~ocbf_gym.certificates.TerminalIngredient.backup_expr`).  Compiled code, as
+        :attr:`step_function`: the certified step kernel evaluates this very function inside
+        its graph, and :meth:`shifted` outside it, so the two agree bit for bit."""
+        tr = self.tr
+        term = tr.terminal
+        if term is None:
+            return None
+        x, p = ca.SX.sym("x", tr.nx), ca.SX.sym("p", tr.n_p)
+        raw = term.backup_expr(x)
+        if raw is None:
+            return None
+        system = tr.spec.system
+        u = ca.fmin(ca.fmax(raw, ca.DM(system.u_lb)), ca.DM(system.u_ub))  # as clip_input
+        nxt = self.step_function(x, u)
+        parts = [u, nxt]
+        if tr.nt:
+            base = tr.nx + tr.n_ref + tr.horizon * tr.npar  # step N of each instance's block
+            block = (tr.horizon + 1) * tr.npar
+            params = [[p[base + b * block + j] for j in range(tr.npar)] for b in range(tr.nb)]
+            t = term.variable_guess_expr(nxt, params, tr.form, tr.horizon)
+            if t is None:
+                return None
+            parts.append(t)
+        return ca.Function("opened_stage", [x, p], [ca.vertcat(*parts)], ["x_N", "p"], ["w"])
+
+    def _opened(self, x_N: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """:attr:`opened_function` at (x_N, p): (n_x,), (n_p,) -> (n_u + n_x + n_t,)."""
+        if self._opened_call is None:
+            self._opened_call = _Buffered(self.opened_function)
+        return self._opened_call(x_N, p)
+
     @functools.cached_property
     def step_function(self) -> ca.Function:
         """``shift_step(x, u) -> x_next``: how a shift extrapolates a plan beyond its last
@@ -194,16 +272,9 @@ class WarmStart:
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """:attr:`step_function` at (x, u): (n_x,), (n_u,) -> (n_x,)."""
-        buf = self._step_buffer
-        if buf is None:
-            arrays = (np.zeros(self.tr.nx), np.zeros(self.tr.nu), np.zeros(self.tr.nx))
-            fb, ev = bound_buffer(self.step_function, arrays[:2], arrays[2:])
-            buf = self._step_buffer = (arrays, ev, fb)
-        (xb, ub, out), ev, _ = buf
-        xb[:] = x
-        ub[:] = u
-        ev()
-        return out.copy()
+        if self._step_call is None:
+            self._step_call = _Buffered(self.step_function)
+        return self._step_call(x, u)
 
     def shifted_duals(self, solution: MPCSolution) -> tuple[np.ndarray, np.ndarray] | None:
         """The multipliers of ``solution`` shifted by one stage, or None if it has none.
