@@ -26,8 +26,9 @@ learning agent pushes it there), where no input keeps x_1 inside the box.  The c
 runs only when every answer of the chain so far was infeasible, so a feasible step never pays
 for it; a solved LP is needed (otherwise: no certificate, the chain goes on as before).
 
-The LP is solved by HiGHS (dual simplex without presolve, deterministic), interpreted: it
-runs rarely.
+The LP is solved by HiGHS (dual simplex without presolve, deterministic), interpreted (it
+runs rarely), called with its data through bound buffers (~0.1 ms a proof, of which HiGHS's
+statistics, read for its status, are half).
 """
 
 from __future__ import annotations
@@ -97,18 +98,30 @@ class AffineCertificate:
         self._lp = ca.conic(
             "affine_lp", "highs", {"a": M.sparsity()}, {"error_on_fail": False, "highs": highs}
         )
-        self._cost = np.r_[np.zeros(n), 1.0]  # min t
-        self._lbx = np.r_[np.full(n, -np.inf), 0.0]
-        self._ubx = np.full(n + 1, np.inf)
+        # both called through bound buffers (the data function writes the LP's a, lba and
+        # uba where the LP reads them): a Python call of each costs more than the LP's solve
+        self._p = np.zeros(p.shape[0])
+        lp_in = {name: np.zeros(self._lp.nnz_in(name)) for name in self._lp.name_in()}
+        lp_in["g"][-1] = 1.0  # min t
+        lp_in["lbx"][:] = np.r_[np.full(n, -np.inf), 0.0]
+        lp_in["ubx"][:] = np.inf
+        data_out = [lp_in["a"], lp_in["lba"], lp_in["uba"]]
+        self._data_buf, self._data_eval = bound_buffer(self._data, [self._p], data_out)
+        lp_out = [np.zeros(self._lp.nnz_out(i)) for i in range(self._lp.n_out())]
+        self._x = lp_out[self._lp.index_out("x")]
+        ins = [lp_in[name] for name in self._lp.name_in()]
+        self._lp_buf, self._lp_eval = bound_buffer(self._lp, ins, lp_out)
+        self._keep = (lp_in, lp_out)
 
     def violation(self, p: np.ndarray) -> float:
         """t* at the parameters ``p``: the smallest relative violation of the affine rows and
         the bounds that any point reaches; NaN when the LP did not solve."""
-        M, lo, hi = self._data(p)
-        out = self._lp(g=self._cost, a=M, lba=lo, uba=hi, lbx=self._lbx, ubx=self._ubx)
-        if not self._lp.stats().get("success", False):
+        self._p[:] = p
+        self._data_eval()
+        self._lp_eval()
+        if not self._lp_buf.stats().get("success", False):
             return float("nan")
-        return float(out["x"][-1])
+        return float(self._x[-1])
 
     def violation_at(self, w: np.ndarray, p: np.ndarray) -> float:
         """The affine rows' and the bounds' largest relative violation at the point ``w`` (an
