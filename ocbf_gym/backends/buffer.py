@@ -11,7 +11,7 @@ import numpy as np
 
 from .base import IPOPT_OK
 
-__all__ = ["NLPBuffer", "bound_buffer"]
+__all__ = ["BufferedFunction", "NLPBuffer", "bound_buffer"]
 
 
 def bound_buffer(fn: ca.Function, inputs, outputs):
@@ -24,6 +24,23 @@ def bound_buffer(fn: ca.Function, inputs, outputs):
     for i, arr in enumerate(outputs):
         buf.set_res(i, memoryview(arr))
     return buf, ev
+
+
+class BufferedFunction:
+    """A CasADi ``Function`` called through a bound buffer: ``f(a, b, ...)`` writes the inputs
+    (one array each, in ``fn``'s order) and returns a copy of the first output."""
+
+    def __init__(self, fn: ca.Function) -> None:
+        self._ins = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
+        self._out = np.zeros(fn.nnz_out(0))
+        self._buf, self._eval = bound_buffer(fn, self._ins, [self._out])
+        self._fn = fn  # the buffer does not keep its function alive
+
+    def __call__(self, *args) -> np.ndarray:
+        for arr, value in zip(self._ins, args, strict=True):
+            arr[:] = value
+        self._eval()
+        return self._out.copy()
 
 
 class NLPBuffer:

@@ -132,7 +132,6 @@ class FilterResult:
         task without a shield).
         """
         sol = self.solution
-        var, v = sol.variable, sol.v  # gamma / S / omega, as MPCSolution's properties read them
         info = {
             "proposed": self.proposed,
             "applied": self.applied,
@@ -144,9 +143,9 @@ class FilterResult:
             "solve_time": sol.solve_time,
             "iterations": sol.iterations,
             "variable": sol.variable,
-            "gamma": v if var == "gamma" else None,
-            "S": v if var == "S" else None,
-            "omega": v if var == "omega" else None,
+            "gamma": sol.gamma,
+            "S": sol.S,
+            "omega": sol.omega,
             "h": sol.h,
             "h0": sol.h[:, 0].copy() if sol.h.size else np.zeros(0),
             "fallback": self.fallback,

@@ -438,12 +438,13 @@ class MPC:
         feasible = ok or is_feasible(check, s.check_tol)
         if not ok and lam is None and backoff.dual_run:
             backoff.end_dual_run()  # zero multipliers fared no better
+        retry = not ok and lam is not None and fast.dual_warm_start
         proved, proof_ran = None, False
-        if not ok and not feasible and lam is not None and fast.dual_warm_start:
+        if retry and not feasible:
             # before the retry: where the affine rows prove that no point passes, the retry
             # (the whole fast solve again) cannot pass either, and the step fails as below
             proved, proof_ran = self._proved_infeasible(p, w0), True
-        if proved is None and not ok and lam is not None and fast.dual_warm_start:
+        if retry and proved is None:
             solver_ok, status, iterations = fast.solve(w0, p)
             ok = accepts(solver_ok, check, s.check_tol, s.kkt_tol)
             feasible = feasible or is_feasible(check, s.check_tol)
@@ -464,7 +465,7 @@ class MPC:
         if not ok:
             sol = proved or self._solve_fallback(p, w0, feasible=feasible, prove=not proof_ran)
             self.n_backend_fallbacks += 1
-            if sol.backend == _backends.REFERENCE_BACKEND:  # rescued or proved: no backoff
+            if sol.backend == _backends.REFERENCE_BACKEND:  # IPOPT's (rescued, proved: none)
                 backoff.run = min(max(1, 2 * backoff.run), s.backoff_max)
                 backoff.skip_left = backoff.run
             return dataclasses.replace(

@@ -36,7 +36,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from ..backends.buffer import bound_buffer
+from ..backends.buffer import BufferedFunction, bound_buffer
 from .transcription import Transcription
 
 __all__ = ["MARGIN", "STATUS", "AffineCertificate"]
@@ -88,10 +88,7 @@ class AffineCertificate:
         M = ca.vertcat(*blocks) if blocks else ca.SX(0, n + 1)
         self._data = ca.Function("affine_lp_data", [p], [M, ca.vertcat(*lower), ca.vertcat(*upper)])
         at = ca.Function("affine_violation", [w, p], [ca.mmax(ca.vertcat(*viol))])
-        self._at_w, self._at_p, self._at_out = np.zeros(n), np.zeros(p.shape[0]), np.zeros(1)
-        self._at_buf, self._at_eval = bound_buffer(
-            at, [self._at_w, self._at_p], [self._at_out]
-        )  # a buffer: a point's test costs microseconds, not a Python call's tens
+        self._at = BufferedFunction(at)  # a point's test costs microseconds, not tens
         # HiGHS without presolve: on these LPs of a few dozen rows presolve costs more than
         # it saves (the same t*, 1.4-1.8x faster)
         highs = {"output_flag": False, "threads": 1, "presolve": "off"}
@@ -126,10 +123,7 @@ class AffineCertificate:
     def violation_at(self, w: np.ndarray, p: np.ndarray) -> float:
         """The affine rows' and the bounds' largest relative violation at the point ``w`` (an
         upper bound on :meth:`violation`)."""
-        self._at_w[:] = w
-        self._at_p[:] = p
-        self._at_eval()
-        return float(self._at_out[0])
+        return float(self._at(w, p)[0])
 
     def proves_infeasible(self, p: np.ndarray, check_tol: float, points=()) -> bool:
         """Whether no point at ``p`` can pass a check with ``check_tol``: t* above it by more

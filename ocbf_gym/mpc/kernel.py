@@ -91,9 +91,12 @@ class StepKernel:
         n_runs: calls of :meth:`run` so far.
         decoded_reference: whether p's reference is the decoder's ``x_ref`` (else the
             caller's).
-        extended: whether the shift's opened stage is given (``opened``, a certified
-            filter's warm start, :meth:`~ocbf_gym.mpc.warmstart.WarmStart.extension`);
-            else it is the last state under the last input, computed in the kernel.
+        extended: whether the shift opens its stage with a certified filter's backup
+            (:meth:`~ocbf_gym.mpc.warmstart.WarmStart.extension`): computed in the kernel
+            where ``opens_inside``, else given as ``opened``; not extended, the stage is
+            the last state under the last input, computed in the kernel.
+        opens_inside: whether the kernel computes that stage itself
+            (:attr:`~ocbf_gym.mpc.warmstart.WarmStart.opened_function`).
     """
 
     _OUT = ("p", "w0", "lam_x0", "lam_g0", "x", "f", "g", "lam_x", "lam_g", "lam_p", "J",
@@ -123,7 +126,6 @@ class StepKernel:
         shift, _ = warm._shift_index(1)
         w_index = shift.copy()
         n_w, nu, nx, nt = tr.n_w, tr.nu, tr.nx, tr.nt
-        #: the opened stage computed in the graph (WarmStart.opened_function), not given
         self.opens_inside = extended and warm.opened_function is not None
         if extended:  # the opened stage as WarmStart.extension computes it
             if self.opens_inside:
@@ -306,11 +308,10 @@ class StepKernel:
         if extend is not None and not self.opens_inside:
             self.opened[:] = mpc._warm.extension(w, extend, self.params(self.obs, reference))
         t0 = time.perf_counter()
-        self.n_runs += 1  # self.run(), inline
-        self._eval()
+        ran = self.run()
         elapsed = time.perf_counter() - t0
         J, viol, kkt, p_norm = self._jvk.tolist()
-        if self._buf.ret() != 0 or not math.isfinite(p_norm):
+        if not ran or not math.isfinite(p_norm):
             if has_lam and not use_lam:
                 backoff.dual_left += 1  # undo keeps_duals: the ordinary path decides again
             return None

@@ -77,13 +77,9 @@ class MPCSolution:
         solve's Python, and the MPC builds one solution per solve.  ``__init__`` neither checks
         nor converts a field, so the object is the same.  For the MPC's own use: the names are
         not checked (``MPCSolution(...)`` is the public constructor)."""
-        sol = object.__new__(cls)
-        state = sol.__dict__
-        state.update(_DEFAULTS)
-        for name, factory in _FACTORIES:
-            state[name] = factory()
+        state = cls.defaults()
         state.update(fields)
-        return sol
+        return cls._of_state(state)
 
     @classmethod
     def defaults(cls) -> dict:
@@ -95,8 +91,8 @@ class MPCSolution:
 
     @classmethod
     def _of_state(cls, state: dict) -> MPCSolution:
-        """The solution whose fields are ``state`` (every field, a dict the solution takes
-        over), built as :meth:`_of` builds it."""
+        """The solution whose fields are ``state`` (every field), without the generated
+        ``__init__`` (see :meth:`_of`)."""
         sol = object.__new__(cls)
         sol.__dict__.update(state)
         return sol

@@ -12,28 +12,12 @@ import functools
 import casadi as ca
 import numpy as np
 
-from ..backends.buffer import bound_buffer
+from ..backends.buffer import BufferedFunction
 from ..checks import check_int
 from .solution import MPCSolution
 from .transcription import Transcription
 
 __all__ = ["WarmStart"]
-
-
-class _Buffered:
-    """A CasADi Function of two inputs and one output called through a bound buffer."""
-
-    def __init__(self, fn: ca.Function) -> None:
-        self._ins = (np.zeros(fn.nnz_in(0)), np.zeros(fn.nnz_in(1)))
-        self._out = np.zeros(fn.nnz_out(0))
-        self._buf, self._eval = bound_buffer(fn, self._ins, [self._out])
-        self._fn = fn  # the buffer does not keep its function alive
-
-    def __call__(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        self._ins[0][:] = a
-        self._ins[1][:] = b
-        self._eval()
-        return self._out.copy()
 
 
 class WarmStart:
@@ -43,8 +27,8 @@ class WarmStart:
         self.tr = tr
         self._shift_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._x_bounds = (tr.lbw[tr.idx_x[0]], tr.ubw[tr.idx_x[0]])
-        self._step_call: _Buffered | None = None  # step_function, at first use
-        self._opened_call: _Buffered | None = None  # opened_function, at first use
+        self._step_call: BufferedFunction | None = None  # step_function, at first use
+        self._opened_call: BufferedFunction | None = None  # opened_function, at first use
 
     def initial(self, x0: np.ndarray, p: np.ndarray | None = None) -> np.ndarray:
         """Cold-start guess: hold x_0, zero input (clipped into bounds), the form's default
@@ -158,9 +142,9 @@ class WarmStart:
         w = solution.w
         src, ext = self._shift_index(steps)
         out = w[src]
-        if len(ext) == 1 and p is not None and self.opens_compiled(extend):
+        if len(ext) == 1 and extend is not None and p is not None:
             k, (nu, nx) = ext[0], (tr.nu, tr.nx)
-            opened = self._opened(w[tr.idx_x[-1]], p)
+            opened = self.extension(w, extend, p)  # compiled where the ingredient allows
             out[tr.idx_u[k]] = opened[:nu]
             out[tr.idx_x[k]] = opened[nu : nu + nx]
             if tr.nv and self.relaxed is not None:
@@ -181,9 +165,10 @@ class WarmStart:
         return out
 
     def extension(self, w: np.ndarray, extend, p: np.ndarray) -> np.ndarray:
-        """The opened stage of :meth:`shifted` by one stage with ``extend``, as one vector
-        [u (n_u), x (n_x), terminal variables (n_t)]: what the step kernel of a certified
-        filter (:mod:`~ocbf_gym.mpc.kernel`) is given, computed by the same functions."""
+        """The stage a shift of ``w`` by one stage with ``extend`` opens, as one vector
+        [u (n_u), x (n_x), terminal variables (n_t)]: what :meth:`shifted` writes there and
+        the step kernel of a certified filter (:mod:`~ocbf_gym.mpc.kernel`) is given (or,
+        for the ingredient's own backup in CasADi, :attr:`opened_function`, computes)."""
         tr = self.tr
         if self.opens_compiled(extend):
             return self._opened(w[tr.idx_x[-1]], p)
@@ -254,7 +239,7 @@ class WarmStart:
     def _opened(self, x_N: np.ndarray, p: np.ndarray) -> np.ndarray:
         """:attr:`opened_function` at (x_N, p): (n_x,), (n_p,) -> (n_u + n_x + n_t,)."""
         if self._opened_call is None:
-            self._opened_call = _Buffered(self.opened_function)
+            self._opened_call = BufferedFunction(self.opened_function)
         return self._opened_call(x_N, p)
 
     @functools.cached_property
@@ -273,7 +258,7 @@ class WarmStart:
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         """:attr:`step_function` at (x, u): (n_x,), (n_u,) -> (n_x,)."""
         if self._step_call is None:
-            self._step_call = _Buffered(self.step_function)
+            self._step_call = BufferedFunction(self.step_function)
         return self._step_call(x, u)
 
     def shifted_duals(self, solution: MPCSolution) -> tuple[np.ndarray, np.ndarray] | None:
