@@ -517,6 +517,35 @@ def test_zero_step_change_keeps_the_multipliers_of_a_step_that_does_not_move():
     np.testing.assert_allclose(with_change.applied, expected.applied, atol=TOL)
 
 
+def test_qp_failure_stop_ends_the_sqp_after_a_run_of_failed_qps():
+    """qrqp allowed one iteration per QP, from x0 = (2, 0) with lam_g0 = (0, 3): the QPs
+    fail in a run, and the changed SQP stops there (that QP's step not taken), at exactly
+    CasADi's SQP's point after fewer iterations, where without the change the SQP runs to
+    its cap of 20 without converging."""
+    from ocbf_gym.backends import sqp_source
+
+    one_iteration = {
+        "print_iter": False, "print_header": False, "error_on_fail": False, "max_iter": 1
+    }  # fmt: skip
+    args = {**_TINY_ARGS, "x0": [2.0, 0.0], "lam_g0": [0.0, 3.0]}
+    _, capped = _tiny_sqp(max_iter=20, qpsol_options=one_iteration)
+    stopped, text = _compiled(capped, ("qp_failure_stop",))
+    unchanged, _ = _compiled(capped, ())
+    run = sqp_source.QP_FAILURES_TO_STOP
+    assert f"stop after {run} QPs in a row failed" in text
+    x_stopped = np.ravel(stopped(**args)["x"])
+    x_full = np.ravel(unchanged(**args)["x"])
+    np.testing.assert_allclose(x_full, np.ravel(capped(**args)["x"]), atol=1e-12)
+    assert capped.stats()["return_status"] == "Maximum_Iterations_Exceeded"
+    assert np.max(np.abs(x_stopped - x_full)) > 1e-4
+    earlier = []
+    for k in range(run, 20):  # a run of `run` failures needs at least `run` QPs
+        _, shorter = _tiny_sqp(max_iter=k, qpsol_options=one_iteration)
+        if np.max(np.abs(np.ravel(shorter(**args)["x"]) - x_stopped)) <= 1e-12:
+            earlier.append(k)
+    assert earlier, "the stopped point is none of CasADi's SQP's iterates"
+
+
 def test_sqp_changes_apply_to_the_installed_casadi(monkeypatch):
     """Every change finds its anchor in this CasADi's generated SQP (else it would be skipped
     with a warning, silently losing the speed); unknown names are refused."""
@@ -527,7 +556,7 @@ def test_sqp_changes_apply_to_the_installed_casadi(monkeypatch):
         warnings.simplefilter("error")
         _, text = _compiled(solver, sqp_source.KNOWN_CHANGES)
     assert "if (iter_count == 0) casadi_copy(d_nlp.lam" in text
-    assert sqp_source.DEFAULT_CHANGES == ("first_hessian", "zero_step")
+    assert sqp_source.DEFAULT_CHANGES == ("first_hessian", "zero_step", "qp_failure_stop")
     with pytest.raises(ValueError, match="unknown SQP change"):
         sqp_source.patch_sqp_source("", 2, 2, changes=("fast",))
     with pytest.warns(RuntimeWarning, match="skipped"):
@@ -545,6 +574,7 @@ def test_sqp_changes_apply_to_the_installed_casadi(monkeypatch):
     MPC(_env().unwrapped.control_spec(), forms.DCBF(0.1), 8, backend="sqp-qrqp-c")
     assert len(seen) == 1 and b"ocbf_gym: first QP" in seen[0]
     assert b"ocbf_gym: zero step" in seen[0]
+    assert b"QPs in a row failed" in seen[0]
     assert b"if (iter_count == 0) casadi_copy" not in seen[0]  # the option stays off
     # without an exact Hessian there is nothing for first_hessian to change: no warning
     seen.clear()

@@ -31,6 +31,18 @@ never makes results depend on when a compile finished.
     rejects a point that is optimal.  The full step gives the QP's multipliers.  Where it
     matters: a cold start at the optimum itself (a filter at rest in a corner of its box,
     the proposal pointing into the wall: zero input is both the guess and the answer).
+``"qp_failure_stop"`` (on by default)
+    The SQP stops when its QP has failed (qrqp at its iteration cap, or without a search
+    direction) in :data:`QP_FAILURES_TO_STOP` SQP iterations in a row.  CasADi's SQP takes
+    a failed QP's step and goes on to its own cap; where the QPs keep failing it does not
+    converge, and those iterations, each a QP at qrqp's cap, make the most expensive fast
+    solves of a filter.  The point where it stops is checked as any answer (and rejected),
+    so the MPC's retry and rescues take over as they would after the cap, sooner.  Why a
+    run of four: an isolated failure is common on the way to an accepted answer (the first
+    QPs start from a shifted or blended active set), a run of them is not; on the
+    double-integrator filters of ``benchmarks/qp_failure_stop.py`` a run of four turns 8 of
+    about 10,000 accepted fast answers into rejected ones, a run of two 82.  It only
+    shortens solves: the conditions of an accepted answer are unchanged.
 ``"qp_warm_start_last"`` (off)
     Warm-start the QP of every SQP iteration after the first from the previous QP's
     multipliers instead of CasADi's line-search blend ``(1 - t) lam + t lam_QP`` (whose
@@ -47,13 +59,16 @@ from __future__ import annotations
 import re
 import warnings
 
-__all__ = ["DEFAULT_CHANGES", "KNOWN_CHANGES", "patch_sqp_source"]
+__all__ = ["DEFAULT_CHANGES", "KNOWN_CHANGES", "QP_FAILURES_TO_STOP", "patch_sqp_source"]
 
 #: Every change :func:`patch_sqp_source` knows.
-KNOWN_CHANGES = ("first_hessian", "zero_step", "qp_warm_start_last")
+KNOWN_CHANGES = ("first_hessian", "zero_step", "qp_failure_stop", "qp_warm_start_last")
 
 #: The changes applied to the generated SQP unless the MPC's settings name others.
-DEFAULT_CHANGES: tuple[str, ...] = ("first_hessian", "zero_step")
+DEFAULT_CHANGES: tuple[str, ...] = ("first_hessian", "zero_step", "qp_failure_stop")
+
+#: QPs failing in a row after which ``"qp_failure_stop"`` ends the SQP.
+QP_FAILURES_TO_STOP = 4
 
 
 def patch_sqp_source(text: str, n_x: int, n_g: int, changes=None) -> str:
@@ -157,8 +172,34 @@ def _qp_warm_start_last(text: str, n_x: int, n_g: int) -> str | None:
     return text.replace(anchor, new)
 
 
+_QP_CALL = re.compile(
+    r"\n(\s*)ret = casadi_f\d+\(d->arg, d->res, d->iw, d->w, 0\);"
+    r"\n\s*if \(ret == -1000\) return -1000;"
+)  # the SQP's QP solve (its other calls test their return code in the ``if``)
+
+
+def _qp_failure_stop(text: str, n_x: int, n_g: int) -> str | None:
+    call = _QP_CALL
+    if len(call.findall(text)) != 1:
+        return None
+    m = call.search(text)
+    decl = _locals_at(text, m.start())
+    if decl < 0:
+        return None
+    k = QP_FAILURES_TO_STOP
+    ind = m.group(1)
+    stop = (
+        f"\n{ind}/* ocbf_gym: stop after {k} QPs in a row failed */"
+        f"\n{ind}ocbf_qp_fails = ret == 0 ? 0 : ocbf_qp_fails + 1;"
+        f"\n{ind}if (ocbf_qp_fails >= {k}) break;"
+    )
+    text = text[: m.end()] + stop + text[m.end() :]
+    return text[:decl] + "  casadi_int ocbf_qp_fails = 0;\n" + text[decl:]
+
+
 _APPLY = {
     "first_hessian": _first_hessian,
     "zero_step": _zero_step,
+    "qp_failure_stop": _qp_failure_stop,
     "qp_warm_start_last": _qp_warm_start_last,
 }
