@@ -1,11 +1,12 @@
 """The generated SQP's changes (``ocbf_gym.backends.sqp_source``) against CasADi's own SQP.
 
-Four set-ups of the generated SQP (``"sqp-qrqp-c"``, compiled when built; the changes are
+Five set-ups of the generated SQP (``"sqp-qrqp-c"``, compiled when built; the changes are
 ``MPCSettings.codegen_changes``) drive the same closed loops, alternated loop by loop in one
 process: CasADi's generated ``sqpmethod`` as it is ("casadi"), with "first_hessian" (the
-first QP of a solve without the inequality multipliers), with the default changes
-("first_hessian" and "zero_step", a step that does not move taken whole) and with every
-change ("+ qp_warm_start_last").  Closed loops: the
+first QP of a solve without the inequality multipliers), with "zero_step" too (a step that
+does not move taken whole), with the default changes (those and "qp_failure_stop", the SQP
+ended after four failed QPs in a row; ``benchmarks/qp_failure_stop.py`` measures it on the
+filters) and with every change ("+ qp_warm_start_last").  Closed loops: the
 double integrator of Sec. 5.1 (the paper's start, 100 steps, no goal termination) with DCBF
 gamma = 0.1, OCBF conservative W = 1e3 and GOCBF s0 = 1, W = 1e2 at N = 2, 8, 16, 32, and the
 crowd (``UnicycleCrowd-v0``, 80 steps, seeds 0-2) with 20 and 50 agents.  Written to
@@ -31,6 +32,7 @@ from ocbf_gym.mpc import MPCSettings
 SETUPS = {
     "casadi": (),
     "first_hessian": ("first_hessian",),
+    "+ zero_step": ("first_hessian", "zero_step"),
     "default": DEFAULT_CHANGES,
     "+ qp_warm_start_last": (*DEFAULT_CHANGES, "qp_warm_start_last"),
 }

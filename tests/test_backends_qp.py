@@ -265,6 +265,7 @@ def test_fatrop_crossover_finishes_what_fatrop_left_short():
         by.append(sol.backend)
         obs, *_ = env.step(sol.u0)
     assert by[0] in RESCUE
+    assert mpc._crossover.name == "sqp-qrqp-c"  # nonlinear dynamics: the exact-Hessian SQP
     assert by[1] == "sqp-qrqp-c" and set(by[1:]) <= {"sqp-qrqp-c", "fatrop-c"}
     assert mpc.n_backend_fallbacks == mpc.n_rescues == 1
 
@@ -282,6 +283,7 @@ def test_fatrop_crossover_starts_only_from_an_answer_close_to_a_kkt_point():
     assert good.success and good.backend == "fatrop-c"
     far = mpc.rollout_guess(inp.x0, lambda x: np.zeros(2), inp.barrier_params)
     cross = mpc._crossover
+    assert cross.name == "sqp-qrqp-convex-c"  # linear dynamics (Backend.crossover_linear)
     starts = []
     start_from = cross.start_from
     cross.start_from = lambda src, tol: starts.append(1) or start_from(src, tol)
@@ -300,6 +302,6 @@ def test_fatrop_crossover_starts_only_from_an_answer_close_to_a_kkt_point():
             mpc._fast.check.eval(far, buf.p, buf.lam_x, buf.lam_g)
             assert mpc._fast.check.viol[0] <= 1e-6  # feasible, but far from optimal
             assert mpc._fast.check.kkt[0] > backends.fatrop.CROSSOVER_KKT
-            assert not starts and sol.backend != "sqp-qrqp-c"
+            assert not starts and sol.backend != cross.name
         else:
-            assert starts and sol.backend == "sqp-qrqp-c"
+            assert starts and sol.backend == cross.name

@@ -28,7 +28,8 @@ capability             what the MPC does with it
                        answers: an active-set SQP finishes what an interior point left a
                        little short of the MPC's KKT test; ``crossover_options`` are its
                        options there, ``crossover_kkt`` how close to a KKT point (feasible,
-                       relative KKT error) the answer must be for it to start
+                       relative KKT error) the answer must be for it to start;
+                       ``crossover_linear`` the one on problems with linear dynamics
 ``rescue``             the backends that solve the problem from the guess, in turn, when the
                        fast chain's answers are rejected, before the reference: robust where
                        the interior-point methods stall (:mod:`~ocbf_gym.backends.sqp`)
@@ -117,6 +118,8 @@ class Backend:
         crossover_kkt: the crossover starts only from a rejected answer that is feasible
             with a relative KKT error at most this (the point close to a KKT point that its
             few Newton steps need; ``inf``: from any rejected answer).
+        crossover_linear: the crossover on a problem with linear dynamics
+            (:func:`~ocbf_gym.backends.auto.linear_dynamics`; None: ``crossover`` there too).
         rescue: names of the backends that solve the problem from the guess, in turn, after
             the fast chain's answers were rejected, before the reference (empty: none).
         feasible_only: as a rescue, run only when a rejected answer was feasible (a solver
@@ -143,6 +146,7 @@ class Backend:
     crossover: str | None = None
     crossover_options: tuple[tuple[str, Any], ...] = ()
     crossover_kkt: float = math.inf
+    crossover_linear: str | None = None
     rescue: tuple[str, ...] = ()
     converged: frozenset[str] = IPOPT_OK
     feasible_only: bool = False

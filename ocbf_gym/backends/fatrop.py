@@ -30,7 +30,14 @@ more (6-9 ms) than the rescue that follows (the SQP with DAQP, ~1.4 ms, :mod:`.s
 it starts only from an answer that is that close (:data:`CROSSOVER_KKT`: feasible, relative KKT
 error at most 1e-4, a hundred times the MPC's test): from the others it answered 1 of 254 on
 the swarm and 1 of 38 on the certified filter, at 1-9 ms each, while from the close ones it
-answered all 8 of the crowd's.
+answered all 8 of the crowd's.  With linear dynamics the crossover is the SQP with every QP
+convexified (``"sqp-qrqp-convex-c"``, ``Backend.crossover_linear``): those problems come to
+FATROP for their rows of changing curvature (:mod:`ocbf_gym.backends.auto`), where the exact
+Hessian's QPs from an interior point's multipliers make qrqp cycle.  On the certified
+double-integrator filters' rejected answers (``benchmarks/crossover.py``) the convexified
+crossover answers most of those it starts from at about a fifth of the exact one's time,
+which answers few; on the crowd's nonlinear dynamics it is the other way round, so the exact
+SQP stays the crossover there.
 """
 
 from __future__ import annotations
@@ -95,5 +102,6 @@ BACKEND_C = Backend(
     crossover="sqp-qrqp-c",
     crossover_options=CROSSOVER_OPTIONS,
     crossover_kkt=CROSSOVER_KKT,
+    crossover_linear="sqp-qrqp-convex-c",
     rescue=RESCUE,
 )

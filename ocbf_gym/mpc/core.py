@@ -15,9 +15,10 @@ solver failure: it returns an :class:`~ocbf_gym.mpc.solution.MPCSolution` with
    accepted, the next 8, 16,
    32, 64 solves of the loop (doubling with each such event of the episode) start from zero
    multipliers, until one of them is rejected (:mod:`~ocbf_gym.mpc.backoff`);
-3. if still rejected and the backend names a ``crossover`` (FATROP: the generated SQP), that
-   backend from the rejected answer and its active multipliers, when that answer is feasible
-   and close to a KKT point (``Backend.crossover_kkt``);
+3. if still rejected and the backend names a ``crossover`` (FATROP: the generated SQP, with
+   every QP convexified on linear dynamics, ``Backend.crossover_linear``), that backend from
+   the rejected answer and its active multipliers, when that answer is feasible and close to
+   a KKT point (``Backend.crossover_kkt``);
 4. if still rejected, the backend's *rescues* in turn (``Backend.rescue``: the SQP with DAQP,
    then, when one of the answers so far was feasible (the problem then is), the SQP with
    ProxQP; robust where the feasible set has almost no interior,
@@ -198,9 +199,14 @@ class MPC:
             fast = build_fast(self._tr, backend, self.settings)
         self._fast: FastSolver | None = fast
         self._crossover = None
-        if fast is not None and backend.crossover is not None:
+        crossover = backend.crossover
+        if backend.crossover_linear is not None and _backends.auto.linear_dynamics(
+            tr.nlp, tr.structure
+        ):
+            crossover = backend.crossover_linear
+        if fast is not None and crossover is not None:
             own = self._own_settings(dict(backend.crossover_options))
-            self._crossover = build_fast(tr, _backends.get(backend.crossover), own)
+            self._crossover = build_fast(tr, _backends.get(crossover), own)
         self._crossover_kkt = backend.crossover_kkt
         self._rescue_names: tuple[str, ...] = ()
         if fast is not None and self.settings.rescue:
