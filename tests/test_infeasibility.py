@@ -52,6 +52,29 @@ def test_the_lp_value_is_the_smallest_relative_violation(spec):
     assert MARGIN > 0
 
 
+def test_an_lp_that_stops_short_of_optimal_proves_nothing(spec, monkeypatch):
+    """HiGHS stopped at its iteration limit (before any simplex iteration) returns a point
+    that is not the minimum: the certificate reads that as no value (NaN) and proves nothing,
+    at the wall where the solved LP does prove the step infeasible."""
+    import casadi as ca
+
+    from ocbf_gym.mpc import infeasibility
+
+    mpc = MPC.filter(spec, "dcbf", 1)
+    request = _params(spec, mpc, [4.9, 0.0, 2.0, 0.0])
+    assert AffineCertificate(mpc.transcription).proves_infeasible(request.p, 1e-6)
+    real = ca.conic
+
+    def capped(name, solver, qp, opts):
+        opts = {**opts, "highs": {**opts["highs"], "simplex_iteration_limit": 0}}
+        return real(name, solver, qp, opts)
+
+    monkeypatch.setattr(infeasibility.ca, "conic", capped)
+    cert = AffineCertificate(mpc.transcription)
+    assert np.isnan(cert.violation(request.p))
+    assert not cert.proves_infeasible(request.p, 1e-6)
+
+
 def test_a_proved_step_fails_at_once_and_ipopt_agrees(spec, monkeypatch):
     """The plain filter at the wall: the solve fails with the proof's status, without the
     rescues or IPOPT (both made to raise here), the filter applies the backup; IPOPT on the

@@ -27,8 +27,8 @@ runs only when every answer of the chain so far was infeasible, so a feasible st
 for it; a solved LP is needed (otherwise: no certificate, the chain goes on as before).
 
 The LP is solved by HiGHS (dual simplex without presolve, deterministic), interpreted (it
-runs rarely), called with its data through bound buffers (~0.1 ms a proof, of which HiGHS's
-statistics, read for its status, are half).
+runs rarely), called with its data through bound buffers; a solve that is not optimal raises
+(``error_on_fail``), so no statistics are read for its status.
 """
 
 from __future__ import annotations
@@ -92,8 +92,10 @@ class AffineCertificate:
         # HiGHS without presolve: on these LPs of a few dozen rows presolve costs more than
         # it saves (the same t*, 1.4-1.8x faster)
         highs = {"output_flag": False, "threads": 1, "presolve": "off"}
+        # error_on_fail: a call that returns is an optimal solve, so no statistics are read
+        # (reading them took half a proof's time)
         self._lp = ca.conic(
-            "affine_lp", "highs", {"a": M.sparsity()}, {"error_on_fail": False, "highs": highs}
+            "affine_lp", "highs", {"a": M.sparsity()}, {"error_on_fail": True, "highs": highs}
         )
         # both called through bound buffers (the data function writes the LP's a, lba and
         # uba where the LP reads them): a Python call of each costs more than the LP's solve
@@ -115,8 +117,9 @@ class AffineCertificate:
         the bounds that any point reaches; NaN when the LP did not solve."""
         self._p[:] = p
         self._data_eval()
-        self._lp_eval()
-        if not self._lp_buf.stats().get("success", False):
+        try:
+            self._lp_eval()  # raises unless HiGHS reports the LP solved to optimality
+        except RuntimeError:
             return float("nan")
         return float(self._x[-1])
 
