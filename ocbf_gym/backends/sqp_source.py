@@ -3,9 +3,10 @@
 ``"sqp-qrqp-c"`` compiles the C code that CasADi generates for its SQP method (exact Hessian,
 l1-merit line search) around the active-set QP solver qrqp.  Before compiling, the changes named
 in :attr:`ocbf_gym.mpc.MPCSettings.codegen_changes` (default :data:`DEFAULT_CHANGES`) are
-applied to that source.  Each one changes *how* the SQP gets to a KKT point, never which
-conditions it stops on, and every answer is still checked by the MPC (constraint violation and
-first-order optimality), so a change can cost speed but never correctness.  The compiled solver
+applied to that source.  Each one changes *how* the SQP gets to a KKT point (or, for
+``"qp_failure_stop"``, how soon it gives up), never the conditions of its converged answer,
+and every answer is still checked by the MPC (constraint violation and first-order
+optimality), so a change can cost speed or an answer but never correctness.  The compiled solver
 is the only implementation of its backend (it is compiled before the first solve), so a change
 never makes results depend on when a compile finished.
 
