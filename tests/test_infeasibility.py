@@ -104,6 +104,60 @@ def test_a_proved_step_fails_at_once_and_ipopt_agrees(spec, monkeypatch):
     assert not ref.solve(inp.x0, np.array([1.0, 0.0]), inp.barrier_params).success
 
 
+def test_built_fallbacks_are_not_built_at_a_step(spec, monkeypatch):
+    """After ``MPC.build_fallbacks`` a step that takes the proof, one that takes a rescue and
+    one that takes IPOPT build nothing (every builder made to raise), with the same answers
+    as an MPC that builds them as it goes."""
+    import dataclasses
+
+    from ocbf_gym import backends
+    from ocbf_gym.mpc import core
+
+    obs, _ = gym.make(DI).reset(seed=0)
+    wall = obs.copy()
+    wall[:4] = [4.9, 0.0, 2.0, 0.0]
+    proposal = np.array([1.0, 0.0])
+
+    def steps(ctrl, monkeypatch=None):
+        """The wall step (proved), then from the start: the fast answer made to fail (a
+        rescue answers), then the rescues made to fail too (IPOPT answers)."""
+        mpc = ctrl.mpc
+        out = [ctrl.filter(wall, proposal).solution]
+        ctrl.reset()
+        fail = lambda w0: (False, "planted", -1)  # noqa: E731
+        mp = monkeypatch or pytest.MonkeyPatch()
+        mp.setattr(mpc._fast, "run", fail)
+        out.append(ctrl.filter(obs, proposal).solution)
+        ctrl.reset()
+        for name in mpc._rescue_names:
+            mp.setattr(mpc._rescue_solver(name), "run", fail)
+        out.append(ctrl.filter(obs, proposal).solution)
+        if monkeypatch is None:
+            mp.undo()
+        return out
+
+    expected = steps(SafetyFilterController(spec, "dcbf", 1, certified=False))
+    ctrl = SafetyFilterController(spec, "dcbf", 1, certified=False)
+    assert ctrl.mpc.build_fallbacks() is ctrl.mpc
+
+    def built_at_a_step(*args, **kwargs):
+        raise AssertionError("a fallback solver was built at a step")
+
+    monkeypatch.setattr(core, "build_fast", built_at_a_step)
+    monkeypatch.setattr(core, "AffineCertificate", built_at_a_step)
+    ipopt = backends.get(backends.REFERENCE_BACKEND)
+    monkeypatch.setitem(
+        backends.REGISTRY,
+        backends.REFERENCE_BACKEND,
+        dataclasses.replace(ipopt, make=built_at_a_step),
+    )
+    got = steps(ctrl, monkeypatch)
+    assert [s.backend for s in got] == [CERTIFICATE, "sqp-daqp", backends.REFERENCE_BACKEND]
+    for a, b in zip(got, expected, strict=True):
+        assert (a.backend, a.status) == (b.backend, b.status)
+        np.testing.assert_array_equal(a.u0, b.u0)
+
+
 def _drifting_loop(episodes, proof: bool, monkeypatch) -> tuple[list, int]:
     """The plain one-step filter driven by proposals that drift into the walls (Gaussian,
     mean 0.3, std 1 per input, as benchmarks/filter_overhead.py classifies its failures):

@@ -248,6 +248,22 @@ class MPC:
         an episode's solves do not depend on the previous episode's."""
         self.backoff.reset()
 
+    def build_fallbacks(self) -> MPC:
+        """Build the fallback chain's solvers now instead of at their first use: the rescues,
+        the proof's LP, both IPOPTs (:meth:`finish`) and the step kernel.  Otherwise each is
+        built by the first step that needs it, and that step pays for the build, in the
+        fallback path, where a deadline matters most (tens of milliseconds at N = 8: ~35 ms
+        for the first rescue of the double-integrator filter).  A loop with a deadline calls
+        this once before it starts; the answers do not change.  Returns the MPC."""
+        for name in self._rescue_names:
+            self._rescue_solver(name)
+        if self._certificate is None:
+            self._certificate = AffineCertificate(self._tr)
+        for expect_infeasible in (False, True):
+            self._reference.function(expect_infeasible)
+        self._kernel(True, self.terminal is not None)  # a filter's (a certified one extends)
+        return self
+
     def wants_fast(self, backoff: Backoff | None = None) -> bool:
         """Whether the next solve of the loop with ``backoff`` (default the MPC's own) starts
         with the fast solver (it has one and the backoff skips none)."""
