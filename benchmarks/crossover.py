@@ -32,7 +32,7 @@ import time
 import warnings
 
 import gymnasium as gym
-import numpy as np
+from _replay import random_episode, record_fast_solves, stop_recording
 from _report import Report, add_out_argument, md_table
 
 import ocbf_gym  # noqa: F401
@@ -44,38 +44,18 @@ from ocbf_gym.wrappers import SafetyFilter
 CROSSOVERS = ("sqp-qrqp-c", "sqp-qrqp-convex-c")
 
 
-def _spy(mpc) -> list:
-    """Record the inputs of every fast solve of ``mpc`` (the step kernel bypassed: the same
-    answers, through ``FastSolver.solve``)."""
-    fast, inputs = mpc._fast, []
-    solve = fast.solve
-
-    def spy(w0, p, lam=None):
-        inputs.append((np.array(w0, float), np.array(p, float)))
-        return solve(w0, p, lam)
-
-    fast.solve = spy
-    mpc._kernel = lambda *args, **kw: None
-    return inputs
-
-
 def di_inputs(form, episodes: int):
     f = SafetyFilter(gym.make("ocbf_gym/DoubleIntegrator-v0", start_noise=1.0), form, 8)
-    inputs = _spy(f.controller.mpc)
+    inputs = record_fast_solves(f.controller.mpc)
     for seed in range(episodes):
-        rng = np.random.default_rng(seed)
-        f.reset(seed=seed)
-        while True:
-            *_, terminated, truncated, _ = f.step(rng.uniform(-1.0, 1.0, 2))
-            if terminated or truncated:
-                break
+        random_episode(f, seed)
     return f.controller.mpc, inputs
 
 
 def crowd_inputs(episodes: int):
     env = gym.make("ocbf_gym/UnicycleCrowd-v0", n_agents=50)
     ctrl = MPCController.from_env(env, horizon=8, form=forms.GOCBF(s0=0.05, weight=1e4))
-    inputs = _spy(ctrl.mpc)
+    inputs = record_fast_solves(ctrl.mpc)
     for seed in range(episodes):
         obs, _ = env.reset(seed=seed)
         ctrl.reset()
@@ -89,12 +69,12 @@ def crowd_inputs(episodes: int):
 
 def compare(mpc, inputs) -> list[list[object]]:
     settings, tr, fast = mpc.settings, mpc._tr, mpc._fast
-    vars(fast).pop("solve", None)  # the spy off
+    stop_recording(mpc)
     own = mpc._own_settings(dict(backends.get("fatrop-c").crossover_options))
     solvers = {name: build_fast(tr, backends.get(name), own) for name in CROSSOVERS}
     counts = collections.Counter()
     tally = {name: [0, 0.0] for name in CROSSOVERS}
-    for w0, p in inputs:
+    for w0, p, _ in inputs:
         ok, _, _ = fast.solve(w0, p)
         check = fast.check
         if accepts(ok, check, settings.check_tol, settings.kkt_tol):

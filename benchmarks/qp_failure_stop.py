@@ -32,7 +32,7 @@ import time
 import warnings
 
 import gymnasium as gym
-import numpy as np
+from _replay import random_episode, record_fast_solves, stop_recording
 from _report import Report, add_out_argument, md_table
 
 import ocbf_gym  # noqa: F401
@@ -76,40 +76,14 @@ def make(setup: dict, changes: tuple[str, ...], run: int | None = None) -> Safet
         sqp_source.QP_FAILURES_TO_STOP = default
 
 
-def episode(f: SafetyFilter, seed: int, counts: collections.Counter) -> float:
-    """One closed loop of ``f`` (seed ``seed``); its wall time [s]."""
-    rng = np.random.default_rng(seed)
-    f.reset(seed=seed)
-    wall = 0.0
-    while True:
-        action = rng.uniform(-1.0, 1.0, 2)
-        t0 = time.perf_counter()
-        *_, terminated, truncated, _ = f.step(action)
-        wall += time.perf_counter() - t0
-        counts["steps"] += 1
-        counts[f.last_result.solution.fallback_backend or "fast"] += 1
-        if terminated or truncated:
-            return wall
-
-
 def record(setup: dict, seeds) -> tuple[list, object]:
     """The inputs of every fast solve of the closed loops without the change."""
     f = make(setup, WITHOUT)
-    mpc = f.controller.mpc
-    fast, inputs = mpc._fast, []
-    solve = fast.solve
-
-    def spy(w0, p, lam=None):
-        lam_copy = None if lam is None else (lam[0].copy(), lam[1].copy())
-        inputs.append((np.array(w0, float), np.array(p, float), lam_copy))
-        return solve(w0, p, lam)
-
-    fast.solve = spy
-    mpc._kernel = lambda *args, **kw: None  # every solve through the spy (same answers)
+    inputs = record_fast_solves(f.controller.mpc)
     for seed in seeds:
-        episode(f, seed, collections.Counter())
-    fast.solve = solve
-    return inputs, mpc
+        random_episode(f, seed)
+    stop_recording(f.controller.mpc)
+    return inputs, f.controller.mpc
 
 
 def replay(setup: dict, seeds) -> list[list[object]]:
@@ -145,7 +119,7 @@ def closed_loop(setup: dict, seeds) -> list[list[object]]:
     counts = {name: collections.Counter() for name in filters}
     for seed in seeds:
         for name, f in filters.items():
-            walls[name] += episode(f, seed, counts[name])
+            walls[name] += random_episode(f, seed, counts[name])
     rows = []
     for name, c in counts.items():
         rescued = sum(v for k, v in c.items() if k not in ("steps", "fast", "affine-lp", "ipopt"))

@@ -32,6 +32,7 @@ import warnings
 import casadi as ca
 import gymnasium as gym
 import numpy as np
+from _replay import record_fast_solves
 from _report import Report, add_out_argument
 
 import ocbf_gym  # noqa: F401
@@ -51,20 +52,13 @@ def record(form, steps: int):
     env = gym.make("ocbf_gym/DoubleIntegrator-v0", terminate_on_goal=False)
     ctrl = MPCController.from_env(env, horizon=8, form=form, backend="sqp-qrqp")
     mpc = ctrl.mpc
-    inputs = []
-    solve = mpc._solve_numeric
-
-    def spy(p, w0, lam=None):
-        inputs.append((p.copy(), w0.copy(), None if lam is None else tuple(x.copy() for x in lam)))
-        return solve(p, w0, lam)
-
-    mpc._solve_numeric = spy
+    recorded = record_fast_solves(mpc)
     obs, _ = env.reset(seed=0)
     ctrl.reset()
     for _ in range(steps):
         action, _ = ctrl.predict(obs)
         obs, *_ = env.step(action)
-    return mpc, inputs
+    return mpc, [(p, w0, lam) for w0, p, lam in recorded]
 
 
 class Replica:

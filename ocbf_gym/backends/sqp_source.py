@@ -180,10 +180,9 @@ _QP_CALL = re.compile(
 
 
 def _qp_failure_stop(text: str, n_x: int, n_g: int) -> str | None:
-    call = _QP_CALL
-    if len(call.findall(text)) != 1:
+    if len(_QP_CALL.findall(text)) != 1:
         return None
-    m = call.search(text)
+    m = _QP_CALL.search(text)
     decl = _locals_at(text, m.start())
     if decl < 0:
         return None

@@ -257,8 +257,7 @@ class MPC:
         this once before it starts; the answers do not change.  Returns the MPC."""
         for name in self._rescue_names:
             self._rescue_solver(name)
-        if self._certificate is None:
-            self._certificate = AffineCertificate(self._tr)
+        self._affine_certificate()
         for expect_infeasible in (False, True):
             self._reference.function(expect_infeasible)
         self._kernel(True, self.terminal is not None)  # a filter's (a certified one extends)
@@ -561,14 +560,19 @@ class MPC:
             tried = True
         return self._solve_reference(p, w0, expect_infeasible=tried and not feasible)
 
+    def _affine_certificate(self) -> AffineCertificate:
+        """The proof's LP (:mod:`~ocbf_gym.mpc.infeasibility`), built at its first use."""
+        if self._certificate is None:
+            self._certificate = AffineCertificate(self._tr)
+        return self._certificate
+
     def _proved_infeasible(self, p: np.ndarray, w0: np.ndarray) -> MPCSolution | None:
         """The failed solution at ``w0`` if the affine rows prove that no point at ``p``
         passes the check (:mod:`~ocbf_gym.mpc.infeasibility`), else None."""
         t0 = time.perf_counter()
-        if self._certificate is None:
-            self._certificate = AffineCertificate(self._tr)
         cold = self._cold_guess(p)  # at rest: often a point of the dynamics
-        if not self._certificate.proves_infeasible(p, self.settings.check_tol, (w0, cold)):
+        proof = self._affine_certificate()
+        if not proof.proves_infeasible(p, self.settings.check_tol, (w0, cold)):
             return None
         self.n_infeasible_proved += 1
         self._check.eval(w0, p, None, None)
