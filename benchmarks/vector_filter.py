@@ -10,8 +10,9 @@ Three comparisons, each measured side by side in one process, the set-ups interl
 2. **Swarm** (``unicycle_swarm_v0``, 6 agents, 300 steps, DCBF N = 8, uniform random
    proposals): the batched ``ParallelSafetyFilter`` against the per-agent loop as it was
    before batching (the agents solved in turn, sharing one MPC's backoff), the same without
-   the fallback chain's rescues (``MPCSettings(rescue=False)``: the filter as it was before
-   both; the target compares with it), and the per-agent loop with per-agent backoff
+   the fallback chain's rescues and its proofs of infeasibility
+   (``MPCSettings(rescue=False, prove_infeasible=False)``: the filter as it was before all
+   three; the target compares with it), and the per-agent loop with per-agent backoff
    (``batched=False``, the batched filter's reference for equal actions).  Three episodes
    (seeds 0-2) by default: an episode's IPOPT fallbacks, most of its time, vary from seed to
    seed and with the last bits of a warm start, so one episode is a noisy sample.
@@ -132,22 +133,22 @@ def vector_env(rounds: int, steps: int, certified: bool) -> dict[str, dict[str, 
 def swarm(seeds: int) -> dict[str, dict[str, float]]:
     from ocbf_gym.envs import unicycle_swarm_v0
 
-    def make(batched, rescue=True):
+    def make(batched, before=False):
         return ParallelSafetyFilter(
             unicycle_swarm_v0.parallel_env(n_agents=6, max_episode_steps=300),
             form="dcbf",
             horizon=8,
             batched=batched,
-            settings=MPCSettings(rescue=rescue),
+            settings=MPCSettings(rescue=not before, prove_infeasible=not before),
         )
 
     setups = {
-        "before batching and rescues": make(False, rescue=False),
+        "before batching, rescues and proofs": make(False, before=True),
         "before batching": make(False),
         "per agent, in turn": make(False),
         "batched": make(True),
     }
-    for name in ("before batching and rescues", "before batching"):
+    for name in ("before batching, rescues and proofs", "before batching"):
         for c in setups[name]._controllers.values():
             c._backoff = c.mpc.backoff  # as before: the agents shared their MPC's backoff
     wall = dict.fromkeys(setups, 0.0)
@@ -308,8 +309,8 @@ def main(argv: list[str] | None = None) -> int:
             ),
         )
         rep.target(
-            "swarm episode, before batching and the rescues / batched",
-            res["before batching and rescues"]["s"] / res["batched"]["s"],
+            "swarm episode, before batching, the rescues and the proofs / batched",
+            res["before batching, rescues and proofs"]["s"] / res["batched"]["s"],
             5.0,
         )
     if "training" not in args.skip:

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from ..backends import DEFAULT_BACKEND, REFERENCE_BACKEND, REGISTRY
 from .backoff import DUAL_RUNS
-from .core import CERTIFICATE, MAX_HORIZON, MPC, SKIPPED
+from .core import CERTIFICATE, MAX_HORIZON, MPC, SKIPPED, VERTEX_CERTIFICATE
 from .settings import MPCSettings
 from .solution import MPCSolution
 
@@ -42,6 +42,7 @@ __all__ = [
     "MPC",
     "REFERENCE_BACKEND",
     "SKIPPED",
+    "VERTEX_CERTIFICATE",
     "MPCSettings",
     "MPCSolution",
 ]

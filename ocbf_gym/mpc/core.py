@@ -30,11 +30,14 @@ solver failure: it returns an :class:`~ocbf_gym.mpc.solution.MPCSolution` with
    (failures come in runs, and a failing fast attempt is wasted time); where every answer
    tried was infeasible, IPOPT runs with its heuristic for a likely infeasible problem
    (:data:`~ocbf_gym.mpc.solvers.EXPECT_INFEASIBLE`);
-   before the rescues, where every answer so far was infeasible (or none was tried), one LP
-   over the affine rows and the bounds (:mod:`~ocbf_gym.mpc.infeasibility`) may prove that no
-   point can pass the check: the solve then fails at once (status
-   :data:`~ocbf_gym.mpc.infeasibility.STATUS`, backend :data:`CERTIFICATE`, the guess as
-   its point), without the rescues, IPOPT or the backoff, whose answers could not succeed;
+   before the rescues, where every answer so far was infeasible (or none was tried), a row
+   over its variables' box (:mod:`~ocbf_gym.mpc.vertex_bound`: the first stage's CBF rows,
+   quadratics in u_0) or else one LP over the affine rows and the bounds
+   (:mod:`~ocbf_gym.mpc.infeasibility`) may prove that no point can pass the check: the solve
+   then fails at once (status :data:`~ocbf_gym.mpc.vertex_bound.STATUS`, backend
+   :data:`VERTEX_CERTIFICATE`, or :data:`~ocbf_gym.mpc.infeasibility.STATUS`, backend
+   :data:`CERTIFICATE`; the guess as its point), without the rescues, IPOPT or the backoff,
+   whose answers could not succeed (``MPCSettings.prove_infeasible``);
 5. with ``cold_retry``, a failed warm-started solve is repeated from the cold guess.
 
 The backoff is the memory of one closed loop (:class:`~ocbf_gym.mpc.backoff.Backoff`); loops
@@ -72,13 +75,20 @@ from .settings import MPCSettings
 from .solution import MPCSolution, assemble, stage_blocks
 from .solvers import FastSolver, ReferenceSolver, build_fast
 from .transcription import Transcription, check_problem
+from .vertex_bound import STATUS as VERTEX_STATUS
+from .vertex_bound import VertexCertificate
 from .warmstart import WarmStart
 
-__all__ = ["CERTIFICATE", "MAX_HORIZON", "MPC", "SKIPPED", "Backoff"]
+__all__ = ["CERTIFICATE", "MAX_HORIZON", "MPC", "SKIPPED", "VERTEX_CERTIFICATE", "Backoff"]
 
 #: ``MPCSolution.backend`` of a solve the affine rows proved infeasible (no solver ran; the
 #: point is the chain's guess), :mod:`~ocbf_gym.mpc.infeasibility`.
 CERTIFICATE = "affine-lp"
+#: ``MPCSolution.backend`` of a solve a row over its variables' box proved infeasible (no
+#: solver ran; the point is the chain's guess), :mod:`~ocbf_gym.mpc.vertex_bound`.
+VERTEX_CERTIFICATE = "vertex-bound"
+#: The statuses of a proved solve (no guess can help it).
+_PROVED = frozenset({INFEASIBLE_STATUS, VERTEX_STATUS})
 
 #: The longest horizon accepted (the problem is built symbolically stage by stage and compiled
 #: as C code, both growing linearly with N, so a horizon beyond this is a mistake).
@@ -114,8 +124,8 @@ class MPC:
         n_backend_skips: solves that skipped the fast backend after a recent rejection
             (backoff).
         n_rescues: solves the rescue answered.
-        n_infeasible_proved: solves the affine rows proved infeasible
-            (:mod:`~ocbf_gym.mpc.infeasibility`; also counted in ``n_backend_fallbacks``).
+        n_infeasible_proved: solves proved infeasible (:mod:`~ocbf_gym.mpc.vertex_bound`,
+            :mod:`~ocbf_gym.mpc.infeasibility`; also counted in ``n_backend_fallbacks``).
         backend_impl: how the backend runs: ``"interpreted"``, ``"generated"`` (compiled C),
             ``"interpreted (...)"`` (a generated backend without its compiled code, and why),
             ``"unsupported"`` (the backend cannot take this problem; IPOPT solves every step).
@@ -213,6 +223,7 @@ class MPC:
             self._rescue_names = tuple(n for n in backend.rescue if n != backend.name)
         self._rescues: dict[str, FastSolver | None] = {}  # built at first use (rarely needed)
         self._certificate: AffineCertificate | None = None  # built at first use, as they are
+        self._vertex: VertexCertificate | None = None
         self._kernels: dict[tuple, StepKernel | None] = {}  # (decoded ref., extended), at 1st use
         # build IPOPT now when it is the backend, or when its options are given (a bad option
         # fails here, not at the first fallback)
@@ -258,6 +269,7 @@ class MPC:
         for name in self._rescue_names:
             self._rescue_solver(name)
         self._affine_certificate()
+        self._vertex_certificate()
         for expect_infeasible in (False, True):
             self._reference.function(expect_infeasible)
         self._kernel(True, self.terminal is not None)  # a filter's (a certified one extends)
@@ -427,7 +439,7 @@ class MPC:
         p, w0, lam = request.p, request.w0, request.lam
         backoff = self.backoff if backoff is None else backoff
         sol = self._chain(p, w0, lam, backoff, attempt)
-        proved = sol.status == INFEASIBLE_STATUS  # no guess can help
+        proved = sol.status in _PROVED  # no guess can help
         if sol.success or not self.settings.cold_retry or not request.warm or proved:
             return sol
         retry = self._chain(p, self._cold_guess(p), None, backoff, None)
@@ -566,21 +578,33 @@ class MPC:
             self._certificate = AffineCertificate(self._tr)
         return self._certificate
 
+    def _vertex_certificate(self) -> VertexCertificate:
+        """The rows' corner bound (:mod:`~ocbf_gym.mpc.vertex_bound`), built at first use."""
+        if self._vertex is None:
+            self._vertex = VertexCertificate(self._tr)
+        return self._vertex
+
     def _proved_infeasible(self, p: np.ndarray, w0: np.ndarray) -> MPCSolution | None:
-        """The failed solution at ``w0`` if the affine rows prove that no point at ``p``
-        passes the check (:mod:`~ocbf_gym.mpc.infeasibility`), else None."""
-        t0 = time.perf_counter()
-        cold = self._cold_guess(p)  # at rest: often a point of the dynamics
-        proof = self._affine_certificate()
-        if not proof.proves_infeasible(p, self.settings.check_tol, (w0, cold)):
+        """The failed solution at ``w0`` if a row over its variables' box
+        (:mod:`~ocbf_gym.mpc.vertex_bound`, one evaluation) or else the affine rows
+        (:mod:`~ocbf_gym.mpc.infeasibility`, an LP) prove that no point at ``p`` passes the
+        check, else None (``MPCSettings.prove_infeasible`` False: None)."""
+        if not self.settings.prove_infeasible:
             return None
+        t0 = time.perf_counter()
+        tol = self.settings.check_tol
+        if self._vertex_certificate().proves_infeasible(p, tol):
+            status, by = VERTEX_STATUS, VERTEX_CERTIFICATE
+        else:
+            cold = self._cold_guess(p)  # at rest: often a point of the dynamics
+            if not self._affine_certificate().proves_infeasible(p, tol, (w0, cold)):
+                return None
+            status, by = INFEASIBLE_STATUS, CERTIFICATE
         self.n_infeasible_proved += 1
         self._check.eval(w0, p, None, None)
         elapsed = time.perf_counter() - t0
         nan = float("nan")
-        return self._solution(
-            w0.copy(), p, INFEASIBLE_STATUS, False, 0, elapsed, CERTIFICATE, nan, (None, None)
-        )
+        return self._solution(w0.copy(), p, status, False, 0, elapsed, by, nan, (None, None))
 
     def _solve_reference(
         self, p: np.ndarray, w0: np.ndarray, *, expect_infeasible: bool = False

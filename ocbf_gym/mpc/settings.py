@@ -65,6 +65,11 @@ class MPCSettings:
             (``Backend.rescue``, ``"sqp-daqp"`` then ``"sqp-proxqp"``: robust where the
             feasible set has almost no interior, :mod:`~ocbf_gym.backends.sqp`) before the
             reference; False: straight to the reference.
+        prove_infeasible: where every answer of a solve so far was infeasible, try to prove
+            that no point can pass the check (a row over its variables' box,
+            :mod:`~ocbf_gym.mpc.vertex_bound`, then an LP over the affine rows,
+            :mod:`~ocbf_gym.mpc.infeasibility`) before the rescues and the reference; a
+            proved solve fails at once.  False: the rescues and the reference decide.
         cold_retry: when a warm-started solve fails, solve once more from the cold-start
             guess and return the better of the two (the adaptive-cruise QPs use it: a warm
             start from a plan that became infeasible can leave IPOPT in its restoration phase).
@@ -80,6 +85,7 @@ class MPCSettings:
     kkt_tol: float = 1e-6
     backoff_max: int = 8
     rescue: bool = True
+    prove_infeasible: bool = True
     cold_retry: bool = False
     tail_weight: float = 1e-3
     codegen_changes: tuple[str, ...] = _sqp_source.DEFAULT_CHANGES
@@ -94,10 +100,11 @@ class MPCSettings:
         object.__setattr__(self, "backoff_max", check_int("backoff_max", self.backoff_max, 0))
         if not isinstance(self.rescue, (bool, np.bool_)):
             raise TypeError(f"rescue must be True or False, got {self.rescue!r}")
-        object.__setattr__(self, "rescue", bool(self.rescue))
-        if not isinstance(self.cold_retry, (bool, np.bool_)):
-            raise TypeError(f"cold_retry must be True or False, got {self.cold_retry!r}")
-        object.__setattr__(self, "cold_retry", bool(self.cold_retry))
+        for name in ("rescue", "prove_infeasible", "cold_retry"):
+            value = getattr(self, name)
+            if not isinstance(value, (bool, np.bool_)):
+                raise TypeError(f"{name} must be True or False, got {value!r}")
+            object.__setattr__(self, name, bool(value))
         rho = self.tail_weight
         if (
             isinstance(rho, (bool, np.bool_))
