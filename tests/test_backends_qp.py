@@ -186,7 +186,8 @@ def test_a_qp_backend_on_an_nlp_uses_the_reference_every_step():
 
 
 def test_auto_rule_on_the_package_problems():
-    """QP -> qp-qrqp-c, linear dynamics and polynomial rows -> sqp-qrqp-c, else fatrop-c."""
+    """QP -> qp-qrqp-c, linear dynamics and polynomial rows -> sqp-qrqp-c, linear dynamics
+    and other rows -> sqp-convex-fatrop-c, nonlinear dynamics -> fatrop-c."""
 
     def chosen(spec, form, horizon=8):
         tr = MPC(spec, form, horizon, backend=REFERENCE_BACKEND).transcription
@@ -207,7 +208,7 @@ def test_auto_rule_on_the_package_problems():
     certified = MPC.filter(di, forms.DCBF(0.1), 1, terminal=di.certificate, settings=ipopt)
     tr = certified.transcription
     assert auto.linear_dynamics(tr.nlp, tr.structure) and not auto.polynomial_rows(tr.nlp)
-    assert auto.choose(tr.nlp, tr.structure) == "fatrop-c"
+    assert auto.choose(tr.nlp, tr.structure) == "sqp-convex-fatrop-c"
     assert auto.polynomial_rows(MPC(di, forms.OCBF("conservative", 1e2), 8).transcription.nlp)
     assert auto.choose(cruise.nlp, cruise.structure) == "qp-qrqp-c"
     assert backends.resolve("auto", cruise.nlp, cruise.structure).name == "qp-qrqp-c"
@@ -305,3 +306,55 @@ def test_fatrop_crossover_starts_only_from_an_answer_close_to_a_kkt_point():
             assert not starts and sol.backend != cross.name
         else:
             assert starts and sol.backend == cross.name
+
+
+def _certified_gocbf():
+    """The certified DI filter, GOCBF N = 8 (linear dynamics, a separating line's rows), and
+    the request of its first step from the default start."""
+    env = gym.make("ocbf_gym/DoubleIntegrator-v0")
+    spec = env.unwrapped.control_spec()
+    inp = spec.decoder.decode(env.reset(seed=0)[0], 8)
+
+    def make(**settings):
+        return MPC.filter(
+            spec, forms.GOCBF(1.0, 1e2), 8, terminal=spec.certificate,
+            settings=MPCSettings(**settings),
+        )  # fmt: skip
+
+    return make, (inp.x0, np.array([1.0, 0.0]), inp.barrier_params)
+
+
+def test_the_second_backend_answers_a_rejected_first_from_the_guess():
+    """sqp-convex-fatrop-c: where the convexified SQP's answer is rejected, FATROP solves from
+    the same guess (not the SQP again from zero multipliers) and its answer is FATROP's own, bit
+    for bit (the same compiled solver as backend="fatrop-c"), with its inactive multipliers
+    zeroed for the next step's active-set warm start."""
+    make, args = _certified_gocbf()
+    mpc, ref = make(), make(backend="fatrop-c")
+    assert mpc.backend == "sqp-convex-fatrop-c" and mpc._second.name == "fatrop-c"
+    calls = []
+    real = mpc._fast.run
+    mpc._fast.run = lambda w0: calls.append(1) or (real(w0)[0] and False, "planted", -1)
+    sol, expected = mpc.solve(*args), ref.solve(*args)
+    assert calls == [1]  # no retry of the first solver
+    assert sol.success and sol.backend == "fatrop-c" and sol.fallback_backend is None
+    np.testing.assert_array_equal(sol.w, expected.w)
+    inactive = np.abs(sol.lam_g) == 0
+    assert inactive.any() and np.count_nonzero(expected.lam_g[inactive]) > 0
+
+
+def test_the_crossover_starts_from_the_second_backends_answer():
+    """A rejected FATROP answer close to a KKT point is continued by the convexified SQP (the
+    crossover) from FATROP's point, which answers."""
+    make, args = _certified_gocbf()
+    mpc = make()
+    mpc._fast.run = lambda w0: (False, "planted", -1)
+    second, cross = mpc._second, mpc._crossover
+    real = second.run
+    second.run = lambda w0: (real(w0)[0] and False, "planted", -1)  # the point stays FATROP's
+    sources = []
+    start_from = cross.start_from
+    cross.start_from = lambda src, tol: sources.append(src) or start_from(src, tol)
+    sol = mpc.solve(*args)
+    assert sources == [second]
+    assert sol.success and sol.backend == cross.name == "sqp-convex-fatrop-c"

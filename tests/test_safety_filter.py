@@ -301,7 +301,9 @@ def test_metrics_wrapper_episode_keys():
     assert ep["l"] == n and set(METRIC_KEYS) <= set(ep) and set(METRIC_KEYS) <= set(info)
     assert ep["violations"] == 0 and ep["interventions"] == interventions > 0
     assert ep["intervention_rate"] == pytest.approx(interventions / n)
-    assert 0 < ep["solve_time_mean"] <= ep["solve_time_p95"] <= ep["solve_time_max"]
+    # (a mean need not be below the p95: one slow solve in twenty lifts it above)
+    assert 0 < ep["solve_time_mean"] <= ep["solve_time_max"]
+    assert 0 < ep["solve_time_p95"] <= ep["solve_time_max"]
     assert env.episodes[-1] is ep
     raw = SafetyMetrics(gym.make(ENV_ID, **EPISODE_KW))
     obs, _ = raw.reset(seed=0)

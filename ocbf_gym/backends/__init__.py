@@ -98,6 +98,7 @@ REGISTRY: dict[str, Backend] = {
         sqp.PROXQP,
         fatrop.BACKEND_C,
         fatrop.BACKEND,
+        fatrop.CONVEX_FIRST_C,
         qp.QRQP_C,
         qp.QRQP,
     )

@@ -30,6 +30,9 @@ capability             what the MPC does with it
                        options there, ``crossover_kkt`` how close to a KKT point (feasible,
                        relative KKT error) the answer must be for it to start;
                        ``crossover_linear`` the one on problems with linear dynamics
+``second``             a second fast backend, solved from the guess where this one's answer
+                       is rejected, in place of the retry from zero multipliers (the
+                       crossover then starts from its answer)
 ``rescue``             the backends that solve the problem from the guess, in turn, when the
                        fast chain's answers are rejected, before the reference: robust where
                        the interior-point methods stall (:mod:`~ocbf_gym.backends.sqp`)
@@ -120,6 +123,9 @@ class Backend:
             few Newton steps need; ``inf``: from any rejected answer).
         crossover_linear: the crossover on a problem with linear dynamics
             (:func:`~ocbf_gym.backends.auto.linear_dynamics`; None: ``crossover`` there too).
+        second: name of a fast backend solved from the guess where this one's answer is
+            rejected, in place of the retry from zero multipliers (None: the retry); the
+            crossover then starts from the second's answer.
         rescue: names of the backends that solve the problem from the guess, in turn, after
             the fast chain's answers were rejected, before the reference (empty: none).
         feasible_only: as a rescue, run only when a rejected answer was feasible (a solver
@@ -147,6 +153,7 @@ class Backend:
     crossover_options: tuple[tuple[str, Any], ...] = ()
     crossover_kkt: float = math.inf
     crossover_linear: str | None = None
+    second: str | None = None
     rescue: tuple[str, ...] = ()
     converged: frozenset[str] = IPOPT_OK
     feasible_only: bool = False

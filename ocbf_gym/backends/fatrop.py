@@ -42,14 +42,23 @@ SQP stays the crossover there.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 import casadi as ca
 
+from . import sqp
 from .base import Backend, OCPStructure, merge_options
 from .sqp import RESCUE
 
-__all__ = ["BACKEND", "BACKEND_C", "CROSSOVER_KKT", "CROSSOVER_OPTIONS", "FATROP_DEFAULTS"]
+__all__ = [
+    "BACKEND",
+    "BACKEND_C",
+    "CONVEX_FIRST_C",
+    "CROSSOVER_KKT",
+    "CROSSOVER_OPTIONS",
+    "FATROP_DEFAULTS",
+]
 
 #: The crossover's options (over the generated SQP's defaults): two SQP iterations.
 CROSSOVER_OPTIONS = (("max_iter", 2),)
@@ -104,4 +113,22 @@ BACKEND_C = Backend(
     crossover_kkt=CROSSOVER_KKT,
     crossover_linear="sqp-qrqp-convex-c",
     rescue=RESCUE,
+)
+
+#: Linear dynamics with rows of changing curvature (the certified filters' terminal rows,
+#: :mod:`~ocbf_gym.backends.auto`): the convexified SQP for at most four iterations, its
+#: rejected answers solved again by FATROP from the guess (``Backend.second``, in place of the
+#: retry from zero multipliers), whose rejected answers close to a KKT point the convexified
+#: SQP continues (the crossover, the same compiled solver).
+CONVEX_FIRST_C = dataclasses.replace(
+    sqp.QRQP_C,
+    name="sqp-convex-fatrop-c",
+    description=(
+        "sqp-qrqp-convex-c for at most 4 iterations, then fatrop-c from the guess, then the "
+        "convexified SQP from FATROP's answer"
+    ),
+    make=sqp.make_pilot,
+    second="fatrop-c",
+    crossover="sqp-convex-fatrop-c",
+    crossover_kkt=CROSSOVER_KKT,
 )

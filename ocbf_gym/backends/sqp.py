@@ -140,6 +140,17 @@ def _make_qrqp_convex(nlp: dict, structure: OCPStructure, options: dict) -> ca.F
     return _make_qrqp(nlp, structure, merge_options(CONVEX_DEFAULTS, options))
 
 
+#: The options of ``"sqp-convex-fatrop-c"``'s first solver over :data:`SQP_DEFAULTS`: every
+#: QP convex, at most four SQP iterations.  From the shifted plan its converging solves need
+#: two or three; beyond four it converges slowly (linearly, the clip's price) where FATROP,
+#: its second, takes the step at about the cost of those further iterations.
+PILOT_DEFAULTS: dict[str, Any] = {**CONVEX_DEFAULTS, "max_iter": 4}
+
+
+def make_pilot(nlp: dict, structure: OCPStructure, options: dict) -> ca.Function:
+    return _make_qrqp(nlp, structure, merge_options(PILOT_DEFAULTS, options))
+
+
 def _make_hpipm(nlp: dict, structure: OCPStructure, options: dict) -> ca.Function:
     # "balance" with 30 iterations and 1e-9 residuals: the middle of HPIPM's modes ("speed"
     # stops short of the 1e-8 the MPC checks, "robust" spends iterations it does not need)

@@ -11,10 +11,12 @@ solver failure: it returns an :class:`~ocbf_gym.mpc.solution.MPCSolution` with
 2. if rejected (:func:`~ocbf_gym.mpc.check.accepts`) and it had multipliers, once more from
    zero multipliers (the shifted ones can mislead an SQP; skipped for a backend that ignores
    initial multipliers, ``Backend.dual_warm_start``, and where the rejected answer was
-   infeasible and the affine rows prove, as in 4, that no answer can pass); if that is
-   accepted, the next 8, 16,
-   32, 64 solves of the loop (doubling with each such event of the episode) start from zero
-   multipliers, until one of them is rejected (:mod:`~ocbf_gym.mpc.backoff`);
+   infeasible and the affine rows prove, as in 4, that no answer can pass), or, for a backend
+   with a second solver (``Backend.second``), that solver from the same guess instead (its
+   answer the one the crossover, 3, starts from); if the retry from zero multipliers is
+   accepted, the next 8, 16, 32, 64 solves of the loop (doubling with each such event of
+   the episode) start from zero multipliers, until one of them is rejected
+   (:mod:`~ocbf_gym.mpc.backoff`);
 3. if still rejected and the backend names a ``crossover`` (FATROP: the generated SQP, with
    every QP convexified on linear dynamics, ``Backend.crossover_linear``), that backend from
    the rejected answer and its active multipliers, when that answer is feasible and close to
@@ -73,7 +75,7 @@ from .infeasibility import AffineCertificate
 from .kernel import StepKernel
 from .settings import MPCSettings
 from .solution import MPCSolution, assemble, stage_blocks
-from .solvers import FastSolver, ReferenceSolver, build_fast
+from .solvers import FastSolver, ReferenceSolver, active_multipliers, build_fast
 from .transcription import Transcription, check_problem
 from .vertex_bound import STATUS as VERTEX_STATUS
 from .vertex_bound import VertexCertificate
@@ -208,6 +210,9 @@ class MPC:
         if not backend.reference:
             fast = build_fast(self._tr, backend, self.settings)
         self._fast: FastSolver | None = fast
+        self._second = None
+        if fast is not None and backend.second is not None:
+            self._second = build_fast(tr, _backends.get(backend.second), self._own_settings())
         self._crossover = None
         crossover = backend.crossover
         if backend.crossover_linear is not None and _backends.auto.linear_dynamics(
@@ -471,26 +476,35 @@ class MPC:
         feasible = ok or is_feasible(check, s.check_tol)
         if not ok and lam is None and backoff.dual_run:
             backoff.end_dual_run()  # zero multipliers fared no better
-        retry = not ok and lam is not None and fast.dual_warm_start
+        second = self._second
+        retry = not ok and (second is not None or (lam is not None and fast.dual_warm_start))
         proved, proof_ran = None, False
         if retry and not feasible:
             # before the retry: where the affine rows prove that no point passes, the retry
             # (the whole fast solve again) cannot pass either, and the step fails as below
             proved, proof_ran = self._proved_infeasible(p, w0), True
-        if retry and proved is None:
+        by, last = self.backend, fast
+        if retry and proved is None and second is not None:  # the second backend, from w0
+            solver_ok, status, iterations = second.solve(w0, p)
+            ok = accepts(solver_ok, second.check, s.check_tol, s.kkt_tol)
+            feasible = feasible or is_feasible(second.check, s.check_tol)
+            last = second
+            if ok:
+                buf, check, by = second.buffer, second.check, second.name
+        elif retry and proved is None:
             solver_ok, status, iterations = fast.solve(w0, p)
             ok = accepts(solver_ok, check, s.check_tol, s.kkt_tol)
             feasible = feasible or is_feasible(check, s.check_tol)
             if ok:  # the shifted multipliers misled the solver
                 backoff.misled()
-        by, cross = self.backend, self._crossover
+        cross = self._crossover
         if (
             not ok
             and cross is not None
-            and is_feasible(check, s.check_tol)
-            and float(check.kkt[0]) <= self._crossover_kkt  # close enough for its Newton steps
+            and is_feasible(last.check, s.check_tol)
+            and float(last.check.kkt[0]) <= self._crossover_kkt  # close enough for Newton
         ):
-            solver_ok, status, iterations = cross.start_from(fast, s.check_tol)
+            solver_ok, status, iterations = cross.start_from(last, s.check_tol)
             ok = accepts(solver_ok, cross.check, s.check_tol, s.kkt_tol)
             feasible = feasible or is_feasible(cross.check, s.check_tol)
             if ok:
@@ -510,6 +524,14 @@ class MPC:
         backoff.run = 0
         elapsed = time.perf_counter() - t0
         lam_out = (buf.lam_x.copy(), buf.lam_g.copy())
+        if second is not None and buf is second.buffer:
+            # an interior point's: its inactive multipliers tiny but nonzero, which the next
+            # step's warm-started active-set solve would take for active (as IPOPT's)
+            lbw, ubw, lbg, ubg = second.bounds
+            lam_out = (
+                active_multipliers(buf.lam_x, buf.x, lbw, ubw, s.check_tol),
+                active_multipliers(buf.lam_g, buf.g, lbg, ubg, s.check_tol),
+            )
         kkt = float(check.kkt[0])
         return self._solution(
             buf.x.copy(), p, status, True, iterations, elapsed, by, kkt, lam_out, check
