@@ -5,7 +5,8 @@ answer with two iterations of a generated SQP (``Backend.crossover``, only from 
 is feasible with a relative KKT error of at most ``ocbf_gym.backends.fatrop.CROSSOVER_KKT``).
 Which SQP: ``"sqp-qrqp-c"`` (exact Hessian) or ``"sqp-qrqp-convex-c"`` (every QP convexified);
 ``Backend.crossover_linear`` takes the convexified one on linear dynamics.  Two closed loops
-with FATROP as the fast backend:
+with FATROP as the fast backend (``backend="fatrop-c"``; the default backend runs the
+convexified SQP before FATROP on the double integrator, ``"sqp-convex-fatrop-c"``):
 
 - the certified double-integrator filter (``DoubleIntegrator-v0``, ``start_noise = 1``,
   GOCBF s0 = 1 W = 1e2 and OCBF conservative W = 1e3, N = 8, uniform random proposals):
@@ -37,6 +38,7 @@ from _report import Report, add_out_argument, md_table
 
 import ocbf_gym  # noqa: F401
 from ocbf_gym import MPCController, backends, forms
+from ocbf_gym.mpc import MPCSettings
 from ocbf_gym.mpc.check import accepts, is_feasible
 from ocbf_gym.mpc.solvers import build_fast
 from ocbf_gym.wrappers import SafetyFilter
@@ -45,7 +47,8 @@ CROSSOVERS = ("sqp-qrqp-c", "sqp-qrqp-convex-c")
 
 
 def di_inputs(form, episodes: int):
-    f = SafetyFilter(gym.make("ocbf_gym/DoubleIntegrator-v0", start_noise=1.0), form, 8)
+    env = gym.make("ocbf_gym/DoubleIntegrator-v0", start_noise=1.0)
+    f = SafetyFilter(env, form, 8, settings=MPCSettings(backend="fatrop-c"))
     inputs = record_fast_solves(f.controller.mpc)
     for seed in range(episodes):
         random_episode(f, seed)

@@ -29,26 +29,26 @@ ENV_ID = "ocbf_gym/DoubleIntegrator-v0"
 ENV_KW = {"start_noise": 1.0, "max_episode_steps": 50}
 #: (form, horizon, certified[, backend]): the default filter is certified on this task (it
 #: also keeps a braking path inside the box: an NLP with a separating line's cos and sin, on
-#: which the default backend's rule picks ``sqp-convex-fatrop-c``, the convexified SQP and
-#: FATROP); the ``fatrop-c`` and ``sqp-qrqp-convex-c`` rows are each of the two alone on the
-#: same problems.  The target is on the paper's CBF-QP, the plain filter at N = 1, as in
-#: ``peers.py``.
+#: which the default backend's rule picks FATROP); the ``sqp-convex-fatrop-c`` rows are the
+#: convexified SQP first and FATROP where it is rejected, the ``sqp-qrqp-convex-c`` rows the
+#: convexified SQP alone, on the same problems.  The target is on the paper's CBF-QP, the
+#: plain filter at N = 1, as in ``peers.py``.
 GOCBF = forms.GOCBF(s0=1.0, weight=1e2)
 OCBF = forms.OCBF("conservative", weight=1e3)
-CONVEX, FATROP = "sqp-qrqp-convex-c", "fatrop-c"
+CONVEX, BOTH = "sqp-qrqp-convex-c", "sqp-convex-fatrop-c"
 SETUPS = {
     "none": None,
     "dcbf N=1 (CBF-QP), plain": ("dcbf", 1, False),
     "dcbf N=1, certified": ("dcbf", 1, True),
-    "dcbf N=1, certified, fatrop-c": ("dcbf", 1, True, FATROP),
+    "dcbf N=1, certified, sqp-convex-fatrop-c": ("dcbf", 1, True, BOTH),
     "dcbf N=1, certified, sqp-qrqp-convex-c": ("dcbf", 1, True, CONVEX),
     "dcbf N=8, certified": ("dcbf", 8, True),
-    "dcbf N=8, certified, fatrop-c": ("dcbf", 8, True, FATROP),
+    "dcbf N=8, certified, sqp-convex-fatrop-c": ("dcbf", 8, True, BOTH),
     "dcbf N=8, certified, sqp-qrqp-convex-c": ("dcbf", 8, True, CONVEX),
     "ocbf-conservative N=8, certified": (OCBF, 8, True),
-    "ocbf-conservative N=8, certified, fatrop-c": (OCBF, 8, True, FATROP),
+    "ocbf-conservative N=8, certified, sqp-convex-fatrop-c": (OCBF, 8, True, BOTH),
     "gocbf N=8, certified": (GOCBF, 8, True),
-    "gocbf N=8, certified, fatrop-c": (GOCBF, 8, True, FATROP),
+    "gocbf N=8, certified, sqp-convex-fatrop-c": (GOCBF, 8, True, BOTH),
     "gocbf N=8, certified, sqp-qrqp-convex-c": (GOCBF, 8, True, CONVEX),
     "gocbf N=8, plain": (GOCBF, 8, False),
 }
@@ -171,9 +171,9 @@ def main(argv: list[str] | None = None) -> int:
         f"{ENV_ID} {ENV_KW}, backend `{backend}`, {args.episodes} episodes per policy, the "
         "set-ups interleaved episode by episode.  Overhead: the median step time minus the "
         "unfiltered env's.  *certified* is the default filter on this task (it also keeps a "
-        "braking path inside the box, an NLP, which the default backend solves with the "
-        "convexified SQP and FATROP, `sqp-convex-fatrop-c`); *fatrop-c*, *sqp-qrqp-convex-c*: "
-        "the same problem on each of the two alone; *plain* is the paper's "
+        "braking path inside the box, an NLP, which the default backend solves with FATROP); "
+        "*sqp-convex-fatrop-c*: the convexified SQP first, FATROP where it is rejected; "
+        "*sqp-qrqp-convex-c*: the convexified SQP alone; *plain* is the paper's "
         "filter (`certified=False`), on which the target is (as in peers.md).  The mean "
         "includes the tail (the rescues and IPOPT)."
     )

@@ -19,7 +19,8 @@ Three comparisons, each measured side by side in one process, the set-ups interl
 3. **Training**: PPO (``MlpPolicy``, ``device="cpu"``, one torch thread, 4096 steps, seed 0)
    with 8 envs through ``VecSafetyFilter`` (GOCBF N = 8) against 8 unfiltered envs, and with
    one env through ``SafetyFilter`` (DCBF N = 1 certified and plain, the paper's CBF-QP; GOCBF
-   N = 8) against one unfiltered env; three runs per set-up by default (one run's wall time,
+   N = 8 certified, also with the ``"sqp-convex-fatrop-c"`` backend, and plain) against one
+   unfiltered env; three runs per set-up by default (one run's wall time,
    the unfiltered one's too, varied by up to a third from run to run).
 
 Usage:  python benchmarks/vector_filter.py [--rounds 3] [--swarm-seeds 3] [--ppo-repeats 3]
@@ -214,6 +215,9 @@ def training(repeats: int, total: int) -> dict[str, float]:
             )
         if name == "1 env, GOCBF N=8":
             return VecMonitor(DummyVecEnv([lambda: SafetyFilter(make(), GOCBF, 8)]))
+        if name == "1 env, GOCBF N=8, sqp-convex-fatrop-c":
+            two = MPCSettings(backend="sqp-convex-fatrop-c")
+            return VecMonitor(DummyVecEnv([lambda: SafetyFilter(make(), GOCBF, 8, settings=two)]))
         if name == "1 env, GOCBF N=8, plain":
             return VecMonitor(
                 DummyVecEnv([lambda: SafetyFilter(make(), GOCBF, 8, certified=False)])
@@ -229,6 +233,7 @@ def training(repeats: int, total: int) -> dict[str, float]:
         "1 env, DCBF N=1",
         "1 env, DCBF N=1 (CBF-QP), plain",
         "1 env, GOCBF N=8",
+        "1 env, GOCBF N=8, sqp-convex-fatrop-c",
         "1 env, GOCBF N=8, plain",
         "8 envs, unfiltered",
         "8 envs, VecSafetyFilter GOCBF N=8",

@@ -186,8 +186,7 @@ def test_a_qp_backend_on_an_nlp_uses_the_reference_every_step():
 
 
 def test_auto_rule_on_the_package_problems():
-    """QP -> qp-qrqp-c, linear dynamics and polynomial rows -> sqp-qrqp-c, linear dynamics
-    and other rows -> sqp-convex-fatrop-c, nonlinear dynamics -> fatrop-c."""
+    """QP -> qp-qrqp-c, linear dynamics and polynomial rows -> sqp-qrqp-c, else fatrop-c."""
 
     def chosen(spec, form, horizon=8):
         tr = MPC(spec, form, horizon, backend=REFERENCE_BACKEND).transcription
@@ -208,7 +207,7 @@ def test_auto_rule_on_the_package_problems():
     certified = MPC.filter(di, forms.DCBF(0.1), 1, terminal=di.certificate, settings=ipopt)
     tr = certified.transcription
     assert auto.linear_dynamics(tr.nlp, tr.structure) and not auto.polynomial_rows(tr.nlp)
-    assert auto.choose(tr.nlp, tr.structure) == "sqp-convex-fatrop-c"
+    assert auto.choose(tr.nlp, tr.structure) == "fatrop-c"
     assert auto.polynomial_rows(MPC(di, forms.OCBF("conservative", 1e2), 8).transcription.nlp)
     assert auto.choose(cruise.nlp, cruise.structure) == "qp-qrqp-c"
     assert backends.resolve("auto", cruise.nlp, cruise.structure).name == "qp-qrqp-c"
@@ -330,7 +329,7 @@ def test_the_second_backend_answers_a_rejected_first_from_the_guess():
     for bit (the same compiled solver as backend="fatrop-c"), with its inactive multipliers
     zeroed for the next step's active-set warm start."""
     make, args = _certified_gocbf()
-    mpc, ref = make(), make(backend="fatrop-c")
+    mpc, ref = make(backend="sqp-convex-fatrop-c"), make(backend="fatrop-c")
     assert mpc.backend == "sqp-convex-fatrop-c" and mpc._second.name == "fatrop-c"
     calls = []
     real = mpc._fast.run
@@ -347,7 +346,7 @@ def test_the_crossover_starts_from_the_second_backends_answer():
     """A rejected FATROP answer close to a KKT point is continued by the convexified SQP (the
     crossover) from FATROP's point, which answers."""
     make, args = _certified_gocbf()
-    mpc = make()
+    mpc = make(backend="sqp-convex-fatrop-c")
     mpc._fast.run = lambda w0: (False, "planted", -1)
     second, cross = mpc._second, mpc._crossover
     real = second.run
@@ -358,3 +357,33 @@ def test_the_crossover_starts_from_the_second_backends_answer():
     sol = mpc.solve(*args)
     assert sources == [second]
     assert sol.success and sol.backend == cross.name == "sqp-convex-fatrop-c"
+
+
+def test_a_rejected_first_solver_is_skipped_for_a_doubling_run_of_solves():
+    """After the first solver's answer is rejected, the next 1, 2, 4, ... solves start with the
+    second (the first is not run: the batch and the step kernel see ``wants_fast`` False),
+    until the first, tried again, is accepted; ``reset`` forgets the run."""
+    make, args = _certified_gocbf()
+    mpc = make(backend="sqp-convex-fatrop-c")
+    tried = []
+    real = mpc._fast.run
+
+    def failing(w0):
+        tried.append(n)
+        return real(w0)[0] and False, "planted", -1
+
+    mpc._fast.run = failing
+    sol = None
+    for n in range(11):
+        sol = mpc.solve(*args, warm_start=sol)
+        assert sol.success and sol.backend in ("fatrop-c", "sqp-convex-fatrop-c")
+        assert mpc.wants_fast() == (n + 1 in (2, 5, 10))
+    assert tried == [0, 2, 5, 10]
+    mpc.reset()
+    assert mpc.wants_fast() and mpc.backoff.pilot_run == 0
+    mpc._fast.run = real
+    mpc.solve(*args)
+    mpc._fast.run = failing
+    n = 11
+    mpc.solve(*args)
+    assert mpc.backoff.pilot_left == 1  # an accepted first answer ended the run: it starts at 1

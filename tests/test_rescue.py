@@ -129,7 +129,7 @@ def _filtered_loop(rescue: bool, episodes=range(8)):
 def test_the_rescue_takes_over_the_degenerate_steps_of_the_certified_filter():
     applied, used, rescued, mpcs = _filtered_loop(rescue=True)
     _, used_off, _, _ = _filtered_loop(rescue=False)
-    assert mpcs[0].backend == "sqp-convex-fatrop-c"  # FATROP second: the kind that stalls there
+    assert mpcs[0].backend == "fatrop-c"  # an interior point: the kind that stalls there
     assert rescued, "no step was rescued"
     for sol in rescued:  # each passed the fast backends' test
         assert sol.success and sol.kkt_error <= 1e-6 and sol.max_violation <= 1e-6

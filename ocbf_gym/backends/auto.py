@@ -5,8 +5,7 @@ the problem (decided symbolically, once, when it is built)  backend
 =========================================================  ===================================
 a convex QP (:func:`~ocbf_gym.backends.qp.qp_form`)         ``"qp-qrqp-c"``: one QP, no SQP
 linear dynamics and polynomial rows                         ``"sqp-qrqp-c"``: SQP, active set
-linear dynamics, other rows (sqrt, cos, ... in a row)       ``"sqp-convex-fatrop-c"``: both
-nonlinear dynamics                                          ``"fatrop-c"``: interior point
+anything else (nonlinear dynamics; sqrt, cos, ... in a row)  ``"fatrop-c"``: interior point
 =========================================================  ===================================
 
 Why.  A QP needs no SQP around its QP solver (no line search, no Hessian of the Lagrangian).
@@ -20,12 +19,14 @@ With every QP convexified (``"sqp-qrqp-convex-c"``) it does not, and its median 
 two to three times below the interior point's on the certified double-integrator filter,
 but its slow solves converge linearly (the clip's price) and it leaves more steps to the
 rescues, so that alone its mean is the interior point's or worse
-(``benchmarks/filter_overhead.py``).  So those problems get both
-(``"sqp-convex-fatrop-c"``, :data:`~ocbf_gym.backends.fatrop.CONVEX_FIRST_C`): the
-convexified SQP for at most four iterations, and where its answer is rejected FATROP, whose
-iteration count hardly depends on the rows, from the same guess.  With nonlinear dynamics
-(the unicycle's heading enters through cos and sin) the SQP's answers are rejected more often
-still (``benchmarks/crowd.py`` measures both choices there): FATROP alone.
+(``benchmarks/filter_overhead.py``).  Both in turn (``"sqp-convex-fatrop-c"``: the
+convexified SQP for at most four iterations, FATROP where it is rejected) is faster where the
+filter rarely intervenes (GOCBF) and slower where it intervenes at almost every step (DCBF
+at an obstacle) or the problem is hard for both (the conservative OCBF), so it is a choice,
+not the rule: FATROP, whose iteration count hardly depends on the rows, stays the rule's
+choice, as for nonlinear dynamics (the unicycle's heading enters through cos and sin), where
+the SQP's answers are rejected more often still (``benchmarks/crowd.py`` measures both
+choices there).
 
 The rule depends only on the expressions (never on a task's name), so a problem always gets the
 same backend and the determinism contract of each backend carries over.  Where backends differ
@@ -44,7 +45,6 @@ __all__ = ["BACKEND", "choose", "linear_dynamics", "polynomial_rows"]
 #: The backend of each problem class (see the module docstring).
 FOR_QP = "qp-qrqp-c"
 FOR_LINEAR_DYNAMICS = "sqp-qrqp-c"
-FOR_LINEAR_DYNAMICS_OTHER_ROWS = "sqp-convex-fatrop-c"
 FOR_NONLINEAR_DYNAMICS = "fatrop-c"
 
 
@@ -90,8 +90,8 @@ def choose(nlp: dict, structure: OCPStructure) -> str:
     """The name of the backend that solves ``nlp`` (see the module docstring)."""
     if qp_form(nlp) is not None:
         return FOR_QP
-    if linear_dynamics(nlp, structure):
-        return FOR_LINEAR_DYNAMICS if polynomial_rows(nlp) else FOR_LINEAR_DYNAMICS_OTHER_ROWS
+    if linear_dynamics(nlp, structure) and polynomial_rows(nlp):
+        return FOR_LINEAR_DYNAMICS
     return FOR_NONLINEAR_DYNAMICS
 
 
@@ -103,7 +103,7 @@ BACKEND = Backend(
     name="auto",
     description=(
         "default: qp-qrqp-c for a convex QP, sqp-qrqp-c for linear dynamics with polynomial "
-        "rows, sqp-convex-fatrop-c for linear dynamics with other rows, else fatrop-c"
+        "rows, else fatrop-c"
     ),
     make=_no_solver,
     dispatch=choose,

@@ -115,11 +115,13 @@ BACKEND_C = Backend(
     rescue=RESCUE,
 )
 
-#: Linear dynamics with rows of changing curvature (the certified filters' terminal rows,
-#: :mod:`~ocbf_gym.backends.auto`): the convexified SQP for at most four iterations, its
-#: rejected answers solved again by FATROP from the guess (``Backend.second``, in place of the
-#: retry from zero multipliers), whose rejected answers close to a KKT point the convexified
-#: SQP continues (the crossover, the same compiled solver).
+#: The convexified SQP for at most four iterations, its rejected answers solved again by
+#: FATROP from the guess (``Backend.second``, in place of the retry from zero multipliers, and
+#: for a doubling run of solves after a rejection, :mod:`~ocbf_gym.mpc.backoff`), whose
+#: rejected answers close to a KKT point the convexified SQP continues (the crossover, the
+#: same compiled solver).  For linear dynamics with rows of changing curvature (the certified
+#: filters' terminal rows) where the filter rarely intervenes; the default rule keeps FATROP
+#: alone (:mod:`~ocbf_gym.backends.auto`).
 CONVEX_FIRST_C = dataclasses.replace(
     sqp.QRQP_C,
     name="sqp-convex-fatrop-c",

@@ -282,9 +282,10 @@ class MPC:
 
     def wants_fast(self, backoff: Backoff | None = None) -> bool:
         """Whether the next solve of the loop with ``backoff`` (default the MPC's own) starts
-        with the fast solver (it has one and the backoff skips none)."""
+        with the fast solver (it has one and the backoff skips none: neither to the rescues
+        nor to a second solver)."""
         backoff = self.backoff if backoff is None else backoff
-        return self._fast is not None and backoff.skip_left <= 0
+        return self._fast is not None and backoff.skip_left <= 0 and backoff.pilot_left <= 0
 
     def initial_guess(self, x0: np.ndarray) -> np.ndarray:
         """Cold-start guess: hold x_0, zero input (clipped into bounds), the form's default."""
@@ -373,7 +374,7 @@ class MPC:
                 rejects.
         """
         backoff = self.backoff if backoff is None else backoff
-        if isinstance(warm_start, MPCSolution) and backoff.skip_left <= 0:
+        if isinstance(warm_start, MPCSolution) and self.wants_fast(backoff):
             kernel = self._kernel(reference is None, extend is not None)
             if kernel is not None:
                 sol = kernel.solve(self, obs, reference, warm_start, backoff, extend)
@@ -464,6 +465,10 @@ class MPC:
             self.n_backend_skips += 1
             sol = self._solve_fallback(p, w0, feasible=False, tried=False)
             return dataclasses.replace(sol, fallback_backend=sol.backend, primary_status=SKIPPED)
+        second = self._second
+        if second is not None and backoff.pilot_left > 0:  # the first solver failed recently
+            backoff.pilot_left -= 1
+            fast, second = second, None
         t0 = time.perf_counter()
         buf, check, s = fast.buffer, fast.check, self.settings
         if attempt is None:
@@ -476,14 +481,18 @@ class MPC:
         feasible = ok or is_feasible(check, s.check_tol)
         if not ok and lam is None and backoff.dual_run:
             backoff.end_dual_run()  # zero multipliers fared no better
-        second = self._second
+        if second is not None:
+            if ok:
+                backoff.pilot_run = 0
+            else:
+                backoff.pilot_rejected()
         retry = not ok and (second is not None or (lam is not None and fast.dual_warm_start))
         proved, proof_ran = None, False
         if retry and not feasible:
             # before the retry: where the affine rows prove that no point passes, the retry
             # (the whole fast solve again) cannot pass either, and the step fails as below
             proved, proof_ran = self._proved_infeasible(p, w0), True
-        by, last = self.backend, fast
+        by, last = (self.backend if fast is self._fast else fast.name), fast
         if retry and proved is None and second is not None:  # the second backend, from w0
             solver_ok, status, iterations = second.solve(w0, p)
             ok = accepts(solver_ok, second.check, s.check_tol, s.kkt_tol)
@@ -524,10 +533,10 @@ class MPC:
         backoff.run = 0
         elapsed = time.perf_counter() - t0
         lam_out = (buf.lam_x.copy(), buf.lam_g.copy())
-        if second is not None and buf is second.buffer:
+        if self._second is not None and buf is self._second.buffer:
             # an interior point's: its inactive multipliers tiny but nonzero, which the next
             # step's warm-started active-set solve would take for active (as IPOPT's)
-            lbw, ubw, lbg, ubg = second.bounds
+            lbw, ubw, lbg, ubg = self._second.bounds
             lam_out = (
                 active_multipliers(buf.lam_x, buf.x, lbw, ubw, s.check_tol),
                 active_multipliers(buf.lam_g, buf.g, lbg, ubg, s.check_tol),
