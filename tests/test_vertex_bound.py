@@ -117,9 +117,9 @@ def test_the_bound_holds_over_a_dense_grid_of_the_box(quadratic, convex):
 
 
 def test_rows_it_cannot_bound_are_left_out():
-    """Affine rows (the LP's), rows of an unbounded variable, non-quadratic rows and rows of
-    more than MAX_VARIABLES variables are not covered; a NaN term (an undefined row) proves
-    nothing, while another row still does."""
+    """Affine rows (the LP's), rows of an unbounded variable, non-quadratic or piecewise rows
+    and rows of more than MAX_VARIABLES variables are not covered; a NaN term (an undefined
+    row) proves nothing, while another row still does."""
     w, p = ca.SX.sym("w", 6), ca.SX.sym("p", 2)
     rows = ca.vertcat(
         w[0] + 2 * w[1],  # affine
@@ -132,6 +132,13 @@ def test_rows_it_cannot_bound_are_left_out():
     lbw, ubw = [-1, -1, -inf, -1, -1, -1], [1, 1, inf, 1, 1, 1]
     cert = VertexCertificate(_problem(rows, w, p, lbw, ubw, [0] * 5, [inf] * 5))
     assert cert.rows == [4]
+    # piecewise in w, its Hessian zero almost everywhere: 1 - |w| >= 0.5 holds at w = 0, though
+    # not at a corner, so the corners alone would "prove" it infeasible; a parameter may enter
+    # through anything (cos p)
+    rows = ca.vertcat(1 - ca.fabs(w[0]), ca.fmax(w[1], 0) ** 2, ca.cos(p[0]) * w[3] ** 2)
+    cert = VertexCertificate(_problem(rows, w, p, lbw, ubw, [0.5, 0, 0], [inf] * 3))
+    assert cert.rows == [2]
+    assert not cert.proves_infeasible(np.zeros(2), 1e-6)
     # p[0] (1 - w)^2 at w = 1 is inf * 0 = NaN with p[0] = inf: the row bounds nothing (with
     # CasADi's fmax, which drops a NaN, its supremum would be the other corner's -inf)
     nan_row = ca.vertcat(p[1] - p[0] * (1 - w[0]) ** 2, 9 - w[1] ** 2)

@@ -40,7 +40,7 @@ import casadi as ca
 from .base import Backend, OCPStructure
 from .qp import qp_form
 
-__all__ = ["BACKEND", "choose", "linear_dynamics", "polynomial_rows"]
+__all__ = ["BACKEND", "POLYNOMIAL_OPS", "choose", "linear_dynamics", "polynomial_rows"]
 
 #: The backend of each problem class (see the module docstring).
 FOR_QP = "qp-qrqp-c"
@@ -69,7 +69,7 @@ def linear_dynamics(nlp: dict, structure: OCPStructure) -> bool:
 
 
 #: CasADi operations of a polynomial (division included: the rows divide by constants).
-_POLYNOMIAL_OPS = frozenset(
+POLYNOMIAL_OPS = frozenset(
     getattr(ca, name)
     for name in (
         "OP_ADD", "OP_SUB", "OP_MUL", "OP_DIV", "OP_NEG", "OP_SQ", "OP_TWICE", "OP_CONST",
@@ -83,7 +83,7 @@ def polynomial_rows(nlp: dict) -> bool:
     """Whether every constraint row of ``nlp`` is built from sums, products, quotients and
     squares only (no square root, trigonometric function, min/max or absolute value)."""
     fn = ca.Function("rows", [nlp["x"], nlp["p"]], [nlp["g"]])
-    return all(fn.instruction_id(k) in _POLYNOMIAL_OPS for k in range(fn.n_instructions()))
+    return all(fn.instruction_id(k) in POLYNOMIAL_OPS for k in range(fn.n_instructions()))
 
 
 def choose(nlp: dict, structure: OCPStructure) -> str:

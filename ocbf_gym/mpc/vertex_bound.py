@@ -1,7 +1,8 @@
 """``VertexCertificate``: a proof, from rows of a few boxed variables, that no answer can pass.
 
-A row of g whose variables all have finite bounds, few of them, and whose Hessian in them
-does not depend on w (a quadratic in those variables, its coefficients any function of the
+A row of g whose variables all have finite bounds, few of them, built from them by sums,
+products, quotients and squares only (:func:`polynomial_in`), and whose Hessian in them does
+not depend on w (a quadratic in those variables, its coefficients any function of the
 parameters) has a range over their box that its values at the box's corners bound::
 
     sup_box g  <=  max_corners g + max(0, -lambda_min(H)) / 2 * R^2
@@ -36,17 +37,41 @@ import itertools
 import casadi as ca
 import numpy as np
 
+from ..backends.auto import POLYNOMIAL_OPS
 from ..backends.buffer import BufferedFunction
 from .infeasibility import MARGIN
 from .transcription import Transcription
 
-__all__ = ["MAX_VARIABLES", "STATUS", "VertexCertificate"]
+__all__ = ["MAX_VARIABLES", "STATUS", "VertexCertificate", "polynomial_in"]
 
 #: The most variables a row may have (its box has 2^n corners, each one expression).
 MAX_VARIABLES = 4
 
 #: The status of a solution the certificate ended.
 STATUS = "Infeasible_Row_Over_Box"
+
+
+def polynomial_in(expr: ca.SX, z: ca.SX, p: ca.SX) -> bool:
+    """Whether every operation of ``expr`` that depends on ``z`` is one of a polynomial's (sums,
+    products, quotients, squares: :data:`~ocbf_gym.backends.auto.POLYNOMIAL_OPS`); the
+    parameters ``p`` may enter through any operation.  Together with a Hessian that does not
+    depend on ``z`` this makes ``expr`` a quadratic in ``z``: a piecewise function (``fmax``,
+    ``fabs``, a comparison) has a Hessian of zero almost everywhere but a maximum anywhere."""
+    fn = ca.Function("row", [z, p], [expr])
+    depends: dict[int, bool] = {}
+    for k in range(fn.n_instructions()):
+        op, ins, outs = fn.instruction_id(k), fn.instruction_input(k), fn.instruction_output(k)
+        if op == ca.OP_OUTPUT:
+            continue
+        if op == ca.OP_INPUT:
+            dep = ins[0] == 0  # z is the function's first input
+        else:
+            dep = any(depends.get(i, False) for i in ins)
+            if dep and op not in POLYNOMIAL_OPS:
+                return False
+        for o in outs:
+            depends[o] = dep
+    return True
 
 
 def _row_terms(gi: ca.SX, z: ca.SX, lo: list, hi: list, width: int) -> list:
@@ -94,7 +119,8 @@ class VertexCertificate:
             boxed = all(np.isfinite(lbw[j]) and np.isfinite(ubw[j]) for j in support)
             if not support or len(support) > MAX_VARIABLES or not boxed:
                 continue
-            if ca.depends_on(ca.hessian(g[i], w[support])[0], w):
+            z = w[support]
+            if ca.depends_on(ca.hessian(g[i], z)[0], w) or not polynomial_in(g[i], z, p):
                 continue  # not a quadratic in its variables
             eligible.append((i, support))
         self.rows = [i for i, _ in eligible]
