@@ -21,7 +21,7 @@ import ocbf_gym  # noqa: F401  (registers the envs)
 from ocbf_gym.controllers import SafetyFilterController
 from ocbf_gym.mpc import MPC, VERTEX_CERTIFICATE, MPCSettings
 from ocbf_gym.mpc.infeasibility import MARGIN
-from ocbf_gym.mpc.vertex_bound import STATUS, VertexCertificate
+from ocbf_gym.mpc.vertex_bound import ROUNDING, STATUS, VertexCertificate
 
 DI = "ocbf_gym/DoubleIntegrator-v0"
 #: Moving at 2 m/s straight at the obstacle (centre (-2, -2.25), radius 1.5), 0.1 m outside.
@@ -42,7 +42,8 @@ def _request(spec, mpc, x0):
 def test_the_bound_of_the_obstacle_row_is_its_maximum_at_a_corner(spec):
     """N = 1 DCBF: the row h(p_1) - (1 - gamma) h(x_0), p_1 = p + v dt + u dt^2 / 2, is a
     convex quadratic in u, so its supremum over the input box widened by tol is its largest
-    value at the box's four corners, and the deficit is minus that value (lower bound 0)."""
+    value at the box's four corners, and the deficit is minus that value (lower bound 0), less
+    the rounding allowance."""
     mpc = MPC.filter(spec, "dcbf", 1)
     cert = VertexCertificate(mpc.transcription)
     assert len(cert.rows) == 1  # the obstacle row; the gap rows are affine
@@ -56,8 +57,8 @@ def test_the_bound_of_the_obstacle_row_is_its_maximum_at_a_corner(spec):
         p1 = TOWARDS[:2] + TOWARDS[2:] * dt + np.asarray(u) * dt**2 / 2
         return h(p1) - (1 - gamma) * h(TOWARDS[:2])
 
-    corners = itertools.product(*[(-1 - tol, 1 + tol)] * 2)
-    expected = -max(row(u) for u in corners)
+    values = [row(u) for u in itertools.product(*[(-1 - tol, 1 + tol)] * 2)]
+    expected = -max(values) - ROUNDING * max(abs(v) for v in values)
     request = _request(spec, mpc, TOWARDS)
     assert cert.deficit(request.p, tol) == pytest.approx(expected, rel=1e-12)
     assert expected > 0.1 and cert.proves_infeasible(request.p, 1e-6)

@@ -10,7 +10,8 @@ parameters) has a range over their box that its values at the box's corners boun
 
 with R the box's half-diagonal (g + mu/2 |z - c|^2 is convex for mu = max(0, -lambda_min), so
 its maximum is at a corner, where |z - c|^2 = R^2; a convex row's bound is its exact maximum)
-and the eigenvalues bounded by Gershgorin's discs.  The box is widened by ``check_tol`` +
+and the eigenvalues bounded by Gershgorin's discs (each bound then moved out by
+:data:`ROUNDING` times the row's largest corner value).  The box is widened by ``check_tol`` +
 :data:`~ocbf_gym.mpc.infeasibility.MARGIN` in the check's measure (a point may violate a
 bound by ``check_tol`` relative to max(1, |bound|) and pass, :mod:`~ocbf_gym.mpc.check`).  If
 a row's lower bound exceeds that supremum (or its upper bound that infimum) by more than the
@@ -42,10 +43,14 @@ from ..backends.buffer import BufferedFunction
 from .infeasibility import MARGIN
 from .transcription import Transcription
 
-__all__ = ["MAX_VARIABLES", "STATUS", "VertexCertificate", "polynomial_in"]
+__all__ = ["MAX_VARIABLES", "ROUNDING", "STATUS", "VertexCertificate", "polynomial_in"]
 
 #: The most variables a row may have (its box has 2^n corners, each one expression).
 MAX_VARIABLES = 4
+
+#: The rounding allowance of a row's bound, relative to its largest value at a corner (about
+#: 10^7 machine epsilons: room for the cancellation of an expression of a few dozen terms).
+ROUNDING = 1e-9
 
 #: The status of a solution the certificate ended.
 STATUS = "Infeasible_Row_Over_Box"
@@ -149,8 +154,9 @@ class VertexCertificate:
         c, k = self._width, MAX_VARIABLES
         corners, low, high, radius2 = t[:, :c], t[:, c : c + k], t[:, c + k : c + 2 * k], t[:, -1]
         with np.errstate(invalid="ignore"):  # NaN terms; inf - inf on a one-sided row
-            sup = corners.max(axis=1) + np.maximum(0.0, -low.min(axis=1)) / 2 * radius2
-            inf = corners.min(axis=1) - np.maximum(0.0, high.max(axis=1)) / 2 * radius2
+            slack = ROUNDING * np.abs(corners).max(axis=1)
+            sup = corners.max(axis=1) + np.maximum(0.0, -low.min(axis=1)) / 2 * radius2 + slack
+            inf = corners.min(axis=1) - np.maximum(0.0, high.max(axis=1)) / 2 * radius2 - slack
             below = (self._lbg - sup) / np.maximum(1.0, np.abs(self._lbg))
             above = (inf - self._ubg) / np.maximum(1.0, np.abs(self._ubg))
         below = np.where(np.isfinite(self._lbg), below, -np.inf)
