@@ -38,7 +38,7 @@ from _report import Report, add_out_argument, md_table
 import ocbf_gym  # noqa: F401
 from ocbf_gym import forms
 from ocbf_gym.backends import sqp_source
-from ocbf_gym.mpc import MPCSettings
+from ocbf_gym.mpc import CERTIFICATE, VERTEX_CERTIFICATE, MPCSettings
 from ocbf_gym.mpc.check import accepts
 from ocbf_gym.wrappers import SafetyFilter
 
@@ -122,7 +122,8 @@ def closed_loop(setup: dict, seeds) -> list[list[object]]:
             walls[name] += random_episode(f, seed, counts[name])
     rows = []
     for name, c in counts.items():
-        rescued = sum(v for k, v in c.items() if k not in ("steps", "fast", "affine-lp", "ipopt"))
+        proofs = (CERTIFICATE, VERTEX_CERTIFICATE)
+        rescued = sum(v for k, v in c.items() if k not in ("steps", "fast", "ipopt", *proofs))
         rows.append(
             [name, c["steps"], f"{1e3 * walls[name] / c['steps']:.3f}", rescued, c["ipopt"]]
         )

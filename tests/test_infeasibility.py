@@ -16,8 +16,9 @@ import pytest
 
 import ocbf_gym  # noqa: F401  (registers the envs)
 from ocbf_gym.controllers import SafetyFilterController
-from ocbf_gym.mpc import CERTIFICATE, MPC, MPCSettings
+from ocbf_gym.mpc import CERTIFICATE, MPC, VERTEX_CERTIFICATE, MPCSettings
 from ocbf_gym.mpc.infeasibility import MARGIN, STATUS, AffineCertificate
+from ocbf_gym.mpc.vertex_bound import STATUS as VERTEX_STATUS
 
 DI = "ocbf_gym/DoubleIntegrator-v0"
 
@@ -76,11 +77,14 @@ def test_an_lp_that_stops_short_of_optimal_proves_nothing(spec, monkeypatch):
 
 
 def test_a_proved_step_fails_at_once_and_ipopt_agrees(spec, monkeypatch):
-    """The plain filter at the wall: the solve fails with the proof's status, without the
-    rescues or IPOPT (both made to raise here), the filter applies the backup; IPOPT on the
-    same problem fails too."""
-    x0 = np.array([4.9, 0.0, 2.0, 0.0])
-    ctrl = SafetyFilterController(spec, "dcbf", 1, certified=False)
+    """The plain N = 8 filter 1 m from the wall at 4.5 m/s: braking at the input bound
+    (1 m/s^2, dt = 0.1 s) keeps x_1 and x_2 inside the box but not x_3, so no single row
+    over its box shows the step infeasible (each stage's gap row lets x_k be anywhere in the
+    box) and the LP, which chains them, does.  The solve fails with the LP's status, without
+    the rescues or IPOPT (both made to raise here), the filter applies the backup; IPOPT on
+    the same problem fails too."""
+    x0 = np.array([4.0, 0.0, 4.5, 0.0])
+    ctrl = SafetyFilterController(spec, "dcbf", 8, certified=False)
     obs, _ = gym.make(DI).reset(seed=0)
     obs = obs.copy()
     obs[:4] = x0
@@ -99,8 +103,8 @@ def test_a_proved_step_fails_at_once_and_ipopt_agrees(spec, monkeypatch):
     np.testing.assert_array_equal(result.applied, spec.system.clip_input(spec.backup(x0)))
     assert mpc.n_infeasible_proved == 1 and mpc.backoff.skip_left == 0
     monkeypatch.undo()
-    ref = MPC.filter(spec, "dcbf", 1, settings=MPCSettings(backend="ipopt"))
-    inp = spec.decoder.decode(obs, 1)
+    ref = MPC.filter(spec, "dcbf", 8, settings=MPCSettings(backend="ipopt"))
+    inp = spec.decoder.decode(obs, 8)
     assert not ref.solve(inp.x0, np.array([1.0, 0.0]), inp.barrier_params).success
 
 
@@ -145,6 +149,7 @@ def test_built_fallbacks_are_not_built_at_a_step(spec, monkeypatch):
 
     monkeypatch.setattr(core, "build_fast", built_at_a_step)
     monkeypatch.setattr(core, "AffineCertificate", built_at_a_step)
+    monkeypatch.setattr(core, "VertexCertificate", built_at_a_step)
     ipopt = backends.get(backends.REFERENCE_BACKEND)
     monkeypatch.setitem(
         backends.REGISTRY,
@@ -152,20 +157,21 @@ def test_built_fallbacks_are_not_built_at_a_step(spec, monkeypatch):
         dataclasses.replace(ipopt, make=built_at_a_step),
     )
     got = steps(ctrl, monkeypatch)
-    assert [s.backend for s in got] == [CERTIFICATE, "sqp-daqp", backends.REFERENCE_BACKEND]
+    # the wall step is proved by its first gap row alone
+    assert [s.backend for s in got] == [VERTEX_CERTIFICATE, "sqp-daqp", backends.REFERENCE_BACKEND]
     for a, b in zip(got, expected, strict=True):
         assert (a.backend, a.status) == (b.backend, b.status)
         np.testing.assert_array_equal(a.u0, b.u0)
 
 
-def _drifting_loop(episodes, proof: bool, monkeypatch) -> tuple[list, int]:
+def _drifting_loop(episodes, proof: bool) -> tuple[list, int]:
     """The plain one-step filter driven by proposals that drift into the walls (Gaussian,
     mean 0.3, std 1 per input, as benchmarks/filter_overhead.py classifies its failures):
-    (applied actions, steps proved infeasible)."""
-    if not proof:
-        monkeypatch.setattr(AffineCertificate, "proves_infeasible", lambda *a, **k: False)
+    (applied actions, steps proved infeasible); ``proof`` False: both proofs off."""
     env = gym.make(DI, start_noise=0.5)
-    ctrl = SafetyFilterController(env.unwrapped.control_spec(), "dcbf", 1, certified=False)
+    settings = MPCSettings(prove_infeasible=proof)
+    spec = env.unwrapped.control_spec()
+    ctrl = SafetyFilterController(spec, "dcbf", 1, certified=False, settings=settings)
     applied = []
     for ep in episodes:
         rng = np.random.default_rng(ep)
@@ -178,17 +184,16 @@ def _drifting_loop(episodes, proof: bool, monkeypatch) -> tuple[list, int]:
             obs, _, terminated, truncated, _ = env.step(result.applied)
             if terminated or truncated:
                 break
-    monkeypatch.undo()
     return applied, ctrl.mpc.n_infeasible_proved
 
 
-def test_the_proof_changes_no_action_of_the_filter(monkeypatch):
+def test_the_proof_changes_no_action_of_the_filter():
     """Where the proof ends a solve, IPOPT would have failed too (the filter then applies the
     same backup), so the actions are those without it, bit for bit."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        with_proof, proved = _drifting_loop(range(6), True, monkeypatch)
-        without, none = _drifting_loop(range(6), False, monkeypatch)
+        with_proof, proved = _drifting_loop(range(6), True)
+        without, none = _drifting_loop(range(6), False)
     assert proved > 0 and none == 0  # the drift reaches the walls: the test compares
     assert len(with_proof) == len(without)
     for a, b in zip(with_proof, without, strict=True):
@@ -228,9 +233,9 @@ def test_a_point_bounds_the_lp_value_and_spares_the_lp(spec, monkeypatch):
 
 
 def test_a_proved_step_skips_the_retry_from_zero_multipliers(monkeypatch):
-    """A warm-started step whose answer is infeasible and that the affine rows prove
-    infeasible fails without the fast solve's retry from zero multipliers (which could not
-    pass either); unproved steps still get it."""
+    """A warm-started step whose answer is infeasible and that a proof shows infeasible
+    fails without the fast solve's retry from zero multipliers (which could not pass
+    either); unproved steps still get it."""
     env = gym.make(DI, start_noise=0.5)
     ctrl = SafetyFilterController(env.unwrapped.control_spec(), "dcbf", 1, certified=False)
     fast = ctrl.mpc._fast
@@ -249,7 +254,7 @@ def test_a_proved_step_skips_the_retry_from_zero_multipliers(monkeypatch):
                 calls.clear()
                 result = ctrl.filter(obs, np.clip(rng.normal(0.3, 1.0, 2), -1.5, 1.5))
                 retry = any(len(a) == 2 for a in calls)  # fast.solve(w0, p): zero multipliers
-                if result.solution.status == STATUS:
+                if result.solution.status in (STATUS, VERTEX_STATUS):
                     proved_steps += 1
                     retried["proved"] += retry
                 else:

@@ -46,7 +46,8 @@ def test_the_bound_of_the_obstacle_row_is_its_maximum_at_a_corner(spec):
     the rounding allowance."""
     mpc = MPC.filter(spec, "dcbf", 1)
     cert = VertexCertificate(mpc.transcription)
-    assert len(cert.rows) == 1  # the obstacle row; the gap rows are affine
+    # every row: the four dynamics gaps (affine) and the obstacle row
+    assert cert.rows == list(range(mpc.transcription.n_g)) and len(cert.rows) == 5
     dt, gamma, tol = spec.system.dt, mpc.form.gamma, 1e-6
     c, r = np.array([-2.0, -2.25]), 1.5
 
@@ -117,22 +118,52 @@ def test_the_bound_holds_over_a_dense_grid_of_the_box(quadratic, convex):
             assert cert.deficit(np.array([q]), 0.0) == pytest.approx((5.0 - corner) / 5.0)
 
 
+@pytest.mark.parametrize("q", [-2.0, 0.0, 0.7])
+def test_an_affine_rows_bound_is_its_exact_range(q):
+    """A row affine in six variables (more than MAX_VARIABLES), its coefficients and offset
+    functions of p: the deficit of a lower bound L is exactly (L - max)/max(1, |L|) and of an
+    upper bound U exactly (min - U)/max(1, |U|), max and min over the box's 64 corners (where
+    an affine function's extremes are), less the rounding allowance; over the box widened by
+    tol, the corners move out by as much."""
+    w, p = ca.SX.sym("w", 6), ca.SX.sym("p")
+    g = 3 * w[0] - p * w[1] + 0.5 * w[2] - w[3] + p**2 * w[4] - 2 * w[5] + ca.sin(p)
+    lo, hi = np.array([-1.0, 0.0, -2.0, 1.0, -0.5, 3.0]), np.array([2.0, 1.0, 0.0, 4.0, 0.5, 5.0])
+    fn = ca.Function("g", [w, p], [g])
+    for tol in (0.0, 1e-3):
+        wide_lo = lo - tol * np.maximum(1.0, np.abs(lo))
+        wide_hi = hi + tol * np.maximum(1.0, np.abs(hi))
+        corners = itertools.product(*zip(wide_lo, wide_hi, strict=True))
+        values = [float(fn(np.array(c), q)) for c in corners]
+        slack = ROUNDING * max(map(abs, values))
+        for L in (-30.0, 0.0, 40.0):
+            cert = VertexCertificate(_problem(g, w, p, lo, hi, [L], [np.inf]))
+            assert cert.rows == [0]
+            want = (L - max(values) - slack) / max(1, abs(L))
+            assert cert.deficit(np.array([q]), tol) == pytest.approx(want, rel=1e-12, abs=1e-12)
+        for U in (-25.0, 0.5):
+            cert = VertexCertificate(_problem(g, w, p, lo, hi, [-np.inf], [U]))
+            want = (min(values) - slack - U) / max(1, abs(U))
+            assert cert.deficit(np.array([q]), tol) == pytest.approx(want, rel=1e-12, abs=1e-12)
+
+
 def test_rows_it_cannot_bound_are_left_out():
-    """Affine rows (the LP's), rows of an unbounded variable, non-quadratic or piecewise rows
-    and rows of more than MAX_VARIABLES variables are not covered; a NaN term (an undefined
-    row) proves nothing, while another row still does."""
+    """Rows of an unbounded variable, non-quadratic or piecewise rows and rows of more than
+    MAX_VARIABLES variables that are not affine are not covered (affine rows of any size
+    are); a NaN term (an undefined row) proves nothing, while another row still does."""
     w, p = ca.SX.sym("w", 6), ca.SX.sym("p", 2)
     rows = ca.vertcat(
-        w[0] + 2 * w[1],  # affine
+        w[0] + 2 * w[1],  # affine: covered
         w[2] ** 2,  # w[2] unbounded
         ca.cos(w[0]),  # not a quadratic
         ca.sumsqr(w[:5]),  # 5 variables (w[2] unbounded as well)
         ca.sumsqr(w[3:6]),  # covered
+        w[0] + w[2],  # affine, w[2] unbounded
+        p[0] * (w[0] + w[1] + w[3] + w[4]) - w[5],  # affine in 5 variables: covered
     )
     inf = np.inf
     lbw, ubw = [-1, -1, -inf, -1, -1, -1], [1, 1, inf, 1, 1, 1]
-    cert = VertexCertificate(_problem(rows, w, p, lbw, ubw, [0] * 5, [inf] * 5))
-    assert cert.rows == [4]
+    cert = VertexCertificate(_problem(rows, w, p, lbw, ubw, [0] * 7, [inf] * 7))
+    assert cert.rows == [0, 4, 6]
     # piecewise in w, its Hessian zero almost everywhere: 1 - |w| >= 0.5 holds at w = 0, though
     # not at a corner, so the corners alone would "prove" it infeasible; a parameter may enter
     # through anything (cos p)
@@ -215,3 +246,29 @@ def test_every_proved_swarm_step_is_one_ipopt_fails():
             w, _, status, ok, _, _ = ref.solve(p, guess)
             ipopt._check.eval(w, p, None, None)
             assert not (ok and float(ipopt._check.viol[0]) <= ipopt.settings.check_tol), status
+
+
+def test_a_step_out_of_the_box_is_proved_by_its_gap_row_without_the_lp(spec, monkeypatch):
+    """At the box's wall (x = 4.9 m of 5) moving out at 4 m/s, no input in the box keeps x_1
+    inside it: the first stage's gap row x_1 - A x_0 - B u_0 (affine) alone proves it, so the
+    affine LP (made to raise) does not run; IPOPT, from the guess and from rest, fails too."""
+    from ocbf_gym.mpc.infeasibility import AffineCertificate
+
+    obs, _ = gym.make(DI).reset(seed=0)
+    obs = obs.copy()
+    obs[:4] = [4.9, 0.0, 4.0, 0.0]
+    ctrl = SafetyFilterController(spec, "dcbf", 1, certified=False)
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("the LP must not run where one row proves the step")
+
+    monkeypatch.setattr(AffineCertificate, "violation", forbidden)
+    result = ctrl.filter(obs, np.array([0.0, 0.0]))
+    sol = result.solution
+    assert not sol.success and sol.status == STATUS and sol.backend == VERTEX_CERTIFICATE
+    mpc = ctrl.mpc
+    request = _request(spec, mpc, obs[:4])
+    for guess in (request.w0, mpc._cold_guess(request.p)):
+        w, _, status, ok, _, _ = mpc._reference.solve(request.p, guess)
+        mpc._check.eval(w, request.p, None, None)
+        assert not (ok and float(mpc._check.viol[0]) <= mpc.settings.check_tol), status

@@ -47,6 +47,7 @@ from ..objectives import FilterObjective, StageTerm
 from ..spec import ControlSpec
 from .certified import CertifiedSolver
 from .plan import PlanMemory
+from .safety_info import SafetyInfo
 from .shield import ShieldMemory
 
 __all__ = ["FilterResult", "PendingFilter", "SafetyFilterController", "as_proposed_action"]
@@ -117,8 +118,9 @@ class FilterResult:
         result.__dict__.update(fields)
         return result
 
-    def as_info(self, timing: bool = False) -> dict[str, Any]:
-        """The ``info["safety"]`` dictionary of the wrappers.
+    def as_info(self, timing: bool = False) -> SafetyInfo:
+        """The ``info["safety"]`` dictionary of the wrappers (a :class:`dict`, of the
+        subclass :class:`~ocbf_gym.controllers.safety_info.SafetyInfo` whose deep copy is cheap).
 
         Keys: ``proposed``, ``applied`` (n_u,); ``intervened`` (bool); ``correction`` (float);
         ``status`` (solver status), ``success`` (bool), ``infeasible`` (not success),
@@ -132,27 +134,29 @@ class FilterResult:
         task without a shield).
         """
         sol = self.solution
-        info = {
-            "proposed": self.proposed,
-            "applied": self.applied,
-            "intervened": self.intervened,
-            "correction": self.correction,
-            "status": sol.status,
-            "success": sol.success,
-            "infeasible": not sol.success,
-            "solve_time": sol.solve_time,
-            "iterations": sol.iterations,
-            "variable": sol.variable,
-            "gamma": sol.gamma,
-            "S": sol.S,
-            "omega": sol.omega,
-            "h": sol.h,
-            "h0": sol.h[:, 0].copy() if sol.h.size else np.zeros(0),
-            "fallback": self.fallback,
-            "fallback_used": self.fallback is not None,
-            "certified": self.certified,
-            "lookahead_safe": self.lookahead_safe,
-        }
+        info = SafetyInfo(
+            {
+                "proposed": self.proposed,
+                "applied": self.applied,
+                "intervened": self.intervened,
+                "correction": self.correction,
+                "status": sol.status,
+                "success": sol.success,
+                "infeasible": not sol.success,
+                "solve_time": sol.solve_time,
+                "iterations": sol.iterations,
+                "variable": sol.variable,
+                "gamma": sol.gamma,
+                "S": sol.S,
+                "omega": sol.omega,
+                "h": sol.h,
+                "h0": sol.h[:, 0].copy() if sol.h.size else np.zeros(0),
+                "fallback": self.fallback,
+                "fallback_used": self.fallback is not None,
+                "certified": self.certified,
+                "lookahead_safe": self.lookahead_safe,
+            }
+        )
         if not timing:
             del info["solve_time"]
         return info

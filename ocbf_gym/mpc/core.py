@@ -34,11 +34,12 @@ solver failure: it returns an :class:`~ocbf_gym.mpc.solution.MPCSolution` with
    (:data:`~ocbf_gym.mpc.solvers.EXPECT_INFEASIBLE`);
    before the rescues, where every answer so far was infeasible (or none was tried), a row
    over its variables' box (:mod:`~ocbf_gym.mpc.vertex_bound`: the first stage's CBF rows,
-   quadratics in u_0) or else one LP over the affine rows and the bounds
-   (:mod:`~ocbf_gym.mpc.infeasibility`) may prove that no point can pass the check: the solve
-   then fails at once (status :data:`~ocbf_gym.mpc.vertex_bound.STATUS`, backend
-   :data:`VERTEX_CERTIFICATE`, or :data:`~ocbf_gym.mpc.infeasibility.STATUS`, backend
-   :data:`CERTIFICATE`; the guess as its point), without the rescues, IPOPT or the backoff,
+   quadratics in u_0, and affine rows such as its dynamics gap) or else one LP over the
+   affine rows and the bounds (:mod:`~ocbf_gym.mpc.infeasibility`) may prove that no point
+   can pass the check: the solve then fails at once (status
+   :data:`~ocbf_gym.mpc.vertex_bound.STATUS`, backend :data:`VERTEX_CERTIFICATE`, or
+   :data:`~ocbf_gym.mpc.infeasibility.STATUS`, backend :data:`CERTIFICATE`; the guess as its
+   point), without the rescues, IPOPT or the backoff,
    whose answers could not succeed (``MPCSettings.prove_infeasible``);
 5. with ``cold_retry``, a failed warm-started solve is repeated from the cold guess.
 

@@ -21,10 +21,13 @@ t* is at most the violation of any one point, so the LP runs only where the poin
 whose rows a point holds (the unicycle at rest satisfies its dynamics and its box) the proof
 costs one compiled evaluation per point instead of the LP.
 
-Where it matters: a safety filter whose state stands at the box's wall moving outwards (a
-learning agent pushes it there), where no input keeps x_1 inside the box.  The certificate
-runs only when every answer of the chain so far was infeasible, so a feasible step never pays
-for it; a solved LP is needed (otherwise: no certificate, the chain goes on as before).
+Where it matters: a step whose infeasibility takes several affine rows together (a state
+that no input sequence of the horizon keeps inside the box, though each stage's row alone
+could be met); where one row alone shows it (the state at the box's wall moving outwards,
+the first stage's gap row), the bound of :mod:`~ocbf_gym.mpc.vertex_bound`, tried first,
+proves it without the LP.  The certificate runs only when every answer of the chain so far
+was infeasible, so a feasible step never pays for it; a solved LP is needed (otherwise: no
+certificate, the chain goes on as before).
 
 The LP is solved by HiGHS (dual simplex without presolve, deterministic), interpreted (it
 runs rarely), called with its data through bound buffers; a solve that is not optimal raises

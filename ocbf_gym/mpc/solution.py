@@ -35,9 +35,11 @@ class MPCSolution:
         extra: variables of the MPC's extra stage terms by term name, each (N, n_var).
         fallback_backend: the backend that answered instead of the requested fast one (a
             rescue, ``"sqp-daqp"`` or ``"sqp-proxqp"``, or the reference ``"ipopt"``; or
-            ``"affine-lp"`` where no solver ran because the affine rows proved the step
-            infeasible, :mod:`~ocbf_gym.mpc.infeasibility`) when its answer was rejected
-            (solver failure or failed check) or skipped (backoff); None otherwise.
+            ``"vertex-bound"`` or ``"affine-lp"`` where no solver ran because a row over its
+            box or the affine rows proved the step infeasible,
+            :mod:`~ocbf_gym.mpc.vertex_bound`, :mod:`~ocbf_gym.mpc.infeasibility`) when its
+            answer was rejected (solver failure or failed check) or skipped (backoff); None
+            otherwise.
         primary_status: status of the rejected fast solve when ``fallback_backend`` is set.
         kkt_error: relative first-order optimality error of the fast backend's point
             (stationarity of the Lagrangian and complementarity), NaN when not computed.

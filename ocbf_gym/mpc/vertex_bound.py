@@ -1,4 +1,4 @@
-"""``VertexCertificate``: a proof, from rows of a few boxed variables, that no answer can pass.
+"""``VertexCertificate``: a proof, from one row over its variables' box, that no answer can pass.
 
 A row of g whose variables all have finite bounds, few of them, built from them by sums,
 products, quotients and squares only (:func:`polynomial_in`), and whose Hessian in them does
@@ -10,25 +10,29 @@ parameters) has a range over their box that its values at the box's corners boun
 
 with R the box's half-diagonal (g + mu/2 |z - c|^2 is convex for mu = max(0, -lambda_min), so
 its maximum is at a corner, where |z - c|^2 = R^2; a convex row's bound is its exact maximum)
-and the eigenvalues bounded by Gershgorin's discs (each bound then moved out by
-:data:`ROUNDING` times the row's largest corner value).  The box is widened by ``check_tol`` +
-:data:`~ocbf_gym.mpc.infeasibility.MARGIN` in the check's measure (a point may violate a
-bound by ``check_tol`` relative to max(1, |bound|) and pass, :mod:`~ocbf_gym.mpc.check`).  If
-a row's lower bound exceeds that supremum (or its upper bound that infimum) by more than the
-same amount, in the same measure, every point of the widened box violates the row by more
-than ``check_tol``, and every point outside it violates a bound: no answer can pass, whichever
-solver found it.
+and the eigenvalues bounded by Gershgorin's discs.  A row affine in its variables (its
+Jacobian independent of w), of any number of them, has the exact range
+``g(c) -+ sum_j |a_j| r_j`` (c the box's centre, r_j its half-widths, a_j the coefficients).
+Each bound is then moved out by :data:`ROUNDING` times the row's largest value at a corner.
+The box is widened by ``check_tol`` + :data:`~ocbf_gym.mpc.infeasibility.MARGIN` in the
+check's measure (a point may violate a bound by ``check_tol`` relative to max(1, |bound|) and
+pass, :mod:`~ocbf_gym.mpc.check`).  If a row's lower bound exceeds that supremum (or its upper
+bound that infimum) by more than the same amount, in the same measure, every point of the
+widened box violates the row by more than ``check_tol``, and every point outside it violates
+a bound: no answer can pass, whichever solver found it.
 
 Which rows: the first stage's CBF rows, written on (x_0, u_0) through the dynamics
 (:mod:`~ocbf_gym.mpc.transcription`) with x_0 a parameter, depend on u_0 (and the form's
 variable) alone; with dynamics affine in the input (the double integrator, the unicycle's
 Euler step) and a quadratic barrier (a circle's squared distance) they are quadratics in
-u_0.  A step whose next state cannot keep the barrier's condition for any input in the box
-is proved in one evaluation of a compiled function of the parameters (the corners' values
-are expressions in p), where IPOPT takes milliseconds to declare it infeasible.  The affine
-rows are :class:`~ocbf_gym.mpc.infeasibility.AffineCertificate`'s (its LP is exact for them);
-rows of more than :data:`MAX_VARIABLES` variables (2^n corners) or of unbounded variables are
-left out.
+u_0.  The first stage's dynamics gap of linear dynamics, ``x_1 - A x_0 - B u_0``, is affine:
+its range over the boxes of x_1 and u_0 misses zero where the state stands at the box's wall
+moving outwards faster than the input can brake (a learning agent pushes it there).  Such a
+step is proved in one evaluation of a compiled function of the parameters (the corners'
+values are expressions in p), where IPOPT takes milliseconds to declare it infeasible and the
+LP of :class:`~ocbf_gym.mpc.infeasibility.AffineCertificate`, which combines the affine rows
+(tried after this bound), a millisecond.  Rows of more than :data:`MAX_VARIABLES` variables
+that are not affine (2^n corners) or of unbounded variables are left out.
 """
 
 from __future__ import annotations
@@ -45,7 +49,8 @@ from .transcription import Transcription
 
 __all__ = ["MAX_VARIABLES", "ROUNDING", "STATUS", "VertexCertificate", "polynomial_in"]
 
-#: The most variables a row may have (its box has 2^n corners, each one expression).
+#: The most variables a row that is not affine may have (its box has 2^n corners, each one
+#: expression).
 MAX_VARIABLES = 4
 
 #: The rounding allowance of a row's bound, relative to its largest value at a corner (about
@@ -98,6 +103,18 @@ def _row_terms(gi: ca.SX, z: ca.SX, lo: list, hi: list, width: int) -> list:
     return pad(corners, width) + pad(low, MAX_VARIABLES) + pad(high, MAX_VARIABLES) + [radius2]
 
 
+def _affine_terms(gi: ca.SX, z: ca.SX, lo: list, hi: list, width: int) -> list:
+    """:func:`_row_terms` of a row affine in ``z`` (any number of variables): its exact range
+    over the box, the value at the centre plus and minus sum_j |a_j| r_j (a_j its coefficients,
+    r_j the box's half-widths), as two "corners"; no curvature."""
+    a = ca.jacobian(gi, z)
+    centre = [(u + v) / 2 for u, v in zip(lo, hi, strict=True)]
+    mid = ca.substitute(gi, z, ca.vertcat(*centre))
+    spread = sum((ca.fabs(a[j]) * (hi[j] - lo[j]) / 2 for j in range(z.shape[0])), ca.SX(0))
+    zero = [ca.SX(0)] * MAX_VARIABLES
+    return [mid + spread, mid - spread] * (width // 2) + zero + zero + [ca.SX(0)]
+
+
 class VertexCertificate:
     """The bound of the module docstring for every eligible row of the problem ``tr``.
 
@@ -116,25 +133,29 @@ class VertexCertificate:
         jac = ca.jacobian(g, w)
         sparsity = jac.sparsity()
         lbw, ubw = np.asarray(tr.lbw, float), np.asarray(tr.ubw, float)
-        eligible = []
+        eligible = []  # (row, its variables, affine)
         for i in range(tr.n_g):
-            if not ca.depends_on(jac[i, :], w):
-                continue  # affine: the LP's
             support = [j for j in range(tr.n_w) if sparsity.has_nz(i, j)]
             boxed = all(np.isfinite(lbw[j]) and np.isfinite(ubw[j]) for j in support)
-            if not support or len(support) > MAX_VARIABLES or not boxed:
+            if not support or not boxed:
+                continue
+            if not ca.depends_on(jac[i, :], w):
+                eligible.append((i, support, True))  # affine: its exact range, any size
                 continue
             z = w[support]
-            if ca.depends_on(ca.hessian(g[i], z)[0], w) or not polynomial_in(g[i], z, p):
-                continue  # not a quadratic in its variables
-            eligible.append((i, support))
-        self.rows = [i for i, _ in eligible]
-        self._width = 2 ** max((len(s) for _, s in eligible), default=0)
+            if len(support) > MAX_VARIABLES or ca.depends_on(ca.hessian(g[i], z)[0], w):
+                continue
+            if polynomial_in(g[i], z, p):  # else not a quadratic in its variables
+                eligible.append((i, support, False))
+        self.rows = [i for i, _, _ in eligible]
+        quadratic = [len(s) for _, s, affine in eligible if not affine]
+        self._width = max([2] + [2**n for n in quadratic]) if eligible else 0
         terms = []
-        for i, support in eligible:
+        for i, support, affine in eligible:
             lo = [lbw[j] - tol * max(1.0, abs(lbw[j])) for j in support]
             hi = [ubw[j] + tol * max(1.0, abs(ubw[j])) for j in support]
-            terms.append(ca.horzcat(*_row_terms(g[i], w[support], lo, hi, self._width)))
+            make = _affine_terms if affine else _row_terms
+            terms.append(ca.horzcat(*make(g[i], w[support], lo, hi, self._width)))
         cols = self._width + 2 * MAX_VARIABLES + 1
         out = ca.vertcat(*terms) if terms else ca.SX(0, cols)
         # each row's expression holds only its own variables, each replaced by a corner
