@@ -20,8 +20,9 @@ Three comparisons, each measured side by side in one process, the set-ups interl
    with 8 envs through ``VecSafetyFilter`` (GOCBF N = 8) against 8 unfiltered envs, and with
    one env through ``SafetyFilter`` (DCBF N = 1 certified and plain, the paper's CBF-QP; GOCBF
    N = 8 certified, also with the ``"sqp-convex-fatrop-c"`` backend, and plain) against one
-   unfiltered env; three runs per set-up by default (one run's wall time,
-   the unfiltered one's too, varied by up to a third from run to run).
+   unfiltered env; three runs per set-up by default, the set-ups interleaved, each set-up's
+   median compared (one run's wall time, the unfiltered one's too, varied by up to a third
+   from run to run; the table gives the fastest and the slowest).
 
 Usage:  python benchmarks/vector_filter.py [--rounds 3] [--swarm-seeds 3] [--ppo-repeats 3]
 """
@@ -239,7 +240,7 @@ def training(repeats: int, total: int) -> dict[str, float]:
         "8 envs, VecSafetyFilter GOCBF N=8",
         "8 envs, VecSafetyFilter GOCBF N=8, plain",
     ]
-    wall = dict.fromkeys(names, 0.0)
+    wall: dict[str, list[float]] = {name: [] for name in names}
     for _ in range(repeats):
         for name in names:
             env = venv(name)  # built (and compiled) outside the timing
@@ -247,9 +248,9 @@ def training(repeats: int, total: int) -> dict[str, float]:
             model = PPO("MlpPolicy", env, n_steps=n_steps, seed=0, device="cpu")
             t0 = time.perf_counter()
             model.learn(total)
-            wall[name] += time.perf_counter() - t0
+            wall[name].append(time.perf_counter() - t0)
             env.close()
-    return {name: t / repeats for name, t in wall.items()}
+    return wall
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -322,13 +323,16 @@ def main(argv: list[str] | None = None) -> int:
         res = training(args.ppo_repeats, args.ppo_steps)
         rep.add(f"## PPO, {args.ppo_steps} steps ({args.ppo_repeats} run(s) per set-up)")
         rep.table(
-            ["set-up", "wall time [s]"],
-            [[k, f"{v:.2f}"] for k, v in res.items()],
+            ["set-up", "wall time, median [s]", "fastest run [s]", "slowest run [s]"],
+            [[k, f"{np.median(v):.2f}", f"{min(v):.2f}", f"{max(v):.2f}"] for k, v in res.items()],
             note="The filters are certified (the default on this task) unless marked plain; "
             "the targets are on the default filter, but the CBF-QP's on the paper's CBF-QP "
             "(plain: the certified DCBF N=1 filter also keeps a braking path inside the box, "
-            "an NLP), as in peers.md and filter_overhead.md.",
+            "an NLP), as in peers.md and filter_overhead.md.  The targets compare medians; "
+            "where the runs of a set-up spread wider than the target's margin (a shared "
+            "machine), its verdict is within the noise.",
         )
+        res = {k: float(np.median(v)) for k, v in res.items()}
         for what, num, den, goal in (
             ("PPO 8 envs, VecSafetyFilter GOCBF N=8 / unfiltered",
              "8 envs, VecSafetyFilter GOCBF N=8", "8 envs, unfiltered", 1.3),
