@@ -70,6 +70,14 @@ def test_the_bound_of_the_obstacle_row_is_its_maximum_at_a_corner(spec):
     assert MARGIN > 0
 
 
+def _assert_ipopt_fails(mpc, p, w0):
+    """``mpc``'s IPOPT, from ``w0`` and from rest, returns no point that passes its check."""
+    for guess in (w0, mpc._cold_guess(p)):
+        w, _, status, ok, _, _ = mpc._reference.solve(p, guess)
+        mpc._check.eval(w, p, None, None)
+        assert not (ok and float(mpc._check.viol[0]) <= mpc.settings.check_tol), status
+
+
 def _problem(expr, w, p, lbw, ubw, lbg, ubg):
     """A transcription-shaped stand-in: the certificate reads only these fields."""
     return SimpleNamespace(
@@ -240,12 +248,8 @@ def test_every_proved_swarm_step_is_one_ipopt_fails():
         space = penv.action_space
         penv.step({a: rng.uniform(space(a).low, space(a).high) for a in penv.agents})
     assert proved  # the episode reaches such steps: the test compares
-    ref = ipopt._reference
     for p, w0 in proved[:10]:
-        for guess in (w0, ipopt._cold_guess(p)):
-            w, _, status, ok, _, _ = ref.solve(p, guess)
-            ipopt._check.eval(w, p, None, None)
-            assert not (ok and float(ipopt._check.viol[0]) <= ipopt.settings.check_tol), status
+        _assert_ipopt_fails(ipopt, p, w0)
 
 
 def test_a_step_out_of_the_box_is_proved_by_its_gap_row_without_the_lp(spec, monkeypatch):
@@ -268,7 +272,4 @@ def test_a_step_out_of_the_box_is_proved_by_its_gap_row_without_the_lp(spec, mon
     assert not sol.success and sol.status == STATUS and sol.backend == VERTEX_CERTIFICATE
     mpc = ctrl.mpc
     request = _request(spec, mpc, obs[:4])
-    for guess in (request.w0, mpc._cold_guess(request.p)):
-        w, _, status, ok, _, _ = mpc._reference.solve(request.p, guess)
-        mpc._check.eval(w, request.p, None, None)
-        assert not (ok and float(mpc._check.viol[0]) <= mpc.settings.check_tol), status
+    _assert_ipopt_fails(mpc, request.p, request.w0)
