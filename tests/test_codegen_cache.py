@@ -142,6 +142,29 @@ def test_answers_do_not_depend_on_what_the_cache_held(tmp_path, monkeypatch):
     np.testing.assert_array_equal(cold, warm)
 
 
+def test_the_optimisation_level_names_the_library_not_the_answers(tmp_path, monkeypatch):
+    """``$OCBF_GYM_OPT`` compiles another library (the test suite runs ``-Og``, which compiles
+    faster; users get ``-O2``) with the same answers: the level must not change what a solver
+    returns, or the tests would not vouch for the default build.  (On x86-64, whose baseline
+    has no fused multiply-add, the bits agree; a target with one may contract ``a * b + c``
+    differently at each level, a rounding-level difference.)"""
+    monkeypatch.setenv("OCBF_GYM_CACHE", str(tmp_path))
+    runs, libs = {}, {}
+    for level in ("-O2", "-Og"):
+        monkeypatch.setenv("OCBF_GYM_OPT", level)
+        runs[level] = _closed_loop()
+        libs[level] = {p.name for p in (tmp_path / "codegen").glob("*.so")} - set().union(
+            *libs.values()
+        )
+    assert libs["-O2"] and libs["-Og"]  # each level compiled libraries of its own
+    np.testing.assert_allclose(runs["-Og"], runs["-O2"], rtol=0, atol=1e-12)
+    monkeypatch.setenv("OCBF_GYM_OPT", "-O9")
+    with pytest.raises(ValueError, match=r"OCBF_GYM_OPT must be one of .*-O2.*'-O9'"):
+        codegen.opt_level()
+    monkeypatch.setenv("OCBF_GYM_OPT", "")
+    assert codegen.opt_level() == codegen.OPT_LEVEL == "-O2"
+
+
 def test_a_companion_that_disagrees_with_its_original_is_refused(tmp_path, monkeypatch):
     monkeypatch.setenv("OCBF_GYM_CACHE", str(tmp_path))
     x = ca.SX.sym("x")

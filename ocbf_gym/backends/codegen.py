@@ -30,7 +30,15 @@ import numpy as np
 
 from . import cache
 
-__all__ = ["CFLAGS", "GeneratedSource", "compile_source", "generate_source", "load_generated"]
+__all__ = [
+    "CFLAGS",
+    "OPT_LEVEL",
+    "GeneratedSource",
+    "compile_source",
+    "generate_source",
+    "load_generated",
+    "opt_level",
+]
 
 log = logging.getLogger("ocbf_gym")
 
@@ -38,8 +46,13 @@ log = logging.getLogger("ocbf_gym")
 #: loaded library checks one out of a static pool (CasADi's default pool has one slot, and a
 #: second MPC of the same problem would crash).
 MAX_NUM_THREADS = 512
-#: Compiler flags (part of the library's name: other flags, another library).
-CFLAGS = ("-O2", "-fPIC", "-shared", f"-DCASADI_MAX_NUM_THREADS={MAX_NUM_THREADS}")
+#: Compiler flags besides the optimisation level (part of the library's name, as the level is:
+#: other flags, another library).
+CFLAGS = ("-fPIC", "-shared", f"-DCASADI_MAX_NUM_THREADS={MAX_NUM_THREADS}")
+#: Default optimisation level of the generated code (``$OCBF_GYM_OPT`` overrides).
+OPT_LEVEL = "-O2"
+#: The levels ``$OCBF_GYM_OPT`` may name.
+OPT_LEVELS = ("-O0", "-O1", "-O2", "-O3", "-Os", "-Og")
 #: Most MPCs of one process that share one loaded library (each takes <= 3 slots); the next
 #: one loads a private copy of the library, with a pool of its own.
 MAX_SHARERS = MAX_NUM_THREADS // 4
@@ -59,6 +72,7 @@ class GeneratedSource:
     lib: Path
     cc: str
     flags: tuple[str, ...] = ()
+    opt: str = OPT_LEVEL
 
 
 def find_compiler() -> str | None:
@@ -68,6 +82,24 @@ def find_compiler() -> str | None:
         if cand and shutil.which(cand):
             return cand
     return None
+
+
+def opt_level() -> str:
+    """The optimisation level generated code is compiled at: ``$OCBF_GYM_OPT`` if set, else
+    :data:`OPT_LEVEL`.
+
+    ``-Og`` compiles a generated SQP about 2.5x faster than ``-O2`` (the test suite's choice:
+    it checks answers, which do not depend on the level, not speed); ``-O2`` runs it faster.
+
+    Raises:
+        ValueError: for a value not in :data:`OPT_LEVELS`.
+    """
+    raw = os.environ.get("OCBF_GYM_OPT", "").strip()
+    if not raw:
+        return OPT_LEVEL
+    if raw not in OPT_LEVELS:
+        raise ValueError(f"OCBF_GYM_OPT must be one of {', '.join(OPT_LEVELS)}, got {raw!r}")
+    return raw
 
 
 def generate_source(
@@ -95,9 +127,9 @@ def generate_source(
         text = (Path(tmp) / f"{name}.c").read_bytes()
     if transform is not None:
         text = transform(text.decode()).encode()
-    flags = tuple(flags)
-    digest = hashlib.sha256(text + " ".join((cc, *CFLAGS, *flags)).encode()).hexdigest()[:24]
-    return GeneratedSource(name, text, cache.cache_dir() / f"{name}_{digest}.so", cc, flags)
+    flags, opt = tuple(flags), opt_level()
+    digest = hashlib.sha256(text + " ".join((cc, opt, *CFLAGS, *flags)).encode()).hexdigest()[:24]
+    return GeneratedSource(name, text, cache.cache_dir() / f"{name}_{digest}.so", cc, flags, opt)
 
 
 def compile_source(src: GeneratedSource) -> str | None:
@@ -121,7 +153,7 @@ def compile_source(src: GeneratedSource) -> str | None:
             c_file.write_bytes(src.text)
             try:
                 subprocess.run(
-                    [src.cc, *CFLAGS, str(c_file), "-o", str(part), *src.flags, "-lm"],
+                    [src.cc, src.opt, *CFLAGS, str(c_file), "-o", str(part), *src.flags, "-lm"],
                     check=True,
                     capture_output=True,
                     timeout=1200,
