@@ -88,7 +88,7 @@ def opt_level() -> str:
     """The optimisation level generated code is compiled at: ``$OCBF_GYM_OPT`` if set, else
     :data:`OPT_LEVEL`.
 
-    ``-Og`` compiles a generated SQP about 2.5x faster than ``-O2`` (the test suite's choice:
+    ``-Og`` compiles a generated SQP about twice as fast as ``-O2`` (the test suite's choice:
     it checks answers, which do not depend on the level, not speed); ``-O2`` runs it faster.
 
     Raises:
