@@ -458,6 +458,11 @@ def _compiled(solver, changes):
     return ca.external(solver.name(), str(src.lib)), src.text.decode()
 
 
+def _x(result: dict) -> np.ndarray:
+    """A solver call's ``x`` (a CasADi DM) as a flat array."""
+    return np.asarray(result["x"], dtype=float).ravel()
+
+
 def test_first_hessian_change_leaves_out_the_inequality_multipliers():
     """The changed first SQP step uses the equality rows' multipliers only (sqp_source)."""
     import casadi as ca
@@ -474,15 +479,13 @@ def test_first_hessian_change_leaves_out_the_inequality_multipliers():
     )  # fmt: skip
     _, explicit = _tiny_sqp(max_iter=1, hess_lag=hess)
     _, exact = _tiny_sqp(max_iter=1)
-    step = np.ravel(patched(**_TINY_ARGS)["x"])
-    np.testing.assert_allclose(step, np.ravel(explicit(**_TINY_ARGS)["x"]), atol=1e-12)
-    assert np.max(np.abs(step - np.ravel(exact(**_TINY_ARGS)["x"]))) > 1e-3
+    step = _x(patched(**_TINY_ARGS))
+    np.testing.assert_allclose(step, _x(explicit(**_TINY_ARGS)), atol=1e-12)
+    assert np.max(np.abs(step - _x(exact(**_TINY_ARGS)))) > 1e-3
     # and the full solve still reaches CasADi's answer
     _, full = _tiny_sqp(max_iter=20)
     patched_full, _ = _compiled(full, ("first_hessian", "qp_warm_start_last"))
-    np.testing.assert_allclose(
-        np.ravel(patched_full(**_TINY_ARGS)["x"]), np.ravel(full(**_TINY_ARGS)["x"]), atol=1e-8
-    )
+    np.testing.assert_allclose(_x(patched_full(**_TINY_ARGS)), _x(full(**_TINY_ARGS)), atol=1e-8)
 
 
 def test_zero_step_change_keeps_the_multipliers_of_a_step_that_does_not_move():
@@ -533,15 +536,15 @@ def test_qp_failure_stop_ends_the_sqp_after_a_run_of_failed_qps():
     unchanged, _ = _compiled(capped, ())
     run = sqp_source.QP_FAILURES_TO_STOP
     assert f"stop after {run} QPs in a row failed" in text
-    x_stopped = np.ravel(stopped(**args)["x"])
-    x_full = np.ravel(unchanged(**args)["x"])
-    np.testing.assert_allclose(x_full, np.ravel(capped(**args)["x"]), atol=1e-12)
+    x_stopped = _x(stopped(**args))
+    x_full = _x(unchanged(**args))
+    np.testing.assert_allclose(x_full, _x(capped(**args)), atol=1e-12)
     assert capped.stats()["return_status"] == "Maximum_Iterations_Exceeded"
     assert np.max(np.abs(x_stopped - x_full)) > 1e-4
     earlier = []
     for k in range(run, 20):  # a run of `run` failures needs at least `run` QPs
         _, shorter = _tiny_sqp(max_iter=k, qpsol_options=one_iteration)
-        if np.max(np.abs(np.ravel(shorter(**args)["x"]) - x_stopped)) <= 1e-12:
+        if np.max(np.abs(_x(shorter(**args)) - x_stopped)) <= 1e-12:
             earlier.append(k)
     assert earlier, "the stopped point is none of CasADi's SQP's iterates"
 
