@@ -264,7 +264,7 @@ def test_the_compiled_opened_stage_is_the_numpy_backup_step_and_guess(env_id, fo
     for mode in modes:
         mpc = MPC.filter(spec, form, horizon, terminal=mode)
         warm, tr = mpc._warm, mpc.transcription
-        assert warm.opens_compiled(mode.backup)
+        assert warm.opens_compiled(tr.terminal.backup)  # the (tightened) set's own backup
         assert not warm.opens_compiled(np.zeros_like)  # another policy: the numpy path
         lo, hi = tr.lbw[tr.idx_x[0]], tr.ubw[tr.idx_x[0]]
         for i in range(100):
@@ -276,3 +276,82 @@ def test_the_compiled_opened_stage_is_the_numpy_backup_step_and_guess(env_id, fo
             x1 = warm.step(x, u)
             parts = [u, x1] + ([warm.terminal_guess(x1, p)] if tr.nt else [])
             np.testing.assert_allclose(got, np.concatenate(parts), rtol=1e-12, atol=1e-12)
+
+
+# ------------------------------------------------------------------ the viability margin
+def test_the_tightened_set_is_invariant_in_the_tightened_box():
+    """BrakingSegment.tightened(m): its members' braking paths stay in the box shrunk by m
+    (a margin of 1 m, large enough that an untightened set fails the test)."""
+    env = gym.make(DI).unwrapped
+    spec = env.control_spec()
+    sys = spec.system
+    margin = np.full(sys.n_x, 1.0)
+    tight = spec.certificate.tightened(sys, margin)
+    assert tight.backup is not None and tight.position_bound == spec.certificate.position_bound - 1
+    rng = np.random.default_rng(0)
+    members = 0
+    for _ in range(3000):
+        x = np.concatenate([rng.uniform(-5, 5, 2), rng.uniform(-3, 3, 2)])
+        if tight.contains(sys, spec.barrier, x, env.obstacles, forms.GOCBF()) < 0:
+            continue
+        members += 1
+        for _ in range(60):  # along the whole braking path
+            assert np.all(np.abs(x[:2]) <= sys.x_ub[:2] - margin[:2] + 1e-9), x
+            x = sys.step(x, tight.backup(x))
+    assert members > 150
+
+
+def test_the_viability_margin_tightens_the_stage_bounds_linearly():
+    """Stage k of a certified MPC: the state bounds move in by k / N of the margin (a fraction
+    of each state's range), the terminal set by all of it; 0 leaves both as they were."""
+    from ocbf_gym.mpc import MPC, MPCSettings
+
+    spec = gym.make(DI).unwrapped.control_spec()
+    sys, N, rho = spec.system, 8, 1e-5
+    cert = MPC.filter(spec, "gocbf", N, terminal=spec.certificate)
+    assert cert.settings.viability_margin == rho
+    tr, span = cert.transcription, sys.x_ub - sys.x_lb
+    for k in range(N):
+        idx = tr.idx_x[k]
+        np.testing.assert_allclose(tr.lbw[idx], sys.x_lb + rho * span * (k + 1) / N, rtol=0)
+        np.testing.assert_allclose(tr.ubw[idx], sys.x_ub - rho * span * (k + 1) / N, rtol=0)
+    b = spec.certificate.position_bound
+    assert tr.terminal.position_bound == pytest.approx(b - rho * span[0], abs=1e-15)
+    assert cert.terminal is spec.certificate  # the MPC keeps the task's own ingredient
+    plain = MPC.filter(
+        spec, "gocbf", N, terminal=spec.certificate, settings=MPCSettings(viability_margin=0)
+    )
+    ptr = plain.transcription
+    assert np.array_equal(ptr.lbw[ptr.idx_x], np.tile(sys.x_lb, (N, 1)))
+    assert ptr.terminal.position_bound == b
+    uncertified = MPC.filter(spec, "gocbf", N)  # no terminal set: the paper's bounds
+    assert np.array_equal(uncertified.transcription.ubw[uncertified.transcription.idx_x],
+                          np.tile(sys.x_ub, (N, 1)))  # fmt: skip
+    for bad in (-1e-3, 0.5, float("nan"), True, "1e-5"):
+        with pytest.raises(ValueError, match="viability_margin"):
+            MPCSettings(viability_margin=bad)
+
+
+def test_braking_along_the_edge_of_the_viable_set_needs_no_rescue():
+    """Proposals into the box's corner: the filter brakes along the edge of the viable set.
+    Untightened, the problem after each such step has a single feasible braking sequence
+    (non-unique multipliers), which FATROP cannot finish and the rescues must; with the
+    margin every step is the fast backend's (or its crossover's), certified."""
+    from ocbf_gym.mpc import MPCSettings
+
+    rescued = {}
+    for margin in (1e-5, 0.0):
+        settings = MPCSettings(viability_margin=margin)
+        env = SafetyFilter(gym.make(DI, max_episode_steps=200), "gocbf", 8, settings=settings)
+        env.reset(seed=0)
+        mpc = env.controller.mpc
+        fast = {mpc.backend, mpc.fast_solver.name if mpc.fast_solver else None}
+        fast |= {"sqp-qrqp-convex-c"}  # fatrop-c's crossover with linear dynamics
+        rescued[margin] = 0
+        for _ in range(120):
+            _, _, terminated, truncated, info = env.step(np.array([1.0, 0.3]))
+            assert info["safety"]["certified"] and not _unsafe(info)
+            rescued[margin] += env.controller.last_result.solution.backend not in fast
+            assert not (terminated or truncated)
+    assert rescued[1e-5] == 0
+    assert rescued[0.0] > 0, "the untightened problem no longer needs the rescues"

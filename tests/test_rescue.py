@@ -102,13 +102,15 @@ def test_every_fast_backend_names_the_rescues():
 
 
 def _filtered_loop(rescue: bool, episodes=range(8)):
-    """Certified DI filter, GOCBF N = 8, uniform random proposals: (applied actions, backend of
-    every step's solution, the rescued solutions, the MPCs)."""
+    """Certified DI filter, GOCBF N = 8, uniform random proposals, without the viability
+    margin (whose interior keeps these steps from being degenerate; the rescues are for the
+    problems that are): (applied actions, backend of every step's solution, the rescued
+    solutions, the MPCs)."""
     env = SafetyFilter(
         gym.make(DI, start=(-3.5, -3.5, 0.0, 0.0), start_noise=0.5, max_episode_steps=50),
         form=forms.GOCBF(s0=1.0, weight=1e2),
         horizon=8,
-        settings=MPCSettings(rescue=rescue),
+        settings=MPCSettings(rescue=rescue, viability_margin=0.0),
     )
     applied, used, rescued = [], [], []
     for ep in episodes:

@@ -107,6 +107,13 @@ class TerminalIngredient(ABC):
         default) where only the numpy one exists."""
         return None
 
+    def tightened(self, system: System, margin: np.ndarray) -> TerminalIngredient | None:
+        """The ingredient whose set is invariant under :attr:`backup` with the state bounds
+        tightened by ``margin`` (n_x,) on both sides (and safe as this one is), the same
+        backup; None (the default) where it cannot say, and a certified MPC then keeps the
+        untightened bounds (``MPCSettings.viability_margin``)."""
+        return None
+
     def contains(self, system: System, barrier: Barrier, x, params, form=None, horizon=1) -> float:
         """The margin of ``x`` in the terminal set, numerically (>= 0: inside).
 

@@ -33,6 +33,7 @@ segment of a convex quadratic along a line; ``tests/test_certificates.py`` sampl
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -85,6 +86,13 @@ class BrakingSegment(TerminalIngredient):
 
     def n_var(self, n_barriers: int) -> int:
         return n_barriers
+
+    def tightened(self, system, margin) -> BrakingSegment:
+        """The same set in the box shrunk by the larger of the positions' margins: the
+        invariance argument holds for any box, and the velocities only shrink under the
+        backup, so their tightened bounds hold along it too."""
+        m = max(float(margin[i]) for i in self.position_indices)
+        return dataclasses.replace(self, position_bound=float(self.position_bound) - m)
 
     def rows(self, system, barrier, x_N, params, variables=None, form=None, horizon=1):
         g = terminal_decay(form, horizon)

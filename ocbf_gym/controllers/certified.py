@@ -106,7 +106,9 @@ class CertifiedSolver:
         self.mode = 0
 
     def _backup(self, mode: int):
-        return self.mpcs[mode].terminal.backup
+        # the backup of the set the mode's rows are built with (MPCSettings.viability_margin
+        # tightens the task's): the one whose shifted stage the warm start opens compiled
+        return self.mpcs[mode].transcription.terminal.backup
 
     def _guess(self, mode: int, x0, bp):
         mpc, plan = self.mpcs[mode], self.plan

@@ -111,7 +111,10 @@ class MPC:
             stage's block and are returned in ``MPCSolution.extra`` as (N, n_var) arrays.
         terminal: rows on the last predicted state that make the problem recursively
             feasible (:class:`~ocbf_gym.certificates.TerminalIngredient`, e.g. the task's
-            ``ControlSpec.certificate``), or None (the paper's problem).
+            ``ControlSpec.certificate``), or None (the paper's problem); with one, the state
+            bounds and the ingredient are tightened by ``settings.viability_margin``
+            (:meth:`~ocbf_gym.certificates.TerminalIngredient.tightened`; the tightened
+            ingredient is ``transcription.terminal``, this attribute the one given).
         settings: how it is solved (:class:`~ocbf_gym.mpc.MPCSettings`; None: the defaults).
         backend: shorthand for ``settings.backend`` (giving both, different, is an error).
 
@@ -192,10 +195,25 @@ class MPC:
         this problem (the default ``"auto"``, :mod:`ocbf_gym.backends.auto`)."""
         return self._backend_name
 
+    def _tightened_terminal(self) -> tuple[TerminalIngredient | None, np.ndarray | None]:
+        """The terminal ingredient the rows are built with and the state bounds' margin at
+        stage N (``MPCSettings.viability_margin`` of each finite range), or the given
+        ingredient and None: no ingredient, no margin, no finite state bound, or an
+        ingredient that cannot be tightened."""
+        rho, sys = self.settings.viability_margin, self.spec.system
+        if self.terminal is None or rho == 0:
+            return self.terminal, None
+        finite = np.isfinite(sys.x_lb) & np.isfinite(sys.x_ub)
+        margin = rho * np.where(finite, sys.x_ub - sys.x_lb, 0.0)
+        tight = self.terminal.tightened(sys, margin) if np.any(margin > 0) else None
+        return (self.terminal, None) if tight is None else (tight, margin)
+
     def _build(self) -> None:
+        terminal, margin = self._tightened_terminal()
         self._tr = Transcription(
-            self.spec, self.form, self.horizon, self.objective, self.stage_terms, self.terminal
-        )
+            self.spec, self.form, self.horizon, self.objective, self.stage_terms, terminal,
+            state_margin=margin,
+        )  # fmt: skip
         self._warm = WarmStart(self._tr)
         self.n_solves = 0
         self.n_backend_fallbacks = 0

@@ -75,6 +75,17 @@ class MPCSettings:
             start from a plan that became infeasible can leave IPOPT in its restoration phase).
         tail_weight: rho of a safety filter's cost ||u_0 - u_ref||^2 + rho sum_k>=1 ||u_k||^2
             (:class:`~ocbf_gym.objectives.FilterObjective`); unused by a tracking MPC.
+        viability_margin: of a certified MPC (one with a terminal ingredient that supports
+            it, :meth:`~ocbf_gym.certificates.TerminalIngredient.tightened`): the fraction of
+            each finitely bounded state's range by which its bounds are tightened at stage N,
+            growing linearly from stage 1 (k / N of it at stage k), with the terminal set
+            tightened to match.  The growth keeps the shifted plan strictly inside the next
+            step's bounds, so the problem after a step that ran along the edge of the viable
+            set (braking towards a wall at full deceleration) keeps an interior: without it
+            that problem's feasible set is a single braking sequence, whose non-unique
+            multipliers stall the interior-point solvers and send the step to the rescues.
+            The default 1e-5 tightens the double integrator's 10 m box by 0.1 mm at stage
+            N, a hundred times the check's tolerance; 0: the untightened certified problem.
         codegen_changes: changes applied to a generated SQP's source
             (:mod:`ocbf_gym.backends.sqp_source`).
     """
@@ -88,6 +99,7 @@ class MPCSettings:
     prove_infeasible: bool = True
     cold_retry: bool = False
     tail_weight: float = 1e-3
+    viability_margin: float = 1e-5
     codegen_changes: tuple[str, ...] = _sqp_source.DEFAULT_CHANGES
 
     def __post_init__(self) -> None:
@@ -113,6 +125,17 @@ class MPCSettings:
         ):
             raise ValueError(f"tail_weight must be a finite number >= 0, got {rho!r}")
         object.__setattr__(self, "tail_weight", float(rho))
+        margin = self.viability_margin
+        if (
+            isinstance(margin, (bool, np.bool_))
+            or not isinstance(margin, numbers.Real)
+            or not (math.isfinite(margin) and 0 <= margin < 0.5)
+        ):
+            raise ValueError(
+                f"viability_margin must be a number in [0, 0.5) (a fraction of each state's "
+                f"range), got {margin!r}"
+            )
+        object.__setattr__(self, "viability_margin", float(margin))
         changes = self.codegen_changes
         if isinstance(changes, str) or not all(
             c in _sqp_source.KNOWN_CHANGES for c in tuple(changes)

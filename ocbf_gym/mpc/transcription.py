@@ -74,6 +74,8 @@ class Transcription:
         terminal: rows on x_N (:class:`~ocbf_gym.certificates.TerminalIngredient`), or None;
             with one, h(x_{k+1}) >= 0 is added at every stage where the form has no row
             (GCBF) or a row that does not keep the sign of h (``CBFForm.keeps_sign``).
+        state_margin: (n_x,) the tightening of the state bounds at stage N (both sides),
+            k / N of it at stage k (``MPCSettings.viability_margin``); None: none.
 
     Attributes:
         nlp: ``{"x": w, "p": p, "f": J, "g": g}`` (CasADi SX).
@@ -99,8 +101,10 @@ class Transcription:
         objective: Objective,
         stage_terms: tuple[StageTerm, ...] = (),
         terminal: TerminalIngredient | None = None,
+        state_margin: np.ndarray | None = None,
     ) -> None:
         self.spec, self.form, self.horizon = spec, form, int(horizon)
+        self.state_margin = None if state_margin is None else np.asarray(state_margin, float)
         self.objective, self.stage_terms = objective, tuple(stage_terms)
         self.terminal = terminal
         sys, bar = spec.system, spec.barrier
@@ -136,8 +140,12 @@ class Transcription:
             for t in self.stage_terms:
                 lbw.append(np.full(t.n_var, t.var_bounds[0]))
                 ubw.append(np.full(t.n_var, t.var_bounds[1]))
-            lbw.append(sys.x_lb)
-            ubw.append(sys.x_ub)
+            if self.state_margin is None:
+                lbw.append(sys.x_lb)
+                ubw.append(sys.x_ub)
+            else:
+                lbw.append(sys.x_lb + self.state_margin * (k + 1) / N)
+                ubw.append(sys.x_ub - self.state_margin * (k + 1) / N)
             starts.append(offset)
             offset += nu + nv + ne + nx
             xk = xs[-1]
