@@ -31,7 +31,7 @@ wall, a unicycle against the arena's), the multipliers at the solution are not u
 grow without bound along the central path: interior-point methods (FATROP, IPOPT) stall there,
 IPOPT often until its iteration cap, and qrqp's active-set changes cycle.  (A certified MPC's
 viability margin keeps its own problems off that edge, ``MPCSettings.viability_margin``; the
-paper's filters and tasks without finite state bounds meet it.)  Two SQPs whose QP
+paper's uncertified filters still reach it.)  Two SQPs whose QP
 solvers cope are the rescues every fast backend runs, in turn, from the same guess and before
 IPOPT, when its answers are rejected (:mod:`ocbf_gym.mpc.core`): DAQP, a dual active-set
 method (cheap, and quick to give up on an infeasible QP), then ProxQP, a proximal
