@@ -8,7 +8,10 @@ same filter uncertified (the generated SQP), and the six-agent swarm (``unicycle
 300 steps, DCBF N = 8; FATROP).  The same seeds and proposals for both set-ups, interleaved
 episode by episode in one process.  Per env step: the mean and p95 wall time of ``step``, how
 many solves IPOPT answered and its total time, how many the rescues answered, and how many steps
-the filter could not apply an optimal answer (``info["safety"]["fallback"]`` set).
+the filter could not apply an optimal answer (``info["safety"]["fallback"]`` set).  The
+certified filter's viability margin (``MPCSettings.viability_margin``) keeps its problems off
+the edge of the viable set, so it leaves the rescues little to do; the uncertified filter and
+the swarm still ride their bounds.
 
 Usage::
 
