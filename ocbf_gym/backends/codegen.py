@@ -33,6 +33,7 @@ from . import cache
 __all__ = [
     "CFLAGS",
     "OPT_LEVEL",
+    "OPT_LEVELS",
     "GeneratedSource",
     "compile_source",
     "generate_source",
