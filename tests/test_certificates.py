@@ -346,7 +346,7 @@ def test_braking_along_the_edge_of_the_viable_set_needs_no_rescue():
         env.reset(seed=0)
         mpc = env.controller.mpc
         fast = {mpc.backend, mpc.fast_solver.name if mpc.fast_solver else None}
-        fast |= {"sqp-qrqp-convex-c"}  # fatrop-c's crossover with linear dynamics
+        fast |= {"sqp-qrqp-convex-c", "free-optimum"}  # the crossover; no solver ran
         rescued[margin] = 0
         for _ in range(120):
             _, _, terminated, truncated, info = env.step(np.array([1.0, 0.3]))

@@ -140,8 +140,9 @@ def test_built_fallbacks_are_not_built_at_a_step(spec, monkeypatch):
             mp.undo()
         return out
 
-    expected = steps(SafetyFilterController(spec, "dcbf", 1, certified=False))
-    ctrl = SafetyFilterController(spec, "dcbf", 1, certified=False)
+    solver = MPCSettings(free_optimum=False)  # the start's proposal is free: make it solve
+    expected = steps(SafetyFilterController(spec, "dcbf", 1, certified=False, settings=solver))
+    ctrl = SafetyFilterController(spec, "dcbf", 1, certified=False, settings=solver)
     assert ctrl.mpc.build_fallbacks() is ctrl.mpc
 
     def built_at_a_step(*args, **kwargs):
@@ -237,7 +238,10 @@ def test_a_proved_step_skips_the_retry_from_zero_multipliers(monkeypatch):
     fails without the fast solve's retry from zero multipliers (which could not pass
     either); unproved steps still get it."""
     env = gym.make(DI, start_noise=0.5)
-    ctrl = SafetyFilterController(env.unwrapped.control_spec(), "dcbf", 1, certified=False)
+    ctrl = SafetyFilterController(
+        env.unwrapped.control_spec(), "dcbf", 1, certified=False,
+        settings=MPCSettings(free_optimum=False),  # every step a solve: retries to count
+    )  # fmt: skip
     fast = ctrl.mpc._fast
     calls = []
     solve = fast.solve

@@ -82,6 +82,8 @@ def test_the_filter_through_the_kernel_is_the_ordinary_filter_bit_for_bit(form, 
     # random proposals drive the DI into steps its fast answer does not settle: the
     # kernel's rejected answers went down the same fallback chain
     assert mpc.n_backend_fallbacks == ref_mpc.n_backend_fallbacks > 0
+    # ... and both kinds of step ran: the kernel's free optimum and its solver
+    assert 0 < mpc.n_free == ref_mpc.n_free < len(fast)
 
 
 def test_the_policy_through_the_kernel_is_the_ordinary_solve_bit_for_bit():

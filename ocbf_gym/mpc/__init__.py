@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from ..backends import DEFAULT_BACKEND, REFERENCE_BACKEND, REGISTRY
 from .backoff import DUAL_RUNS
-from .core import CERTIFICATE, MAX_HORIZON, MPC, SKIPPED, VERTEX_CERTIFICATE
+from .core import CERTIFICATE, FREE_OPTIMUM, MAX_HORIZON, MPC, SKIPPED, VERTEX_CERTIFICATE
 from .settings import MPCSettings
 from .solution import MPCSolution
 
@@ -38,6 +38,7 @@ __all__ = [
     "CERTIFICATE",
     "DEFAULT_BACKEND",
     "DUAL_RUNS",
+    "FREE_OPTIMUM",
     "MAX_HORIZON",
     "MPC",
     "REFERENCE_BACKEND",

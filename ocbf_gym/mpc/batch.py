@@ -61,12 +61,15 @@ class SolveRequest:
         w0: the initial guess of the decision vector (n_w,).
         lam: the initial multipliers (lam_x (n_w,), lam_g (n_g,)), or None (zeros).
         warm: the guess came from a warm start (a failed solve may then be retried cold).
+        free: the solve's answer when it is its free optimum (no solver needs to run,
+            :mod:`~ocbf_gym.mpc.free_optimum`), else None.
     """
 
     p: np.ndarray
     w0: np.ndarray
     lam: tuple[np.ndarray, np.ndarray] | None
     warm: bool
+    free: Any = None
 
 
 @dataclass(frozen=True)
@@ -272,10 +275,25 @@ class BatchSolver:
     def attempts(self, requests: list[SolveRequest]) -> list[FastAttempt | None] | None:
         """The fast attempt of each request (in order), or None: solve each alone (an MPC
         without a compiled fast solver, or a one-thread batch whose return code was not 0);
-        threaded, None for each problem whose own return code was not 0."""
+        threaded, None for each problem whose own return code was not 0.  A request with a
+        free optimum (``SolveRequest.free``) is not solved: its attempt is None, and
+        :meth:`~ocbf_gym.mpc.MPC.finish` returns that optimum."""
         fast = self._fast
+        if fast is None:
+            return None
+        todo = [i for i, req in enumerate(requests) if req.free is None]
+        if len(todo) < len(requests):  # a free optimum needs no solver (its attempt: None)
+            if not todo:
+                return [None] * len(requests)
+            got = self.attempts([requests[i] for i in todo])
+            if got is None:
+                return None
+            out: list[FastAttempt | None] = [None] * len(requests)
+            for i, attempt in zip(todo, got, strict=True):
+                out[i] = attempt
+            return out
         k = len(requests)
-        if fast is None or k == 0:
+        if k == 0:
             return None
         threads = self._threads(k)
         if threads > 1:

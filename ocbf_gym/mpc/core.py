@@ -5,6 +5,11 @@ measured state, the reference and the barrier parameters.  ``MPC.solve`` never r
 solver failure: it returns an :class:`~ocbf_gym.mpc.solution.MPCSolution` with
 ``success=False``, the solver's status and the last iterate.
 
+**Before any solver**, where the problem's free optimum (the minimiser of a separable
+quadratic cost over the variable bounds alone, :mod:`~ocbf_gym.mpc.free_optimum`) satisfies
+every row and bound exactly, it is the solution (backend :data:`FREE_OPTIMUM`), whatever the
+backend (``MPCSettings.free_optimum``).
+
 **The fallback chain** of a fast backend, per solve:
 
 1. the fast solver from the warm start (the last plan shifted, with its shifted multipliers);
@@ -71,6 +76,8 @@ from ..spec import ControlSpec
 from .backoff import SKIPPED, Backoff
 from .batch import FastAttempt, SolveRequest
 from .check import CheckBuffer, accepts, check_function, is_feasible
+from .free_optimum import FREE_OPTIMUM, FreeOptimum
+from .free_optimum import STATUS as FREE_STATUS
 from .infeasibility import STATUS as INFEASIBLE_STATUS
 from .infeasibility import AffineCertificate
 from .kernel import StepKernel
@@ -82,7 +89,10 @@ from .vertex_bound import STATUS as VERTEX_STATUS
 from .vertex_bound import VertexCertificate
 from .warmstart import WarmStart
 
-__all__ = ["CERTIFICATE", "MAX_HORIZON", "MPC", "SKIPPED", "VERTEX_CERTIFICATE", "Backoff"]
+__all__ = [
+    "CERTIFICATE", "FREE_OPTIMUM", "MAX_HORIZON", "MPC", "SKIPPED", "VERTEX_CERTIFICATE",
+    "Backoff",
+]  # fmt: skip
 
 #: ``MPCSolution.backend`` of a solve the affine rows proved infeasible (no solver ran; the
 #: point is the chain's guess), :mod:`~ocbf_gym.mpc.infeasibility`.
@@ -130,6 +140,8 @@ class MPC:
         n_backend_skips: solves that skipped the fast backend after a recent rejection
             (backoff).
         n_rescues: solves the rescue answered.
+        n_free: solves answered by their free optimum (no solver ran,
+            :mod:`~ocbf_gym.mpc.free_optimum`).
         n_infeasible_proved: solves proved infeasible (:mod:`~ocbf_gym.mpc.vertex_bound`,
             :mod:`~ocbf_gym.mpc.infeasibility`; also counted in ``n_backend_fallbacks``).
         backend_impl: how the backend runs: ``"interpreted"``, ``"generated"`` (compiled C),
@@ -220,6 +232,7 @@ class MPC:
         self.n_backend_skips = 0
         self.n_rescues = 0
         self.n_infeasible_proved = 0
+        self.n_free = 0
         self.backoff = Backoff()  # of the loop that calls solve()
         tr = self._tr
         self._blocks = stage_blocks(tr)
@@ -249,6 +262,9 @@ class MPC:
         self._certificate: AffineCertificate | None = None  # built at first use, as they are
         self._vertex: VertexCertificate | None = None
         self._kernels: dict[tuple, StepKernel | None] = {}  # (decoded ref., extended), at 1st use
+        self._free = (
+            FreeOptimum.build(tr, check_function(tr)) if self.settings.free_optimum else None
+        )
         # build IPOPT now when it is the backend, or when its options are given (a bad option
         # fails here, not at the first fallback)
         now = backend.reference or bool(self.settings.reference_options())
@@ -415,9 +431,11 @@ class MPC:
         key = (decoded_reference, extended)
         kernel = self._kernels.get(key, False)
         if kernel is False:
+            free = None if self._free is None else self._free.fn
             kernel = StepKernel.build(
-                self._tr, self._fast, self.spec.decoder, self._warm, decoded_reference, extended
-            )
+                self._tr, self._fast, self.spec.decoder, self._warm, decoded_reference, extended,
+                free,
+            )  # fmt: skip
             self._kernels[key] = kernel
         return kernel
 
@@ -443,7 +461,22 @@ class MPC:
         backoff = self.backoff if backoff is None else backoff
         if lam is not None and not backoff.keeps_duals():
             lam = None
-        return SolveRequest(p, w0, lam, warm_start is not None)
+        return SolveRequest(p, w0, lam, warm_start is not None, self._free_solution(p))
+
+    def _free_solution(self, p: np.ndarray) -> MPCSolution | None:
+        """The solution at ``p`` when the free optimum satisfies every row and bound
+        (:mod:`~ocbf_gym.mpc.free_optimum`), else None."""
+        free = self._free
+        if free is None:
+            return None
+        t0 = time.perf_counter()
+        if not free.holds(p):
+            return None
+        lam = (free.lam_x.copy(), free.lam_g.copy())
+        return self._solution(
+            free.w.copy(), p, FREE_STATUS, True, 0, time.perf_counter() - t0, FREE_OPTIMUM,
+            float(free.kkt[0]), lam, free,
+        )  # fmt: skip
 
     def finish(
         self,
@@ -461,6 +494,10 @@ class MPC:
                 ``request``'s inputs; None: the fast solver runs here.  Given only when
                 :meth:`wants_fast` said so.
         """
+        if request.free is not None:  # the free optimum: no solver runs
+            self.n_solves += 1
+            self.n_free += 1
+            return request.free
         p, w0, lam = request.p, request.w0, request.lam
         backoff = self.backoff if backoff is None else backoff
         sol = self._chain(p, w0, lam, backoff, attempt)

@@ -44,6 +44,7 @@ import numpy as np
 from ..backends.buffer import bound_buffer
 from ..spec import SliceDecoder
 from .batch import FastAttempt, SolveRequest
+from .free_optimum import FREE_OPTIMUM, STATUS
 from .solution import MPCSolution
 from .solvers import FastSolver
 from .transcription import Transcription
@@ -100,7 +101,7 @@ class StepKernel:
     """
 
     _OUT = ("p", "w0", "lam_x0", "lam_g0", "x", "f", "g", "lam_x", "lam_g", "lam_p", "J",
-            "viol", "kkt", "h", "p_norm", "record")  # fmt: skip
+            "viol", "kkt", "h", "p_norm", "free", "record")  # fmt: skip
 
     def __init__(
         self,
@@ -110,6 +111,7 @@ class StepKernel:
         warm: WarmStart,
         decoded_reference: bool,
         extended: bool = False,
+        free: ca.Function | None = None,
     ) -> None:
         self.decoded_reference = decoded_reference
         self.extended = extended
@@ -147,21 +149,29 @@ class StepKernel:
         w0 = ca.vertcat(*sources)[w_index.tolist()]
         lam_x0 = lx_prev[shift.tolist()]
         lam_g0 = lg_prev[tr.g_shift.tolist()] if tr.g_shift is not None else ca.MX(tr.n_g, 1)
-        scale = fast.buffer.objective_scale
-        lbw, ubw, lbg, ubg = (ca.DM(np.asarray(b, dtype=float)) for b in fast.bounds)
-        out = fast.buffer.fn(
-            x0=w0, p=p, lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg,
-            lam_x0=lam_x0 if scale == 1.0 else lam_x0 * scale,
-            lam_g0=lam_g0 if scale == 1.0 else lam_g0 * scale,
-        )  # fmt: skip
-        res = [out["x"], out["f"], out["g"], out["lam_x"], out["lam_g"], out["lam_p"]]
-        if scale != 1.0:
-            for i in (1, 3, 4, 5):  # f and the multipliers, as NLPBuffer.run unscales them
-                res[i] = res[i] / scale
-        chk = fast.check.fn(w=res[0], p=p, lam_x=res[3], lam_g=res[4])
-        outs = [p, w0, lam_x0, lam_g0, *res, chk["J"], chk["viol"], chk["kkt"], chk["h"]]
+        answer = self._solve_function(tr, fast)  # (x, f, g, lam_x, lam_g, lam_p, J, viol, kkt, h)
+        if free is None:
+            res = answer(w0, p, lam_x0, lam_g0)
+            is_free = ca.MX(0.0)
+        else:  # the free optimum where it holds, else the solver (only one of them runs)
+            fw, fg, flx, fJ, fviol, fkkt, fh, fsize = free(p)
+            is_free = ca.logic_and(fviol == 0, fsize - fsize == 0)  # 0 and finite
+            args = [fw, fg, flx, fJ, fviol, fkkt, fh]
+            ins = [
+                ca.MX.sym(f"a{i}", a.sparsity())
+                for i, a in enumerate([w0, p, lam_x0, lam_g0, *args])
+            ]
+            zeros = [ca.MX.zeros(tr.n_g), ca.MX.zeros(tr.n_p)]
+            take = ca.Function(
+                "free_answer", ins, [ins[4], ins[7], ins[5], ins[6], *zeros, *ins[7:]]
+            )
+            skip = ca.Function("solver_answer", ins, answer(*ins[:4]))
+            branch = ca.Function.conditional("answer", [take], skip)
+            res = branch(ca.logic_not(is_free), w0, p, lam_x0, lam_g0, *args)
+        outs = [p, w0, lam_x0, lam_g0, *res]
         outs.append(ca.dot(p, p))  # finite exactly when p is (an overflow: the slow path)
-        outs.append(self._record(tr, p, res[0], res[3], res[4], chk["h"]))
+        outs.append(is_free)
+        outs.append(self._record(tr, p, res[0], res[3], res[4], res[9]))
         outs = [ca.densify(o) for o in outs]  # structural zeros (p's zero slot) stay entries
         fn = ca.Function("step_kernel", inputs, outs)
         self._ins = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
@@ -176,9 +186,9 @@ class StepKernel:
         self.opened = self._ins[5] if extended and not self.opens_inside else None
         self._backup = tr.terminal.backup if self.opens_inside else None
         arrays = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
-        # J, viol, kkt and p_norm are views of one array: one ``tolist`` reads the four
-        self._jvk = np.zeros(4)
-        for i, name in enumerate(("J", "viol", "kkt", "p_norm")):
+        # J, viol, kkt, p_norm and free are views of one array: one ``tolist`` reads them
+        self._jvk = np.zeros(5)
+        for i, name in enumerate(("J", "viol", "kkt", "p_norm", "free")):
             arrays[self._OUT.index(name)] = self._jvk[i : i + 1]
         for name, arr in zip(self._OUT, arrays, strict=True):
             setattr(self, name, arr)
@@ -196,6 +206,28 @@ class StepKernel:
             "status": self.status,
             "iterations": -1,
         }
+
+    @staticmethod
+    def _solve_function(tr: Transcription, fast: FastSolver) -> ca.Function:
+        """``(w0, p, lam_x0, lam_g0) -> (x, f, g, lam_x, lam_g, lam_p, J, viol, kkt, h)``:
+        the fast solver (its objective scaling undone, as NLPBuffer.run does) and the check
+        at its answer."""
+        w0, p = ca.MX.sym("w0", tr.n_w), ca.MX.sym("p", tr.n_p)
+        lam_x0, lam_g0 = ca.MX.sym("lam_x0", tr.n_w), ca.MX.sym("lam_g0", tr.n_g)
+        scale = fast.buffer.objective_scale
+        lbw, ubw, lbg, ubg = (ca.DM(np.asarray(b, dtype=float)) for b in fast.bounds)
+        out = fast.buffer.fn(
+            x0=w0, p=p, lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg,
+            lam_x0=lam_x0 if scale == 1.0 else lam_x0 * scale,
+            lam_g0=lam_g0 if scale == 1.0 else lam_g0 * scale,
+        )  # fmt: skip
+        res = [out["x"], out["f"], out["g"], out["lam_x"], out["lam_g"], out["lam_p"]]
+        if scale != 1.0:
+            for i in (1, 3, 4, 5):  # f and the multipliers, as NLPBuffer.run unscales them
+                res[i] = res[i] / scale
+        chk = fast.check.fn(w=res[0], p=p, lam_x=res[3], lam_g=res[4])
+        res += [chk["J"], chk["viol"], chk["kkt"], chk["h"]]
+        return ca.Function("solve_and_check", [w0, p, lam_x0, lam_g0], res)
 
     def _record(self, tr: Transcription, p, x, lam_x, lam_g, h) -> ca.MX:
         """[u_0, x_0..x_N, u_0..u_{N-1}, v (n_barriers, N), h (n_barriers, N+1), w, lam_x,
@@ -233,8 +265,10 @@ class StepKernel:
         tr = self._tr
         state["extra"] = tr.split_extra(state["w"]) if tr.ne or tr.nt else {}
         state["solve_time"] = elapsed
-        state["cost"], state["max_violation"], state["kkt_error"], _ = self._jvk.tolist()
+        state["cost"], state["max_violation"], state["kkt_error"], _, free = self._jvk.tolist()
         state["backend"] = backend
+        if free:
+            state["backend"], state["status"], state["iterations"] = FREE_OPTIMUM, STATUS, 0
         self._last = (state["w"], state["lam_x"], state["lam_g"], rec[self._tail :])
         return MPCSolution._of_state(state)
 
@@ -247,6 +281,7 @@ class StepKernel:
         warm: WarmStart,
         decoded: bool,
         extended: bool = False,
+        free: ca.Function | None = None,
     ) -> StepKernel | None:
         """The kernel of an MPC, or None where it does not apply: no generated fast solver,
         a decoder other than :class:`~ocbf_gym.spec.SliceDecoder` (its subclasses may read
@@ -255,7 +290,7 @@ class StepKernel:
             return None
         if decoded and tr.n_ref != tr.nx:
             return None
-        return cls(tr, fast, decoder, warm, decoded, extended)
+        return cls(tr, fast, decoder, warm, decoded, extended, free)
 
     def params(self, obs: np.ndarray, reference: np.ndarray | None) -> np.ndarray:
         """p for ``obs`` and ``reference`` in numpy, as the kernel computes it (the same
@@ -310,7 +345,7 @@ class StepKernel:
         t0 = time.perf_counter()
         ran = self.run()
         elapsed = time.perf_counter() - t0
-        J, viol, kkt, p_norm = self._jvk.tolist()
+        J, viol, kkt, p_norm, free = self._jvk.tolist()
         if not ran or not math.isfinite(p_norm):
             if has_lam and not use_lam:
                 backoff.dual_left += 1  # undo keeps_duals: the ordinary path decides again
@@ -320,8 +355,11 @@ class StepKernel:
             lam = (self.lam_x0.copy(), self.lam_g0.copy()) if use_lam else None
             request = SolveRequest(self.p.copy(), self.w0.copy(), lam, True)
             return mpc.finish(request, backoff=backoff, attempt=self.attempt(elapsed))
-        mpc.n_solves += 1  # as MPC._chain's accepted fast answer
-        backoff.run = 0
+        mpc.n_solves += 1  # as MPC.finish's free optimum or MPC._chain's accepted fast answer
+        if free:
+            mpc.n_free += 1
+        else:
+            backoff.run = 0
         if math.isfinite(J):
             return self.solution(elapsed, mpc.backend)
         lam_out = (self.lam_x.copy(), self.lam_g.copy())

@@ -86,6 +86,12 @@ class MPCSettings:
             multipliers stall the interior-point solvers and send the step to the rescues.
             The default 1e-5 tightens the double integrator's 10 m box by 0.1 mm at stage
             N, a hundred times the check's tolerance; 0: the untightened certified problem.
+        free_optimum: before any solver, try the problem's free optimum (the minimiser of a
+            cost that is a sum of one-variable quadratics over the variable bounds alone,
+            e.g. a filter's u_0 = u_ref with the plan coasting): where it satisfies every row
+            exactly it is the global minimum, and no solver runs (status ``"Free_Optimum"``,
+            backend ``"free-optimum"``, :mod:`~ocbf_gym.mpc.free_optimum`); a cost of another
+            form (a tracking MPC's) never has one.  False: every solve runs the solver.
         codegen_changes: changes applied to a generated SQP's source
             (:mod:`ocbf_gym.backends.sqp_source`).
     """
@@ -100,6 +106,7 @@ class MPCSettings:
     cold_retry: bool = False
     tail_weight: float = 1e-3
     viability_margin: float = 1e-5
+    free_optimum: bool = True
     codegen_changes: tuple[str, ...] = _sqp_source.DEFAULT_CHANGES
 
     def __post_init__(self) -> None:
@@ -112,7 +119,7 @@ class MPCSettings:
         object.__setattr__(self, "backoff_max", check_int("backoff_max", self.backoff_max, 0))
         if not isinstance(self.rescue, (bool, np.bool_)):
             raise TypeError(f"rescue must be True or False, got {self.rescue!r}")
-        for name in ("rescue", "prove_infeasible", "cold_retry"):
+        for name in ("rescue", "prove_infeasible", "cold_retry", "free_optimum"):
             value = getattr(self, name)
             if not isinstance(value, (bool, np.bool_)):
                 raise TypeError(f"{name} must be True or False, got {value!r}")

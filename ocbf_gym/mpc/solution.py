@@ -29,7 +29,9 @@ class MPCSolution:
         cost: objective value at the returned point.
         max_violation: largest constraint or bound violation at the returned point, each
             bound's relative to max(1, |bound|) (:mod:`ocbf_gym.mpc.check`).
-        backend: the backend that produced the point.
+        backend: the backend that produced the point (``"free-optimum"`` where no solver
+            ran: the point is the cost's minimiser over the variable bounds, feasible,
+            :mod:`~ocbf_gym.mpc.free_optimum`).
         fallback: set by a controller when it did not apply ``u0`` (which fallback it used).
         applied: the input a controller actually applied (equal to ``u0`` without a fallback).
         extra: variables of the MPC's extra stage terms by term name, each (N, n_var).
