@@ -22,23 +22,26 @@ from _report import Report, add_out_argument
 
 import ocbf_gym  # noqa: F401
 from ocbf_gym import forms
-from ocbf_gym.mpc import DEFAULT_BACKEND
+from ocbf_gym.mpc import DEFAULT_BACKEND, MPCSettings
 from ocbf_gym.wrappers import SafetyFilter
 
 ENV_ID = "ocbf_gym/DoubleIntegrator-v0"
 ENV_KW = {"start_noise": 1.0, "max_episode_steps": 50}
-#: (form, horizon, certified[, backend]): the default filter is certified on this task (it
-#: also keeps a braking path inside the box: an NLP with a separating line's cos and sin, on
+#: (form, horizon, certified[, backend[, free optimum]]): the default filter is certified on
+#: this task (it also keeps a braking path inside the box: an NLP with a separating line's cos
+#: and sin, on
 #: which the default backend's rule picks FATROP); the ``sqp-convex-fatrop-c`` rows are the
 #: convexified SQP first and FATROP where it is rejected, the ``sqp-qrqp-convex-c`` rows the
-#: convexified SQP alone, on the same problems.  The target is on the paper's CBF-QP, the
-#: plain filter at N = 1, as in ``peers.py``.
+#: convexified SQP alone, on the same problems; "every step solved" runs the solver where the
+#: proposal is the free optimum too (``MPCSettings(free_optimum=False)``).  The target is on
+#: the paper's CBF-QP, the plain filter at N = 1, as in ``peers.py``.
 GOCBF = forms.GOCBF(s0=1.0, weight=1e2)
 OCBF = forms.OCBF("conservative", weight=1e3)
 CONVEX, BOTH = "sqp-qrqp-convex-c", "sqp-convex-fatrop-c"
 SETUPS = {
     "none": None,
     "dcbf N=1 (CBF-QP), plain": ("dcbf", 1, False),
+    "dcbf N=1 (CBF-QP), plain, every step solved": ("dcbf", 1, False, None, False),
     "dcbf N=1, certified": ("dcbf", 1, True),
     "dcbf N=1, certified, sqp-convex-fatrop-c": ("dcbf", 1, True, BOTH),
     "dcbf N=1, certified, sqp-qrqp-convex-c": ("dcbf", 1, True, CONVEX),
@@ -73,8 +76,9 @@ def measure(episodes: int, backend: str | None = None) -> dict[str, dict[str, di
                 env,
                 form=setup[0],
                 horizon=setup[1],
-                backend=setup[3] if len(setup) > 3 else backend,
+                backend=(setup[3] if len(setup) > 3 else None) or backend,
                 certified=setup[2],
+                settings=MPCSettings(free_optimum=setup[4] if len(setup) > 4 else True),
             )
         )
     out: dict[str, dict[str, dict[str, float]]] = {}

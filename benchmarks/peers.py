@@ -17,7 +17,10 @@ do-mpc does.  The closed loops must agree to 1e-4.
 same kind of decision as cbfpy's; the target is on it) and the default certified filter (which
 also keeps a braking path inside the box, an NLP with a square root: FATROP) against cbfpy's
 CBF filter (:class:`CbfpyFilter`, elastiqp backend, tolerance 1e-6) on the same seeded random
-proposals (uniform in the action box).  Timed: the filter's decision per env step (for
+proposals (uniform in the action box), and the plain filter once more with
+``MPCSettings(free_optimum=False)``, which runs its QP at every step as cbfpy does (by default
+a step whose proposal satisfies the row is answered without a solver,
+:mod:`ocbf_gym.mpc.free_optimum`).  Timed: the filter's decision per env step (for
 ocbf_gym the wrapper's ``step`` minus the bare env's ``step``, measured in the same run; for
 cbfpy the ``safety_filter`` call).
 Formulation differences: ocbf_gym's filter is the discrete-time Eq. (6), h(x_1) >= (1 - gamma)
@@ -49,6 +52,7 @@ from baseline import OptiBaseline
 
 import ocbf_gym  # noqa: F401
 from ocbf_gym import MPCController, forms
+from ocbf_gym.mpc import MPCSettings
 from ocbf_gym.wrappers import SafetyFilter
 
 DI = "ocbf_gym/DoubleIntegrator-v0"
@@ -207,8 +211,13 @@ def one_step_filter(episodes: int) -> tuple[list[list], dict]:
     plain = SafetyFilter(gym.make(DI, **kw), form=forms.DCBF(0.1), certified=False)
     certified = SafetyFilter(gym.make(DI, **kw), form=forms.DCBF(0.1))
     peer = CbfpyFilter(gym.make(DI, **kw)) if available("cbfpy") else None
+    solved = SafetyFilter(
+        gym.make(DI, **kw), form=forms.DCBF(0.1), certified=False,
+        settings=MPCSettings(free_optimum=False),
+    )  # fmt: skip
     filters = {
         "ocbf_gym SafetyFilter.step": plain,
+        "ocbf_gym SafetyFilter.step, every step solved": solved,
         "ocbf_gym SafetyFilter.step, certified": certified,
     }
     times = {"bare env.step": [], **{name: [] for name in filters}, "cbfpy safety_filter": []}
