@@ -329,7 +329,10 @@ def test_the_second_backend_answers_a_rejected_first_from_the_guess():
     for bit (the same compiled solver as backend="fatrop-c"), with its inactive multipliers
     zeroed for the next step's active-set warm start."""
     make, args = _certified_gocbf()
-    mpc, ref = make(backend="sqp-convex-fatrop-c"), make(backend="fatrop-c")
+    # fatrop-c alone starts from the free point (Backend.free_start); without the free
+    # optimum it starts from the guess the second solver gets
+    mpc = make(backend="sqp-convex-fatrop-c")
+    ref = make(backend="fatrop-c", free_optimum=False)
     assert mpc.backend == "sqp-convex-fatrop-c" and mpc._second.name == "fatrop-c"
     calls = []
     real = mpc._fast.run

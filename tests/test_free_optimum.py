@@ -155,3 +155,23 @@ def test_free_optimum_off_runs_the_solver_at_every_step_and_the_actions_agree():
 def test_the_setting_is_a_bool():
     with pytest.raises(TypeError, match="free_optimum must be True or False"):
         MPCSettings(free_optimum="yes")
+
+
+@pytest.mark.parametrize(("backend", "from_free"), [("fatrop-c", True), ("sqp-qrqp-c", False)])
+def test_an_interior_point_starts_from_the_free_point_an_active_set_sqp_from_the_shift(
+    backend, from_free
+):
+    """``Backend.free_start``: where the free point is not the answer (coasting into the
+    obstacle), FATROP's solve starts from it; the active-set SQP keeps the shifted plan, whose
+    multipliers it uses."""
+    spec = _spec()
+    mpc = MPC.filter(spec, GOCBF, 8, settings=MPCSettings(backend=backend))
+    bp = np.array([[-2.0, -2.25, 1.5]])
+    x0 = np.array([-2.0, -4.2, 0.0, 1.0])  # 1.95 m from the centre, heading for it
+    first = mpc.solve(x0, np.zeros(2), bp)
+    assert first.success and first.backend != FREE_OPTIMUM
+    req = mpc.prepare(first.x[1], np.zeros(2), bp, warm_start=first)
+    assert req.free is None
+    assert np.array_equal(req.w0, mpc._free.w) is from_free
+    assert np.array_equal(req.w0, mpc.shifted_guess(first)) is not from_free
+    assert mpc.finish(req).success

@@ -62,6 +62,7 @@ the backoff, which :meth:`MPC.reset` clears (controllers call it at every episod
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from typing import Any
 
@@ -265,6 +266,7 @@ class MPC:
         self._free = (
             FreeOptimum.build(tr, check_function(tr)) if self.settings.free_optimum else None
         )
+        self._free_start = self._free is not None and fast is not None and backend.free_start
         # build IPOPT now when it is the backend, or when its options are given (a bad option
         # fails here, not at the first fallback)
         now = backend.reference or bool(self.settings.reference_options())
@@ -434,7 +436,7 @@ class MPC:
             free = None if self._free is None else self._free.fn
             kernel = StepKernel.build(
                 self._tr, self._fast, self.spec.decoder, self._warm, decoded_reference, extended,
-                free,
+                free, self._free_start,
             )  # fmt: skip
             self._kernels[key] = kernel
         return kernel
@@ -461,11 +463,14 @@ class MPC:
         backoff = self.backoff if backoff is None else backoff
         if lam is not None and not backoff.keeps_duals():
             lam = None
-        return SolveRequest(p, w0, lam, warm_start is not None, self._free_solution(p))
+        free = self._free_solution(p)
+        if free is None and self._free_start and math.isfinite(self._free.size[0]):
+            w0 = self._free.w.copy()  # Backend.free_start: the free point, not the shift
+        return SolveRequest(p, w0, lam, warm_start is not None, free)
 
     def _free_solution(self, p: np.ndarray) -> MPCSolution | None:
         """The solution at ``p`` when the free optimum satisfies every row and bound
-        (:mod:`~ocbf_gym.mpc.free_optimum`), else None."""
+        (:mod:`~ocbf_gym.mpc.free_optimum`), else None (the point stays in the buffer)."""
         free = self._free
         if free is None:
             return None

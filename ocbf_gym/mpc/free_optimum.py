@@ -16,7 +16,8 @@ applies the same u_0 (the cost is strictly convex in u_0).  Its multipliers are 
 lam_g = 0, and lam_x = -dJ/dw on the variables that sit on a bound (0 elsewhere), so the
 point is a KKT point with zero error.  So no solver needs to run: a filter step whose proposal
 is safe with the plan coasting after it costs one evaluation of one function.  Any other step
-(the proposal, or the coasting after it, would break a row) goes to the solver as before.
+(the proposal, or the coasting after it, would break a row) goes to the solver as before; an
+interior-point backend starts it from this point (``Backend.free_start``).
 
 The rule needs a cost that is quadratic with a constant diagonal Hessian (no cross terms),
 states and terminal variables that do not enter it, and a bounded range for every variable

@@ -112,6 +112,7 @@ class StepKernel:
         decoded_reference: bool,
         extended: bool = False,
         free: ca.Function | None = None,
+        free_start: bool = False,
     ) -> None:
         self.decoded_reference = decoded_reference
         self.extended = extended
@@ -155,7 +156,10 @@ class StepKernel:
             is_free = ca.MX(0.0)
         else:  # the free optimum where it holds, else the solver (only one of them runs)
             fw, fg, flx, fJ, fviol, fkkt, fh, fsize = free(p)
-            is_free = ca.logic_and(fviol == 0, fsize - fsize == 0)  # 0 and finite
+            finite = fsize - fsize == 0
+            is_free = ca.logic_and(fviol == 0, finite)  # 0 and finite
+            if free_start:  # the solver starts from the free point, as MPC.prepare does
+                w0 = ca.if_else(finite, fw, w0)
             args = [fw, fg, flx, fJ, fviol, fkkt, fh]
             ins = [
                 ca.MX.sym(f"a{i}", a.sparsity())
@@ -282,6 +286,7 @@ class StepKernel:
         decoded: bool,
         extended: bool = False,
         free: ca.Function | None = None,
+        free_start: bool = False,
     ) -> StepKernel | None:
         """The kernel of an MPC, or None where it does not apply: no generated fast solver,
         a decoder other than :class:`~ocbf_gym.spec.SliceDecoder` (its subclasses may read
@@ -290,7 +295,7 @@ class StepKernel:
             return None
         if decoded and tr.n_ref != tr.nx:
             return None
-        return cls(tr, fast, decoder, warm, decoded, extended, free)
+        return cls(tr, fast, decoder, warm, decoded, extended, free, free_start)
 
     def params(self, obs: np.ndarray, reference: np.ndarray | None) -> np.ndarray:
         """p for ``obs`` and ``reference`` in numpy, as the kernel computes it (the same
