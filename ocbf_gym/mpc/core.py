@@ -77,7 +77,7 @@ from ..spec import ControlSpec
 from .backoff import SKIPPED, Backoff
 from .batch import FastAttempt, SolveRequest
 from .check import CheckBuffer, accepts, check_function, is_feasible
-from .free_optimum import FREE_OPTIMUM, FreeOptimum
+from .free_optimum import FREE_OPTIMUM, FreeOptimum, free_optimum_function
 from .free_optimum import STATUS as FREE_STATUS
 from .infeasibility import STATUS as INFEASIBLE_STATUS
 from .infeasibility import AffineCertificate
@@ -239,9 +239,12 @@ class MPC:
         self._blocks = stage_blocks(tr)
         backend = _backends.resolve(self.settings.resolved_backend, tr.nlp, tr.structure)
         self._backend_name = backend.name
+        free_fn = None
+        if self.settings.free_optimum:
+            free_fn = free_optimum_function(tr, check_function(tr))
         fast = None
         if not backend.reference:
-            fast = build_fast(self._tr, backend, self.settings)
+            fast = build_fast(self._tr, backend, self.settings, free_fn)
         self._fast: FastSolver | None = fast
         self._second = None
         if fast is not None and backend.second is not None:
@@ -263,9 +266,9 @@ class MPC:
         self._certificate: AffineCertificate | None = None  # built at first use, as they are
         self._vertex: VertexCertificate | None = None
         self._kernels: dict[tuple, StepKernel | None] = {}  # (decoded ref., extended), at 1st use
-        self._free = (
-            FreeOptimum.build(tr, check_function(tr)) if self.settings.free_optimum else None
-        )
+        if fast is not None and fast.free is not None:
+            free_fn = fast.free  # compiled with the solver
+        self._free = None if free_fn is None else FreeOptimum(free_fn, tr)
         self._free_start = self._free is not None and fast is not None and backend.free_start
         # build IPOPT now when it is the backend, or when its options are given (a bad option
         # fails here, not at the first fallback)

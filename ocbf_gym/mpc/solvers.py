@@ -40,6 +40,8 @@ class FastSolver:
         objective_scale: the factor the solver's objective carries.
         dual_warm_start: the solver uses the initial multipliers it is given
             (``Backend.dual_warm_start``).
+        free: the free optimum's function (:mod:`~ocbf_gym.mpc.free_optimum`) compiled into
+            the solver's library, or None (not given, or the solver runs interpreted).
     """
 
     buffer: _backends.NLPBuffer
@@ -49,6 +51,7 @@ class FastSolver:
     dual_warm_start: bool = True
     name: str = ""
     bounds: tuple = ()
+    free: ca.Function | None = None
 
     def solve(self, w0: np.ndarray, p: np.ndarray, lam=None) -> tuple[bool, str, int]:
         """Solve from the guess ``w0`` with parameters ``p`` and initial multipliers ``lam``
@@ -200,12 +203,17 @@ class ReferenceSolver:
 
 
 def build_fast(
-    tr: Transcription, backend: _backends.Backend, settings: MPCSettings
+    tr: Transcription,
+    backend: _backends.Backend,
+    settings: MPCSettings,
+    free: ca.Function | None = None,
 ) -> FastSolver | None:
     """The fast solver of ``backend`` for ``tr``; None (warned) if the backend cannot take it.
 
     A generated backend is compiled here, before the MPC's first solve (from the cache when
-    an intact library is there), so that every solve runs the same implementation.
+    an intact library is there), so that every solve runs the same implementation; ``free``,
+    the problem's free optimum function, is compiled into the same library
+    (``FastSolver.free``).
 
     Raises:
         ValueError: for an unknown option in ``settings.solver_options``.
@@ -263,13 +271,15 @@ def build_fast(
             options=options,
             changes=settings.codegen_changes,
         )
+    companions = [check_fn] if free is None else [check_fn, free]
     loaded = _codegen.load_generated(
-        interp, [check_fn], owner=fast, transform=transform, flags=backend.compile_flags
+        interp, companions, owner=fast, transform=transform, flags=backend.compile_flags
     )
     if loaded is None:
         fast.impl = "interpreted (generated code unavailable)"
         return fast
-    ext_solver, ext_check = loaded
+    ext_solver, ext_check = loaded[:2]
+    fast.free = loaded[2] if free is not None else None
     fast.buffer = buf = _backends.NLPBuffer(
         ext_solver, *bounds, has_stats=False, objective_scale=scale
     )
