@@ -54,3 +54,19 @@ def test_a_problem_whose_solve_fails_gets_no_attempt(monkeypatch):
     got = solver._threaded(requests, 2)
     assert [a is None for a in got] == [False, False, True, False, False]
     assert solver.n_batches == 1 and solver.n_failed_batches == 1
+
+
+def test_a_request_with_a_free_optimum_is_left_out_of_the_batch():
+    """Its attempt is None (``MPC.finish`` returns the free optimum) and the batch solves the
+    others only: all free, no batch runs."""
+    mpc = MPC.filter(DoubleIntegratorEnv().control_spec(), "gocbf", 8)
+    bp = np.array([[-2.0, -2.25, 1.5]])
+    free = mpc.prepare(np.array([3.0, 3.0, 0.0, 0.0]), np.zeros(2), bp)  # at rest, far away
+    hard = mpc.prepare(np.array([-2.0, -4.2, 0.0, 1.0]), np.zeros(2), bp)  # into the obstacle
+    assert free.free is not None and hard.free is None
+    batch = BatchSolver(mpc, n_threads=1)
+    assert batch.attempts([free, free]) == [None, None] and batch.n_batches == 0
+    got = batch.attempts([free, hard, free])
+    assert got[0] is None and got[2] is None and got[1] is not None and batch.n_batches == 1
+    assert mpc.finish(free, attempt=None) is free.free
+    assert mpc.finish(hard, attempt=got[1]).success
