@@ -15,8 +15,13 @@ Per filter and set-up: the filter's total time (``SafetyFilterController.filter`
 median and p95 per step, the steps the free optimum answered, those the fast backend (or its
 crossover) answered, and those left to the rescues, the proofs and IPOPT.  The closed loops
 are not identical (a solver returns the free optimum only up to its tolerance, and the next
-steps start from there), so the proposals are the same but the states drift apart; the largest
-difference of the applied actions at equal steps is given against *every step solved*.
+steps start from there), so the proposals are the same but the states drift apart.  So the
+answers are compared problem by problem instead, untimed: at every step the free optimum
+answered (default set-up), the same problem solved from a cold start with the free optimum
+off; the table gives the largest difference of u_0 (an interior point returns a u_0 on an
+active bound up to ~1e-4 inside it) and how many such solves reached a lower cost than the
+free optimum (by more than IPOPT's bound relaxation allows; none can: it is the global
+minimum).
 
 Usage::
 
@@ -36,7 +41,7 @@ from _report import Report, add_out_argument, percentile
 import ocbf_gym  # noqa: F401  (registers the envs)
 from ocbf_gym import forms
 from ocbf_gym.controllers import SafetyFilterController
-from ocbf_gym.mpc import FREE_OPTIMUM, MPCSettings
+from ocbf_gym.mpc import FREE_OPTIMUM, MPC, MPCSettings
 
 DI = "ocbf_gym/DoubleIntegrator-v0"
 FILTERS = {
@@ -67,13 +72,11 @@ def run(episodes: int):
         ctrls = {s: _controller(spec, form, horizon, certified, s) for s in SETUPS}
         times = {s: [] for s in SETUPS}
         kinds = {s: collections.Counter() for s in SETUPS}
-        applied = {s: [] for s in SETUPS}
         for ep in range(episodes):
             for s, ctrl in ctrls.items():
                 rng = np.random.default_rng(ep)
                 obs, _ = env.reset(seed=ep)
                 ctrl.reset()
-                acts = []
                 while True:
                     u = np.clip(rng.normal(0.0, 1.0, 2), -1.0, 1.0)
                     t0 = time.perf_counter()
@@ -82,13 +85,41 @@ def run(episodes: int):
                     sol = res.solution
                     free, fast = sol.backend == FREE_OPTIMUM, sol.fallback_backend is None
                     kinds[s]["free" if free else "fast" if fast else "other"] += 1
-                    acts.append(res.applied)
                     obs, _, term, trunc, _ = env.step(res.applied)
                     if term or trunc:
                         break
-                applied[s].append(np.asarray(acts))
-        out[fname] = (times, kinds, applied)
+        out[fname] = (times, kinds, _agreement(spec, form, horizon, certified, episodes, env))
     return out
+
+
+def _agreement(spec, form, horizon, certified, episodes, env) -> tuple[float, int, int]:
+    """(largest |u_0 - the solver's u_0|, solves below the free optimum's cost, free steps)
+    over the default set-up's free steps, each problem solved again with the free optimum
+    off, from a cold start."""
+    ctrl = _controller(spec, form, horizon, certified, "default")
+    off = MPCSettings(free_optimum=False)
+    ref = MPC.filter(spec, form, horizon, terminal=ctrl.mpc.terminal, settings=off)
+    dev, below, n = 0.0, 0, 0
+    for ep in range(episodes):
+        rng = np.random.default_rng(ep)
+        obs, _ = env.reset(seed=ep)
+        ctrl.reset()
+        while True:
+            u = np.clip(rng.normal(0.0, 1.0, 2), -1.0, 1.0)
+            res = ctrl.filter(obs, u)
+            sol = res.solution
+            if sol.backend == FREE_OPTIMUM:
+                inputs = spec.decoder.decode(obs, horizon)
+                other = ref.solve(inputs.x0, np.clip(u, -1.0, 1.0), inputs.barrier_params)
+                if other.success:
+                    n += 1
+                    dev = max(dev, float(np.max(np.abs(other.u0 - sol.u0))))
+                    slack = 1e-8 * float(np.sum(np.abs(sol.lam_x) * np.maximum(1, np.abs(sol.w))))
+                    below += other.cost < sol.cost - slack - 1e-9
+            obs, _, term, trunc, _ = env.step(res.applied)
+            if term or trunc:
+                break
+    return dev, below, n
 
 
 def main() -> None:
@@ -100,25 +131,26 @@ def main() -> None:
     rep.add(__doc__.split("\n\n", 1)[1].rsplit("\n\nUsage", 1)[0].strip())
     rows = []
     totals = {}
-    for fname, (times, kinds, applied) in run(args.episodes).items():
+    agree = []
+    for fname, (times, kinds, (dev, below, n)) in run(args.episodes).items():
         for s in SETUPS:
             t = np.asarray(times[s]) * 1e3
             k = kinds[s]
-            dev = max(
-                float(np.max(np.abs(a[: len(b)] - b[: len(a)]), initial=0.0))  # equal steps
-                for a, b in zip(applied[s], applied["every step solved"], strict=True)
-            )
             totals[fname, s] = t.sum() / 1e3
             rows.append([fname, s, len(t), f"{t.sum() / 1e3:.2f}", f"{t.mean():.3f}",
                          f"{np.median(t):.3f}", f"{percentile(t, 95):.3f}", k["free"], k["fast"],
-                         k["other"], f"{dev:.1e}"])  # fmt: skip
+                         k["other"]])  # fmt: skip
+        agree.append([fname, n, f"{dev:.1e}", below])
     rep.table(
         ["filter", "set-up", "steps", "total [s]", "mean [ms]", "median [ms]", "p95 [ms]",
-         "free", "fast backend", "rescues, proofs, IPOPT", "max |applied - solved|"],
+         "free", "fast backend", "rescues, proofs, IPOPT"],
         rows,
         note="free: steps the free optimum answered; fast backend: FATROP or the SQP (or the "
-        "crossover); max |applied - solved|: over equal steps, against every step solved.",
+        "crossover).",
     )  # fmt: skip
+    rep.add("## The free steps solved again (same problem, free optimum off, cold start)")
+    rep.table(["filter", "free steps solved", "max |u_0 difference|", "solves below its cost"],
+              agree)  # fmt: skip
     for fname in FILTERS:
         base = totals[fname, "every step solved"]
         rep.add(

@@ -175,3 +175,15 @@ def test_an_interior_point_starts_from_the_free_point_an_active_set_sqp_from_the
     assert np.array_equal(req.w0, mpc._free.w) is from_free
     assert np.array_equal(req.w0, mpc.shifted_guess(first)) is not from_free
     assert mpc.finish(req).success
+
+
+def test_the_free_start_needs_linear_dynamics():
+    """The unicycle's heading enters through cos and sin: FATROP keeps the shifted plan there
+    (from the free point it left more of the swarm's steps to IPOPT)."""
+    from ocbf_gym.envs.unicycle_swarm_v0 import UnicycleSwarmEnv
+
+    swarm = UnicycleSwarmEnv(n_agents=2)
+    fatrop = MPCSettings(backend="fatrop-c")
+    unicycle = MPC.filter(swarm.control_spec(swarm.possible_agents[0]), "dcbf", 4, settings=fatrop)
+    assert unicycle._free is not None and not unicycle._free_start
+    assert MPC.filter(_spec(), GOCBF, 4, settings=fatrop)._free_start

@@ -23,11 +23,12 @@ capability             what the MPC does with it
 ``dual_warm_start``    the solver starts from the given multipliers: a rejected warm-started
                        answer is retried from zero multipliers (pointless for a solver that
                        ignores them, e.g. an interior-point method)
-``free_start``         the solve starts from the problem's free optimum where that point is
-                       not the answer (:mod:`~ocbf_gym.mpc.free_optimum`: the proposal
-                       applied, the plan coasting), not from the shifted plan: an interior
-                       point, which ignores multipliers, pays for a start on the last
-                       answer's active bounds with iterations
+``free_start``         with linear dynamics, the solve starts from the problem's free optimum
+                       where that point is not the answer (:mod:`~ocbf_gym.mpc.free_optimum`:
+                       the proposal applied, the plan coasting), not from the shifted plan:
+                       an interior point, which ignores multipliers, pays for a start on the
+                       last answer's active bounds with iterations (with nonlinear dynamics,
+                       the unicycle swarm's, it left more steps to IPOPT)
 ``crossover``          the fast backend that continues from this one's rejected answer (its
                        point and the multipliers of its active bounds) before the reference
                        answers: an active-set SQP finishes what an interior point left a
@@ -120,8 +121,8 @@ class Backend:
         stats: the interpreted solver keeps ``nlpsol`` statistics (a QP wrapped as an
             ``nlpsol``-shaped function does not; its return code then decides success).
         dual_warm_start: the solver uses the initial multipliers it is given.
-        free_start: the solve starts from the free optimum where that is not the answer
-            (see the module docstring).
+        free_start: with linear dynamics, the solve starts from the free optimum where that
+            is not the answer (see the module docstring).
         crossover: name of the fast backend to continue from a rejected answer (None: none).
         crossover_options: that backend's options as a crossover (over its defaults), as
             (name, value) pairs.

@@ -269,7 +269,14 @@ class MPC:
         if fast is not None and fast.free is not None:
             free_fn = fast.free  # compiled with the solver
         self._free = None if free_fn is None else FreeOptimum(free_fn, tr)
-        self._free_start = self._free is not None and fast is not None and backend.free_start
+        # the free start only with linear dynamics: on the unicycle swarm (nonlinear) FATROP
+        # from the free point left more steps to IPOPT (Backend.free_start)
+        self._free_start = (
+            self._free is not None
+            and fast is not None
+            and backend.free_start
+            and _backends.auto.linear_dynamics(tr.nlp, tr.structure)
+        )
         # build IPOPT now when it is the backend, or when its options are given (a bad option
         # fails here, not at the first fallback)
         now = backend.reference or bool(self.settings.reference_options())
