@@ -469,11 +469,19 @@ class MPC:
             ValueError: if an input has the wrong shape or is not finite.
         """
         p = self._tr.param_vector(x0, reference, barrier_params)
-        w0, lam = self._warm.guess(p, warm_start, extend)
         backoff = self.backoff if backoff is None else backoff
+        free = self._free_solution(p)
+        if free is not None and isinstance(warm_start, MPCSolution):
+            # no solver runs: the shift is not needed, but its multipliers would have asked
+            # the backoff (as the step kernel does), which counts the steps that keep them
+            lx, lg, tr = warm_start.lam_x, warm_start.lam_g, self._tr
+            if lx is not None and lg is not None and lx.shape == (tr.n_w,):
+                if lg.shape == (tr.n_g,):  # as WarmStart.shifted_duals
+                    backoff.keeps_duals()
+            return SolveRequest(p, free.w, None, True, free)
+        w0, lam = self._warm.guess(p, warm_start, extend)
         if lam is not None and not backoff.keeps_duals():
             lam = None
-        free = self._free_solution(p)
         if free is None and self._free_start and math.isfinite(self._free.size[0]):
             w0 = self._free.w.copy()  # Backend.free_start: the free point, not the shift
         return SolveRequest(p, w0, lam, warm_start is not None, free)
