@@ -115,7 +115,7 @@ def test_a_concave_cost_takes_the_lower_end_and_its_multiplier_the_bound_side():
     spec = _spec()
     mpc = MPC.filter(spec, "ocbf-aggressive", 3)
     tr = mpc.transcription
-    fo = FreeOptimum.build(tr, check_function(tr))
+    fo = FreeOptimum(free_optimum_function(tr, check_function(tr)), tr)
     p = tr.param_vector(np.array([4.0, 4.0, 0.0, 0.0]), np.zeros(2), np.array([[0, 0, 1.0]]))
     assert fo.holds(p)
     gammas = fo.w[tr.idx_v.ravel()]

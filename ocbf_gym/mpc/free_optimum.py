@@ -146,12 +146,6 @@ class FreeOptimum:
         outs = (self.w, self.g, self.lam_x, self.f, self.viol, self.kkt, self.h, self.size)
         self._buf, self._eval = bound_buffer(fn, (self.p,), outs)
 
-    @classmethod
-    def build(cls, tr: Transcription, check: ca.Function) -> FreeOptimum | None:
-        """The buffered free optimum of ``tr``, or None where the rule does not apply."""
-        fn = free_optimum_function(tr, check)
-        return None if fn is None else cls(fn, tr)
-
     def holds(self, p: np.ndarray) -> bool:
         """Evaluate at ``p``; whether the point satisfies every row and bound exactly (then
         it is the solution)."""

@@ -12,6 +12,11 @@ few microseconds).  The kernel does all of it in one call of a CasADi function: 
     x, lam = solver(w0, p, lam0)                         (the MPC's generated fast solver)
     J, viol, kkt, h = check(x, p, lam)                   (the MPC's check)
 
+where the MPC has a free optimum (:mod:`~ocbf_gym.mpc.free_optimum`), the graph evaluates it
+at p first and runs the solver and its check only where it fails (``Function.conditional``:
+one branch runs), from the free point instead of the shift where ``Backend.free_start``
+says so, as :meth:`~ocbf_gym.mpc.MPC.prepare` does.
+
 The extrapolated last state is :attr:`~ocbf_gym.mpc.warmstart.WarmStart.step_function`, the
 function :meth:`~ocbf_gym.mpc.warmstart.WarmStart.shifted` evaluates.  A certified filter's
 shift appends its backup instead (``extend``): that opened stage (its input, state and the
