@@ -5,8 +5,8 @@ answer with two iterations of a generated SQP (``Backend.crossover``, only from 
 is feasible with a relative KKT error of at most ``ocbf_gym.backends.fatrop.CROSSOVER_KKT``).
 Which SQP: ``"sqp-qrqp-c"`` (exact Hessian) or ``"sqp-qrqp-convex-c"`` (every QP convexified);
 ``Backend.crossover_linear`` takes the convexified one on linear dynamics.  Two closed loops
-with FATROP as the fast backend (``backend="fatrop-c"``; the default backend runs the
-convexified SQP before FATROP on the double integrator, ``"sqp-convex-fatrop-c"``):
+with FATROP as the fast backend (``backend="fatrop-c"``, the default backend's choice for
+both):
 
 - the certified double-integrator filter (``DoubleIntegrator-v0``, ``start_noise = 1``,
   GOCBF s0 = 1 W = 1e2 and OCBF conservative W = 1e3, N = 8, uniform random proposals):

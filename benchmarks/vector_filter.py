@@ -7,6 +7,12 @@ Three comparisons, each measured side by side in one process, the set-ups interl
    ``SyncVectorEnv`` of one ``SafetyFilter`` per sub-env, certified (the default) and plain;
    the time per vector step, the filters' time beyond the bare vector env's, and how much of
    it IPOPT (the reference the fallback chain ends in) takes.  The actions are checked equal.
+   Every filter MPC's fallback chain is built before the timing (``MPC.build_fallbacks``, the
+   table gives its one-time cost): else the per-sub-env filters would build theirs eight times
+   in the timed steps, the vector filter's shared MPC once.  The page also gives the lowest
+   ratio the cores allow: the bare env's time, plus the per-sub-env filters' own work spread
+   evenly over the cores available, over the per-sub-env time (the batched filter does the
+   same solves, so on two cores it cannot go below about half).
 2. **Swarm** (``unicycle_swarm_v0``, 6 agents, 300 steps, DCBF N = 8, uniform random
    proposals): the batched ``ParallelSafetyFilter`` against the per-agent loop as it was
    before batching (the agents solved in turn, sharing one MPC's backoff), the same without
@@ -75,12 +81,30 @@ def parallel_capacity() -> float:
     return 2 * wall(1) / wall(2)
 
 
-def _mpcs(ctrls) -> set[int]:
-    out = set()
+def _unique_mpcs(ctrls) -> list:
+    """The distinct MPCs of the filter controllers ``ctrls`` (a certified one has one per
+    mode)."""
+    out: dict[int, object] = {}
     for c in ctrls:
         cert = getattr(c, "_certified", None)
-        out |= {id(m) for m in (cert.mpcs if cert is not None else [c.mpc])}
-    return out
+        out.update((id(m), m) for m in (cert.mpcs if cert is not None else [c.mpc]))
+    return list(out.values())
+
+
+def _mpcs(ctrls) -> set[int]:
+    return {id(m) for m in _unique_mpcs(ctrls)}
+
+
+def _build_fallbacks(ctrls) -> float:
+    """Build the fallback chains of the controllers' MPCs now (``MPC.build_fallbacks``), as a
+    loop with a deadline does; the wall time [s].  Otherwise the first step that needs a rescue
+    or IPOPT pays for its build: once per MPC, so eight times for one SafetyFilter per sub-env
+    and once for the vector filter's shared MPC, which a run of a few hundred steps would
+    count as the batching's gain."""
+    t0 = time.perf_counter()
+    for m in _unique_mpcs(ctrls):
+        m.build_fallbacks()
+    return time.perf_counter() - t0
 
 
 def _ipopt_time(ids) -> float:
@@ -100,12 +124,12 @@ def vector_env(rounds: int, steps: int, certified: bool) -> dict[str, dict[str, 
         ),
         "VectorSafetyFilter": VectorSafetyFilter(gym.vector.SyncVectorEnv([make] * N_ENVS), **kw),
     }
-    ids = {
-        "SafetyFilter per sub-env": _mpcs(
-            e.controller for e in setups["SafetyFilter per sub-env"].envs
-        ),
-        "VectorSafetyFilter": _mpcs(setups["VectorSafetyFilter"].controllers),
+    ctrls = {
+        "SafetyFilter per sub-env": [e.controller for e in setups["SafetyFilter per sub-env"].envs],
+        "VectorSafetyFilter": setups["VectorSafetyFilter"].controllers,
     }
+    ids = {name: _mpcs(c) for name, c in ctrls.items()}
+    built = {name: _build_fallbacks(c) for name, c in ctrls.items()}
     wall = dict.fromkeys(setups, 0.0)
     ipopt0 = {name: _ipopt_time(i) for name, i in ids.items()}
     equal = True
@@ -127,6 +151,8 @@ def vector_env(rounds: int, steps: int, certified: bool) -> dict[str, dict[str, 
     out = {name: {"ms": 1e3 * t / n} for name, t in wall.items()}
     for name, i in ids.items():
         out[name]["ipopt_ms"] = 1e3 * (_ipopt_time(i) - ipopt0[name]) / n
+    for name, t in built.items():
+        out[name]["build_s"] = t
     out["equal"] = {"ms": float(equal)}
     return out
 
@@ -265,9 +291,10 @@ def main(argv: list[str] | None = None) -> int:
     warnings.simplefilter("ignore")
     rep = Report("Batched safety filtering", args.out)
     rep.add(__doc__.split("\n\n", 1)[1].split("\nUsage")[0].strip())
+    cores = min(parallel_capacity(), float(os.cpu_count() or 1))
     rep.add(
         f"Cores available to this run (two busy processes against one): "
-        f"{parallel_capacity():.2f} of {os.cpu_count()}."
+        f"{cores:.2f} of {os.cpu_count()}."
     )
     if "vector" not in args.skip:
         for certified in (True, False):
@@ -277,14 +304,16 @@ def main(argv: list[str] | None = None) -> int:
             rows = [
                 [name, f"{r['ms']:.3f}", f"{r['ms'] - bare:.3f}",
                  f"{r['ipopt_ms']:.3f}" if "ipopt_ms" in r else "",
-                 f"{r['ms'] - bare - r.get('ipopt_ms', 0.0):.3f}" if "ipopt_ms" in r else ""]
+                 f"{r['ms'] - bare - r.get('ipopt_ms', 0.0):.3f}" if "ipopt_ms" in r else "",
+                 f"{r['build_s']:.2f}" if "build_s" in r else ""]
                 for name, r in res.items()
             ]  # fmt: skip
             label = "certified" if certified else "plain"
             rep.add(f"## Vector env, {label} filter ({args.rounds} x 100 steps)")
             rep.table(
                 ["set-up", "per vector step [ms]", "beyond the bare env [ms]",
-                 "of it IPOPT [ms]", "beyond the bare env, without IPOPT [ms]"],
+                 "of it IPOPT [ms]", "beyond the bare env, without IPOPT [ms]",
+                 "fallbacks built before the timing [s]"],
                 rows,
                 note=f"Same actions as one SafetyFilter per sub-env: {'yes' if equal else 'NO'}.",
             )  # fmt: skip
@@ -295,6 +324,11 @@ def main(argv: list[str] | None = None) -> int:
                 vec["ms"] / per["ms"],
                 0.4,
                 lower=True,
+            )
+            floor = (bare + (per["ms"] - bare) / cores) / per["ms"]
+            rep.add(
+                f"Lowest ratio {cores:.2f} cores allow ({label}): {floor:.3g}x (the bare env, "
+                f"plus the per-sub-env filters' work spread evenly over the cores)."
             )
             rest = (vec["ms"] - bare - vec["ipopt_ms"]) / (per["ms"] - bare - per["ipopt_ms"])
             rep.add(

@@ -163,12 +163,13 @@ class _Mapped:
 
 
 _POOL: ThreadPoolExecutor | None = None  # the lanes' worker threads, shared, made at first use
+_CPUS = max(1, os.cpu_count() or 1)  # read once: a call costs tens of microseconds a step
 
 
 def _pool() -> ThreadPoolExecutor:
     global _POOL
     if _POOL is None:
-        _POOL = ThreadPoolExecutor(max(1, (os.cpu_count() or 1) - 1), "ocbf-batch")
+        _POOL = ThreadPoolExecutor(max(1, _CPUS - 1), "ocbf-batch")
     return _POOL
 
 
@@ -264,7 +265,7 @@ class BatchSolver:
         if self.n_threads is not None:
             return max(1, min(k, self.n_threads))
         if self.n_batches and self._solve_cost > THREAD_MIN_SOLVE:
-            return max(1, min(k, os.cpu_count() or 1))
+            return max(1, min(k, _CPUS))
         return 1
 
     @property
