@@ -15,18 +15,18 @@ iteration (and one step) to the next, and the warm-started active-set solver nee
 changes per QP: nothing is faster.  Rows of other curvature (a certificate's separating line
 through cos and sin, a square root) make the exact Lagrangian Hessian indefinite at some
 iterations, and the active-set solver then cycles between nearly degenerate active sets.
-With every QP convexified (``"sqp-qrqp-convex-c"``) it does not, and its median step is
-two to three times below the interior point's on the certified double-integrator filter,
-but its slow solves converge linearly (the clip's price) and it leaves more steps to the
-rescues, so that alone its mean is the interior point's or worse
-(``benchmarks/filter_overhead.py``).  Both in turn (``"sqp-convex-fatrop-c"``: the
-convexified SQP for at most four iterations, FATROP where it is rejected) is faster where the
-filter rarely intervenes (GOCBF) and slower where it intervenes at almost every step (DCBF
-at an obstacle) or the problem is hard for both (the conservative OCBF), so it is a choice,
-not the rule: FATROP, whose iteration count hardly depends on the rows, stays the rule's
-choice, as for nonlinear dynamics (the unicycle's heading enters through cos and sin), where
-the SQP's answers are rejected more often still (``benchmarks/crowd.py`` measures both
-choices there).
+With every QP convexified (``"sqp-qrqp-convex-c"``) it does not, and where the certified
+double-integrator filter acts at most steps (adversarial proposals) its median step is about
+half the interior point's, but its slow solves converge linearly (the clip's price) and it
+leaves more steps to the rescues, so that alone its mean is the interior point's or worse
+but on one of the filters measured (``benchmarks/filter_overhead.py``).  Both in turn
+(``"sqp-convex-fatrop-c"``: the convexified SQP for at most four iterations, FATROP where it
+is rejected) is faster where the filter acts at most steps and slower with random proposals,
+whose steps are mostly free optima (:mod:`~ocbf_gym.mpc.free_optimum`) and leave the solver
+the hard ones, so it is a choice, not the rule: FATROP, whose iteration count hardly depends
+on the rows, stays the rule's choice, as for nonlinear dynamics (the unicycle's heading enters
+through cos and sin), where the SQP's answers are rejected more often still
+(``benchmarks/crowd.py`` measures both choices there).
 
 The rule depends only on the expressions (never on a task's name), so a problem always gets the
 same backend and the determinism contract of each backend carries over.  Where backends differ

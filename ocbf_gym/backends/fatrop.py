@@ -122,7 +122,7 @@ BACKEND_C = Backend(
 #: for a doubling run of solves after a rejection, :mod:`~ocbf_gym.mpc.backoff`), whose
 #: rejected answers close to a KKT point the convexified SQP continues (the crossover, the
 #: same compiled solver).  For linear dynamics with rows of changing curvature (the certified
-#: filters' terminal rows) where the filter rarely intervenes; the default rule keeps FATROP
+#: filters' terminal rows) where the filter acts at most steps; the default rule keeps FATROP
 #: alone (:mod:`~ocbf_gym.backends.auto`).
 CONVEX_FIRST_C = dataclasses.replace(
     sqp.QRQP_C,
