@@ -219,7 +219,7 @@ def swarm(seeds: int) -> dict[str, dict[str, float]]:
 
 
 # ---------------------------------------------------------------------- 3. training
-def training(repeats: int, total: int) -> dict[str, float]:
+def training(repeats: int, total: int) -> tuple[dict[str, list[float]], dict[str, list[float]]]:
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
@@ -267,16 +267,18 @@ def training(repeats: int, total: int) -> dict[str, float]:
         "8 envs, VecSafetyFilter GOCBF N=8, plain",
     ]
     wall: dict[str, list[float]] = {name: [] for name in names}
+    cpu: dict[str, list[float]] = {name: [] for name in names}
     for _ in range(repeats):
         for name in names:
             env = venv(name)  # built (and compiled) outside the timing
             n_steps = 2048 if env.num_envs == 1 else total // env.num_envs
             model = PPO("MlpPolicy", env, n_steps=n_steps, seed=0, device="cpu")
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             model.learn(total)
             wall[name].append(time.perf_counter() - t0)
+            cpu[name].append(time.process_time() - c0)
             env.close()
-    return wall
+    return wall, cpu
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -354,19 +356,32 @@ def main(argv: list[str] | None = None) -> int:
             5.0,
         )
     if "training" not in args.skip:
-        res = training(args.ppo_repeats, args.ppo_steps)
+        res, cpu = training(args.ppo_repeats, args.ppo_steps)
         rep.add(f"## PPO, {args.ppo_steps} steps ({args.ppo_repeats} run(s) per set-up)")
+        rows = [
+            [k, f"{np.median(v):.2f}", f"{min(v):.2f}", f"{max(v):.2f}", f"{np.median(cpu[k]):.2f}"]
+            for k, v in res.items()
+        ]
         rep.table(
-            ["set-up", "wall time, median [s]", "fastest run [s]", "slowest run [s]"],
-            [[k, f"{np.median(v):.2f}", f"{min(v):.2f}", f"{max(v):.2f}"] for k, v in res.items()],
+            [
+                "set-up",
+                "wall time, median [s]",
+                "fastest run [s]",
+                "slowest run [s]",
+                "CPU time, median [s]",
+            ],
+            rows,
             note="The filters are certified (the default on this task) unless marked plain; "
             "the targets are on the default filter, but the CBF-QP's on the paper's CBF-QP "
             "(plain: the certified DCBF N=1 filter also keeps a braking path inside the box, "
             "an NLP), as in peers.md and filter_overhead.md.  The targets compare medians; "
             "where the runs of a set-up spread wider than the target's margin (a shared "
-            "machine), its verdict is within the noise.",
+            "machine), its verdict is within the noise.  The CPU time is the process's (all "
+            "threads: the vector filter's batches run on up to one per CPU); a run's "
+            "descheduling on a shared machine lengthens its wall time, not its CPU time.",
         )
         res = {k: float(np.median(v)) for k, v in res.items()}
+        med_cpu = {k: float(np.median(v)) for k, v in cpu.items()}
         for what, num, den, goal in (
             ("PPO 8 envs, VecSafetyFilter GOCBF N=8 / unfiltered",
              "8 envs, VecSafetyFilter GOCBF N=8", "8 envs, unfiltered", 1.3),
@@ -375,6 +390,7 @@ def main(argv: list[str] | None = None) -> int:
             ("PPO 1 env, GOCBF N=8 / unfiltered", "1 env, GOCBF N=8", "1 env, unfiltered", 1.5),
         ):  # fmt: skip
             rep.target(what, res[num] / res[den], goal, lower=True)
+            rep.add(f"{what}, on the CPU-time medians: {med_cpu[num] / med_cpu[den]:.3g}x.")
     rep.write()
     return 0
 
