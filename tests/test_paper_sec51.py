@@ -158,14 +158,49 @@ def test_the_other_comparisons_stay_safe_and_feasible(form):
     assert np.all(cl.h >= -SAFE_TOL)
 
 
-def test_the_sections_verdicts_are_these_tests():
-    """``double_integrator.check_claims`` on the same closed loops says what the tests above
-    say (the solve-time claim aside: it depends on the machine)."""
-    loops = {
+def _all_loops():
+    """Comparison name -> its (run, closed loop) pairs, as the section passes them."""
+    return {
         name: [(r, loop(r.make_form(), r.horizon)) for r in runs]
         for name, (_, runs) in di.COMPARISONS.items()
     }
+
+
+def test_the_sections_verdicts_are_these_tests():
+    """``double_integrator.check_claims`` on the same closed loops says what the tests above
+    say (the solve-time claim aside: it depends on the machine)."""
+    loops = _all_loops()
     verdicts = [c for c in di.check_claims(loops, 100) if c.source != "Sec. 5.1 (1)"]
     failing = {c.source for c in verdicts if not c.holds}
     assert failing == {"Fig. 2", "Fig. 5a"}  # the xfail tests above
     assert all(c.holds is not None for c in verdicts)
+
+
+def test_the_solve_time_claim_compares_the_replays_medians():
+    """Sec. 5.1 (1) is decided by the side-by-side replay's medians (synthetic times here: the
+    rule, not this machine's speed), and is untested without a replay."""
+    loops = _all_loops()
+    runs = [r for r, _ in loops["conservative"]]
+
+    def verdict(replay):
+        (claim,) = [c for c in di.check_claims(loops, 100, replay) if c.source == "Sec. 5.1 (1)"]
+        return claim.holds
+
+    def times(cbf_ms, ocbf_ms):
+        return {
+            r.label: np.full(10, 1e-3 * (cbf_ms if r.form == "dcbf" else ocbf_ms)) for r in runs
+        }
+
+    assert verdict(times(0.05, 0.08)) is True
+    assert verdict(times(0.08, 0.05)) is False
+    assert verdict(None) is None
+
+
+def test_the_replay_times_every_controller_on_every_observation():
+    runs = di.COMPARISONS["conservative"][1][:2]
+    cl = loop(runs[0].make_form(), runs[0].horizon)
+    assert cl.observations.shape == (len(cl.inputs), 9)  # state (4), goal (2), obstacle (3)
+    trajectories = [cl.observations[:4], cl.observations[10:13]]
+    times = di.replay_solve_times(runs, trajectories, repeats=2)
+    assert times.shape == (2, 2 * 7)
+    assert np.all(np.isfinite(times)) and np.all(times > 0)

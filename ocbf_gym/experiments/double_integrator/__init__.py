@@ -19,7 +19,15 @@ double-integrator`` calls).
 """
 
 from .claims import PAPER_SOLVE_TIME_MS, check_claims
-from .closed_loop import COMPARISONS, ENV_ID, WEIGHTS, ClosedLoop, Run, run_closed_loop
+from .closed_loop import (
+    COMPARISONS,
+    ENV_ID,
+    WEIGHTS,
+    ClosedLoop,
+    Run,
+    replay_solve_times,
+    run_closed_loop,
+)
 from .section import run
 
 __all__ = [
@@ -30,6 +38,7 @@ __all__ = [
     "ClosedLoop",
     "Run",
     "check_claims",
+    "replay_solve_times",
     "run",
     "run_closed_loop",
 ]

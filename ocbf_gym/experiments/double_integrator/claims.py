@@ -77,7 +77,7 @@ def _increasing(values: Sequence[float]) -> bool:
     return all(a < b for a, b in itertools.pairwise(values))
 
 
-def _fig1(loops: _Loops) -> list[Claim]:
+def _fig1(loops: _Loops, replay: Mapping[str, np.ndarray] | None) -> list[Claim]:
     ocbf = _pick(loops, "conservative", lambda r: r.form == "ocbf-conservative")
     ws = ", ".join(_e(r.params["weight"]) for r, _ in ocbf)
     mins = [float(cl.h.min()) for _, cl in ocbf]
@@ -125,28 +125,46 @@ def _fig1(loops: _Loops) -> list[Claim]:
             None if untested else ok,
         )
     )
+    out.append(_solve_time_claim(loops, ocbf, replay))
+    return out
+
+
+def _solve_time_claim(loops: _Loops, ocbf, replay: Mapping[str, np.ndarray] | None) -> Claim:
+    """Sec. 5.1 (1) from the replay (:func:`~.closed_loop.replay_solve_times`): the closed
+    loops' own solve times compare different states at different moments (a loop that
+    hovers at the obstacle solves harder problems, and the load changes between loops), so the
+    verdict compares every Fig. 1 controller on the same observations, solved side by side."""
     cbf = _pick(loops, "conservative", lambda r: r.form == "dcbf")
     t_cbf = 1e3 * np.concatenate([cl.solve_time for _, cl in cbf])
     t_ocbf = 1e3 * np.concatenate([cl.solve_time for _, cl in ocbf])
     paper = PAPER_SOLVE_TIME_MS
-
-    def ms(t: np.ndarray) -> str:
-        return f"{np.mean(t):.3g}/{np.std(t):.2g} ms (fastest {np.min(t):.3g})"
-
-    out.append(
-        Claim(
-            "Sec. 5.1 (1)",
-            "the optimizable gamma adds solve time: MPC-OCBF is slower per step than MPC-CBF",
-            "fastest per-step solve over the MPC-OCBF runs of Fig. 1 slower than over the "
-            "MPC-CBF runs (the fastest is the cost load cannot distort: other processes only "
-            "add time; mean/std shown as the paper gives them)",
-            f"CBF {paper['MPC-CBF'][0]}/{paper['MPC-CBF'][1]} ms, OCBF "
-            f"{paper['MPC-OCBF'][0]}/{paper['MPC-OCBF'][1]} ms",
-            f"CBF {ms(t_cbf)}, OCBF {ms(t_ocbf)}",
-            bool(np.min(t_ocbf) > np.min(t_cbf)),
-        )
+    loops_text = (
+        f"closed loops: CBF {np.mean(t_cbf):.3g}/{np.std(t_cbf):.2g} ms, OCBF "
+        f"{np.mean(t_ocbf):.3g}/{np.std(t_ocbf):.2g} ms"
     )
-    return out
+    holds = None
+    if replay is None:
+        loops_text += "; not tested: the side-by-side replay did not run"
+    else:
+        r_cbf = 1e3 * np.concatenate([replay[r.label] for r, _ in cbf])
+        r_ocbf = 1e3 * np.concatenate([replay[r.label] for r, _ in ocbf])
+        m_cbf, m_ocbf = float(np.median(r_cbf)), float(np.median(r_ocbf))
+        loops_text = (
+            f"same observations, median: CBF {m_cbf:.3g} ms, OCBF {m_ocbf:.3g} ms "
+            f"({m_ocbf / m_cbf:.3g}x, {r_cbf.size} and {r_ocbf.size} solves); {loops_text}"
+        )
+        holds = m_ocbf > m_cbf
+    return Claim(
+        "Sec. 5.1 (1)",
+        "the optimizable gamma adds solve time: MPC-OCBF is slower per step than MPC-CBF",
+        "median per-step solve of the MPC-OCBF controllers of Fig. 1 above the MPC-CBF ones', "
+        "every controller solving the observations of every Fig. 1 loop side by side (the "
+        "closed loops' mean/std shown as the paper gives them)",
+        f"CBF {paper['MPC-CBF'][0]}/{paper['MPC-CBF'][1]} ms, OCBF "
+        f"{paper['MPC-OCBF'][0]}/{paper['MPC-OCBF'][1]} ms",
+        loops_text,
+        holds,
+    )
 
 
 def _fig2(loops: _Loops, steps: int) -> list[Claim]:
@@ -305,15 +323,20 @@ def _fig6(loops: _Loops) -> list[Claim]:
     ]
 
 
-def check_claims(loops: _Loops, steps: int) -> list[Claim]:
+def check_claims(
+    loops: _Loops, steps: int, replay: Mapping[str, np.ndarray] | None = None
+) -> list[Claim]:
     """The verdicts of Sec. 5.1.
 
     Args:
         loops: comparison name (a key of :data:`COMPARISONS`) -> its (run, closed loop) pairs.
         steps: the number of steps every closed loop was run for.
+        replay: run label -> per-solve times [s] of that run's controller on the Fig. 1
+            loops' observations (:func:`~.closed_loop.replay_solve_times`), for the
+            solve-time claim (None: that claim is not tested).
     """
     return [
-        *_fig1(loops),
+        *_fig1(loops, replay),
         *_fig2(loops, steps),
         *_fig3(loops),
         *_fig4(loops),

@@ -9,6 +9,8 @@ each solve (gamma_0, omega_0, S_0), which is what acts on the applied input.
 
 from __future__ import annotations
 
+import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import gymnasium as gym
@@ -17,7 +19,15 @@ import numpy as np
 from ... import forms
 from ...controllers import MPCController
 
-__all__ = ["COMPARISONS", "ENV_ID", "WEIGHTS", "ClosedLoop", "Run", "run_closed_loop"]
+__all__ = [
+    "COMPARISONS",
+    "ENV_ID",
+    "WEIGHTS",
+    "ClosedLoop",
+    "Run",
+    "replay_solve_times",
+    "run_closed_loop",
+]
 
 ENV_ID = "ocbf_gym/DoubleIntegrator-v0"
 WEIGHTS = (1e2, 1e3, 1e4, 1e5)
@@ -114,6 +124,7 @@ class ClosedLoop:
         solve_time: (T,) solver wall time [s].
         iterations: (T,) solver iterations.
         dt: time step [s].
+        observations: (T, n_obs) the observation each step's solve was given.
     """
 
     states: np.ndarray
@@ -127,6 +138,7 @@ class ClosedLoop:
     solve_time: np.ndarray
     iterations: np.ndarray
     dt: float
+    observations: np.ndarray
 
     @property
     def infeasible_steps(self) -> int:
@@ -164,8 +176,9 @@ def run_closed_loop(
     ctrl = MPCController.from_env(env, horizon=horizon, form=form, backend=backend)
     obs, info = env.reset(seed=0)
     states, inputs, hs = [env.unwrapped.state], [], [info["h_min"]]
-    v0, decay, ok, fb, st, it = [], [], [], [], [], []
+    v0, decay, ok, fb, st, it, seen = [], [], [], [], [], [], []
     for _ in range(steps):
+        seen.append(np.array(obs, dtype=float))
         ctrl.predict(obs)
         sol = ctrl.last_solution
         obs, _, terminated, truncated, info = env.step(sol.applied)
@@ -195,4 +208,40 @@ def run_closed_loop(
         solve_time=np.array(st),
         iterations=np.array(it),
         dt=env.unwrapped.system.dt,
+        observations=np.array(seen),
     )
+
+
+def replay_solve_times(
+    runs: Sequence[Run], trajectories: Sequence[np.ndarray], *, repeats: int = 2
+) -> np.ndarray:
+    """Per-solve wall times [s] of the runs' controllers on the same observations:
+    (len(runs), repeats * total steps of ``trajectories``).
+
+    For each trajectory (T, n_obs) of observations (a closed loop's
+    :attr:`ClosedLoop.observations`) and each repeat, every controller steps through it from
+    a reset, so that it warm-starts from its own last solve as in a closed loop, and at each
+    step the controllers solve one after the other, their order rotating from step to step.
+    Why: a closed loop's own solve times depend on the states it visits, and loops run at
+    different times see different machine load, while here each step's solves share the
+    state and the moment.  One untimed solve per controller first builds what its first solve
+    would (the step kernel).
+    """
+    env = gym.make(ENV_ID)
+    ctrls = [MPCController.from_env(env, horizon=r.horizon, form=r.make_form()) for r in runs]
+    env.close()
+    for c in ctrls:
+        c.predict(trajectories[0][0])
+    n = len(ctrls)
+    times: list[list[float]] = [[] for _ in ctrls]
+    for rep in range(repeats):
+        for observations in trajectories:
+            for c in ctrls:
+                c.reset()
+            for t, obs in enumerate(observations):
+                for k in range(n):
+                    j = (t + rep + k) % n
+                    t0 = time.perf_counter()
+                    ctrls[j].predict(obs)
+                    times[j].append(time.perf_counter() - t0)
+    return np.array(times)

@@ -12,7 +12,7 @@ import numpy as np
 from ...executors import TaskError, run_tasks
 from ..report import claims_markdown, command_line, header, md_table, write_verdicts
 from .claims import check_claims
-from .closed_loop import COMPARISONS, ClosedLoop, Run, run_closed_loop
+from .closed_loop import COMPARISONS, ClosedLoop, Run, replay_solve_times, run_closed_loop
 from .figures import plot_comparison
 
 __all__ = ["run"]
@@ -95,7 +95,12 @@ def run(out_dir: Path, *, quick: bool = False, jobs: int | None = None) -> Path:
     loops: dict[str, list[tuple[Run, ClosedLoop]]] = {name: [] for name in COMPARISONS}
     for i, (name, r, _) in enumerate(items):
         loops[name].append((r, results[i]))
-    verdicts = check_claims(loops, steps)
+    # the solve-time claim's side-by-side replay, here in one process after the loops ran
+    fig1 = loops["conservative"]
+    trajectories = [cl.observations for _, cl in fig1]
+    times = replay_solve_times([r for r, _ in fig1], trajectories)
+    replay = {r.label: t for (r, _), t in zip(fig1, times, strict=True)}
+    verdicts = check_claims(loops, steps, replay)
     sections = []
     for name, (fig_name, _) in COMPARISONS.items():
         pairs = loops[name]
