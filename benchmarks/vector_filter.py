@@ -10,9 +10,10 @@ Three comparisons, each measured side by side in one process, the set-ups interl
    Every filter MPC's fallback chain is built before the timing (``MPC.build_fallbacks``, the
    table gives its one-time cost): else the per-sub-env filters would build theirs eight times
    in the timed steps, the vector filter's shared MPC once.  The page also gives the lowest
-   ratio the cores allow: the bare env's time, plus the per-sub-env filters' own work spread
-   evenly over the cores available, over the per-sub-env time (the batched filter does the
-   same solves, so on two cores it cannot go below about half).
+   ratio the machine's cores allow: the bare env's time, plus the per-sub-env filters' own
+   work spread evenly over every core, over the per-sub-env time (the batched filter does the
+   same solves, so on two cores it cannot go below about half; the cores a run actually gets
+   on a shared machine, measured at its start, can be fewer).
 2. **Swarm** (``unicycle_swarm_v0``, 6 agents, 300 steps, DCBF N = 8, uniform random
    proposals): the batched ``ParallelSafetyFilter`` against the per-agent loop as it was
    before batching (the agents solved in turn, sharing one MPC's backoff), the same without
@@ -293,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
     warnings.simplefilter("ignore")
     rep = Report("Batched safety filtering", args.out)
     rep.add(__doc__.split("\n\n", 1)[1].split("\nUsage")[0].strip())
-    cores = min(parallel_capacity(), float(os.cpu_count() or 1))
+    cores = parallel_capacity()
     rep.add(
         f"Cores available to this run (two busy processes against one): "
         f"{cores:.2f} of {os.cpu_count()}."
@@ -327,10 +328,11 @@ def main(argv: list[str] | None = None) -> int:
                 0.4,
                 lower=True,
             )
-            floor = (bare + (per["ms"] - bare) / cores) / per["ms"]
+            n_cpu = os.cpu_count() or 1
+            floor = (bare + (per["ms"] - bare) / n_cpu) / per["ms"]
             rep.add(
-                f"Lowest ratio {cores:.2f} cores allow ({label}): {floor:.3g}x (the bare env, "
-                f"plus the per-sub-env filters' work spread evenly over the cores)."
+                f"Lowest ratio {n_cpu} cores allow ({label}): {floor:.3g}x (the bare env, "
+                f"plus the per-sub-env filters' work spread evenly over every core)."
             )
             rest = (vec["ms"] - bare - vec["ipopt_ms"]) / (per["ms"] - bare - per["ipopt_ms"])
             rep.add(
