@@ -380,9 +380,12 @@ def main(argv: list[str] | None = None) -> int:
             "where the runs of a set-up spread wider than the target's margin (a shared "
             "machine), its verdict is within the noise.  The CPU time is the process's (all "
             "threads: the vector filter's batches run on up to one per CPU); a run's "
-            "descheduling on a shared machine lengthens its wall time, not its CPU time.",
+            "descheduling on a shared machine lengthens its wall time, not its CPU time.  A "
+            "repeat runs every set-up in turn, so each repeat's own ratio compares runs "
+            "seconds apart, which a machine whose speed drifts over minutes affects alike.",
         )
-        res = {k: float(np.median(v)) for k, v in res.items()}
+        runs = res
+        res = {k: float(np.median(v)) for k, v in runs.items()}
         med_cpu = {k: float(np.median(v)) for k, v in cpu.items()}
         for what, num, den, goal in (
             ("PPO 8 envs, VecSafetyFilter GOCBF N=8 / unfiltered",
@@ -392,7 +395,11 @@ def main(argv: list[str] | None = None) -> int:
             ("PPO 1 env, GOCBF N=8 / unfiltered", "1 env, GOCBF N=8", "1 env, unfiltered", 1.5),
         ):  # fmt: skip
             rep.target(what, res[num] / res[den], goal, lower=True)
-            rep.add(f"{what}, on the CPU-time medians: {med_cpu[num] / med_cpu[den]:.3g}x.")
+            paired = np.median(np.divide(runs[num], runs[den]))  # each repeat's own pair
+            rep.add(
+                f"{what}: on the CPU-time medians {med_cpu[num] / med_cpu[den]:.3g}x; the "
+                f"median of each repeat's own ratio (its runs seconds apart) {paired:.3g}x."
+            )
     rep.write()
     return 0
 
