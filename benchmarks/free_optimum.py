@@ -59,7 +59,7 @@ def _controller(spec, form, horizon, certified, setup):
     settings = MPCSettings(free_optimum=setup != "every step solved")
     ctrl = SafetyFilterController(spec, form, horizon, certified=certified, settings=settings)
     if setup == "shifted start":
-        for mpc in ctrl._certified.mpcs if ctrl._certified else [ctrl.mpc]:
+        for mpc in ctrl.mpcs:
             mpc._free_start = False  # before the first step builds the step kernel
     return ctrl
 

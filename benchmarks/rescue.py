@@ -63,11 +63,6 @@ class Tally:
                 n_ipopt, f"{t_ipopt:.2f}", rescued, self.fallbacks]  # fmt: skip
 
 
-def _filter_mpcs(env) -> list:
-    cert = env.controller._certified
-    return list(cert.mpcs) if cert is not None else [env.controller.mpc]
-
-
 def single(label: str, certified: bool, episodes: int) -> list[list]:
     envs, tallies = {}, {}
     for name, rescue in (("rescue", True), ("no rescue", False)):
@@ -75,7 +70,7 @@ def single(label: str, certified: bool, episodes: int) -> list[list]:
                            settings=MPCSettings(rescue=rescue))  # fmt: skip
         env.reset(seed=0)
         env.step(np.zeros(2, np.float32))  # builds (and loads) the solvers, untimed
-        envs[name], tallies[name] = env, Tally(_filter_mpcs(env))
+        envs[name], tallies[name] = env, Tally(list(env.controller.mpcs))
     for ep in range(episodes):
         for name, env in envs.items():
             tally, rng = tallies[name], np.random.default_rng(ep)

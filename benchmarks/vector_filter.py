@@ -87,8 +87,7 @@ def _unique_mpcs(ctrls) -> list:
     mode)."""
     out: dict[int, object] = {}
     for c in ctrls:
-        cert = getattr(c, "_certified", None)
-        out.update((id(m), m) for m in (cert.mpcs if cert is not None else [c.mpc]))
+        out.update((id(m), m) for m in c.mpcs)
     return list(out.values())
 
 
@@ -358,11 +357,11 @@ def main(argv: list[str] | None = None) -> int:
             5.0,
         )
     if "training" not in args.skip:
-        res, cpu = training(args.ppo_repeats, args.ppo_steps)
+        runs, cpu = training(args.ppo_repeats, args.ppo_steps)
         rep.add(f"## PPO, {args.ppo_steps} steps ({args.ppo_repeats} run(s) per set-up)")
         rows = [
             [k, f"{np.median(v):.2f}", f"{min(v):.2f}", f"{max(v):.2f}", f"{np.median(cpu[k]):.2f}"]
-            for k, v in res.items()
+            for k, v in runs.items()
         ]
         rep.table(
             [
@@ -384,7 +383,6 @@ def main(argv: list[str] | None = None) -> int:
             "repeat runs every set-up in turn, so each repeat's own ratio compares runs "
             "seconds apart, which a machine whose speed drifts over minutes affects alike.",
         )
-        runs = res
         res = {k: float(np.median(v)) for k, v in runs.items()}
         med_cpu = {k: float(np.median(v)) for k, v in cpu.items()}
         for what, num, den, goal in (

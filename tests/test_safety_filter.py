@@ -572,3 +572,14 @@ def test_a_previous_plan_fallback_stays_inside_the_action_box():
     u, how = mem.fallback(failed, spec, np.zeros(4))
     assert how == "previous_plan[1]"
     assert np.all(u <= spec.system.u_ub) and np.all(u >= spec.system.u_lb)
+
+
+def test_mpcs_lists_every_mpc_the_filter_solves_with():
+    spec = gym.make("ocbf_gym/DoubleIntegrator-v0").unwrapped.control_spec()
+    plain = SafetyFilterController(spec, horizon=1, certified=False)
+    assert plain.mpcs == (plain.mpc,)
+    cert = SafetyFilterController(spec, horizon=1)
+    assert cert.certified and cert.mpc in cert.mpcs
+    assert cert.mpcs == tuple(cert._certified.mpcs)
+    twin = cert.twin()
+    assert twin.mpcs == cert.mpcs  # twins share the compiled problems

@@ -311,6 +311,14 @@ class SafetyFilterController:
         return self.mpc.horizon
 
     @property
+    def mpcs(self) -> tuple[MPC, ...]:
+        """Every MPC this filter solves with: a certified filter's one per mode (each with its
+        own fallback chain, :meth:`MPC.build_fallbacks <ocbf_gym.mpc.MPC.build_fallbacks>`),
+        else its one MPC."""
+        cert = self._certified
+        return tuple(cert.mpcs) if cert is not None else (self.mpc,)
+
+    @property
     def form(self) -> CBFForm:
         return self.mpc.form
 
