@@ -17,10 +17,19 @@ import os
 import platform
 import shlex
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
-__all__ = ["Report", "add_out_argument", "cpu_model", "md_table", "percentile"]
+__all__ = [
+    "Report",
+    "add_out_argument",
+    "cpu_model",
+    "md_table",
+    "parallel_capacity",
+    "percentile",
+    "spin_time",
+]
 
 
 def cpu_model() -> str:
@@ -39,6 +48,39 @@ def _load() -> str:
         return " ".join(f"{v:.2f}" for v in os.getloadavg())
     except OSError:  # pragma: no cover - not available on this platform
         return "n/a"
+
+
+def _spin(n: int = 3_000_000) -> None:
+    s = 0
+    for i in range(n):
+        s += i
+
+
+def spin_time() -> float:
+    """Wall time [s] of a bare CPython loop of 3 million ``s += i``: how fast one core of this
+    machine runs interpreted code right now (a probe of fixed work, to compare machines and
+    runs whose absolute times differ)."""
+    t0 = time.perf_counter()
+    _spin()
+    return time.perf_counter() - t0
+
+
+def parallel_capacity() -> float:
+    """CPU cores this run gets: 2 x (one busy process's time) / (two busy processes' time), on
+    a shared machine less than the core count (a batch's threads cannot beat it)."""
+    from multiprocessing import Process
+
+    def wall(k: int) -> float:
+        procs = [Process(target=_spin) for _ in range(k)]
+        t0 = time.perf_counter()
+        for p in procs:
+            p.start()
+        for p in procs:
+            p.join()
+        return time.perf_counter() - t0
+
+    wall(1)
+    return 2 * wall(1) / wall(2)
 
 
 def percentile(values: Sequence[float], q: float) -> float:

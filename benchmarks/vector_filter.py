@@ -43,7 +43,7 @@ import warnings
 
 import gymnasium as gym
 import numpy as np
-from _report import Report, add_out_argument
+from _report import Report, add_out_argument, parallel_capacity
 from _timing import REFERENCE_CLOCK, clock_reference
 
 import ocbf_gym  # noqa: F401  (registers the envs)
@@ -56,30 +56,6 @@ N_ENVS = 8
 GOCBF = forms.GOCBF(s0=1.0, weight=1e2)
 
 clock_reference()  # the benchmark's own accounting of IPOPT's time
-
-
-def _spin(n: int = 3_000_000) -> None:
-    s = 0
-    for i in range(n):
-        s += i
-
-
-def parallel_capacity() -> float:
-    """CPU cores this run gets: 2 x (one busy process's time) / (two busy processes' time), on
-    a shared machine less than the core count (a batch's threads cannot beat it)."""
-    from multiprocessing import Process
-
-    def wall(k: int) -> float:
-        procs = [Process(target=_spin) for _ in range(k)]
-        t0 = time.perf_counter()
-        for p in procs:
-            p.start()
-        for p in procs:
-            p.join()
-        return time.perf_counter() - t0
-
-    wall(1)
-    return 2 * wall(1) / wall(2)
 
 
 def _unique_mpcs(ctrls) -> list:
