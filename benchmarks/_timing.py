@@ -140,17 +140,23 @@ def ab_main(doc: str, name: str, column: str, setups: Callable, argv=None) -> in
     return 0
 
 
-#: [solves, wall time [s]] in the reference solver (IPOPT) per MPC (its ``id``), counted once
-#: :func:`clock_reference` has run.
+#: [solves, wall time [s]] in the reference solver (IPOPT) per MPC (keyed by
+#: :func:`reference_key`), counted once :func:`clock_reference` has run.
 REFERENCE_CLOCK: dict[int, list] = {}
+
+
+def reference_key(mpc) -> int:
+    """The key of ``mpc`` in :data:`REFERENCE_CLOCK`: the id of its fallback chain."""
+    return id(mpc.fallbacks)
 
 
 def clock_reference() -> None:
     """Count every MPC's reference solves and their wall time in :data:`REFERENCE_CLOCK` (the
-    benchmarks' own accounting: ``MPC._solve_reference`` wrapped, once per process)."""
-    from ocbf_gym.mpc.core import MPC
+    benchmarks' own accounting: ``FallbackChain.reference_solution`` wrapped, once per
+    process)."""
+    from ocbf_gym.mpc.chain import FallbackChain
 
-    inner = MPC._solve_reference
+    inner = FallbackChain.reference_solution
     if getattr(inner, "clocked", False):
         return
 
@@ -164,4 +170,4 @@ def clock_reference() -> None:
             acc[1] += time.perf_counter() - t0
 
     clocked.clocked = True
-    MPC._solve_reference = clocked
+    FallbackChain.reference_solution = clocked

@@ -73,7 +73,7 @@ def crowd_inputs(episodes: int):
 def compare(mpc, inputs) -> list[list[object]]:
     settings, tr, fast = mpc.settings, mpc._tr, mpc._fast
     stop_recording(mpc)
-    own = mpc._own_settings(dict(backends.get("fatrop-c").crossover_options))
+    own = mpc.fallbacks.own_settings(dict(backends.get("fatrop-c").crossover_options))
     solvers = {name: build_fast(tr, backends.get(name), own) for name in CROSSOVERS}
     counts = collections.Counter()
     tally = {name: [0, 0.0] for name in CROSSOVERS}
@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     for label, record in loops.items():
         mpc, inputs = record()
-        crossover = mpc._crossover.name if mpc._crossover is not None else "none"
+        crossover = mpc.fallbacks.crossover.name if mpc.fallbacks.crossover is not None else "none"
         rep.add(f"## {label} (the default's crossover: `{crossover}`)")
         rep.add(md_table(header, compare(mpc, inputs)))
     rep.write()

@@ -27,7 +27,7 @@ import warnings
 import gymnasium as gym
 import numpy as np
 from _report import Report, add_out_argument, percentile
-from _timing import REFERENCE_CLOCK, clock_reference
+from _timing import REFERENCE_CLOCK, clock_reference, reference_key
 
 import ocbf_gym  # noqa: F401  (registers the envs)
 from ocbf_gym import forms
@@ -52,7 +52,7 @@ class Tally:
         self.rescues0 = sum(m.n_rescues for m in self.mpcs)
 
     def _ipopt(self):
-        rows = [REFERENCE_CLOCK.get(id(m), (0, 0.0)) for m in self.mpcs]
+        rows = [REFERENCE_CLOCK.get(reference_key(m), (0, 0.0)) for m in self.mpcs]
         return sum(r[0] for r in rows), sum(r[1] for r in rows)
 
     def row(self, label: str, name: str) -> list:

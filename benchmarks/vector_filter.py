@@ -44,7 +44,7 @@ import warnings
 import gymnasium as gym
 import numpy as np
 from _report import Report, add_out_argument, parallel_capacity
-from _timing import REFERENCE_CLOCK, clock_reference
+from _timing import REFERENCE_CLOCK, clock_reference, reference_key
 
 import ocbf_gym  # noqa: F401  (registers the envs)
 from ocbf_gym import forms
@@ -68,7 +68,7 @@ def _unique_mpcs(ctrls) -> list:
 
 
 def _mpcs(ctrls) -> set[int]:
-    return {id(m) for m in _unique_mpcs(ctrls)}
+    return {reference_key(m) for m in _unique_mpcs(ctrls)}
 
 
 def _build_fallbacks(ctrls) -> float:

@@ -265,7 +265,7 @@ def test_fatrop_crossover_finishes_what_fatrop_left_short():
         by.append(sol.backend)
         obs, *_ = env.step(sol.u0)
     assert by[0] in RESCUE
-    assert mpc._crossover.name == "sqp-qrqp-c"  # nonlinear dynamics: the exact-Hessian SQP
+    assert mpc.fallbacks.crossover.name == "sqp-qrqp-c"  # nonlinear dynamics: the exact-Hessian SQP
     assert by[1] == "sqp-qrqp-c" and set(by[1:]) <= {"sqp-qrqp-c", "fatrop-c"}
     assert mpc.n_backend_fallbacks == mpc.n_rescues == 1
 
@@ -282,7 +282,7 @@ def test_fatrop_crossover_starts_only_from_an_answer_close_to_a_kkt_point():
     good = mpc.solve(*args)
     assert good.success and good.backend == "fatrop-c"
     far = mpc.rollout_guess(inp.x0, lambda x: np.zeros(2), inp.barrier_params)
-    cross = mpc._crossover
+    cross = mpc.fallbacks.crossover
     assert cross.name == "sqp-qrqp-convex-c"  # linear dynamics (Backend.crossover_linear)
     starts = []
     start_from = cross.start_from
@@ -333,7 +333,7 @@ def test_the_second_backend_answers_a_rejected_first_from_the_guess():
     # optimum it starts from the guess the second solver gets
     mpc = make(backend="sqp-convex-fatrop-c")
     ref = make(backend="fatrop-c", free_optimum=False)
-    assert mpc.backend == "sqp-convex-fatrop-c" and mpc._second.name == "fatrop-c"
+    assert mpc.backend == "sqp-convex-fatrop-c" and mpc.fallbacks.second.name == "fatrop-c"
     calls = []
     real = mpc._fast.run
     mpc._fast.run = lambda w0: calls.append(1) or (real(w0)[0] and False, "planted", -1)
@@ -351,7 +351,7 @@ def test_the_crossover_starts_from_the_second_backends_answer():
     make, args = _certified_gocbf()
     mpc = make(backend="sqp-convex-fatrop-c")
     mpc._fast.run = lambda w0: (False, "planted", -1)
-    second, cross = mpc._second, mpc._crossover
+    second, cross = mpc.fallbacks.second, mpc.fallbacks.crossover
     real = second.run
     second.run = lambda w0: (real(w0)[0] and False, "planted", -1)  # the point stays FATROP's
     sources = []

@@ -27,21 +27,21 @@ def _mpc(**settings):
     args = (inputs.x0, inputs.x_ref, inputs.barrier_params)
     good = mpc.solve(*args)
     seen = []
-    solve = mpc._reference.solve
+    solve = mpc.fallbacks.reference.solve
 
     def spy(p, w0, *, expect_infeasible=False):
         seen.append(expect_infeasible)
         return solve(p, w0, expect_infeasible=expect_infeasible)
 
-    mpc._reference.solve = spy
+    mpc.fallbacks.reference.solve = spy
     return mpc, args, good, seen
 
 
 def test_ipopt_expects_an_infeasible_problem_only_after_infeasible_answers():
     mpc, args, good, seen = _mpc()
     _plant(mpc.fast_solver, good.w)  # feasible, rejected: IPOPT with its defaults
-    _plant(mpc._rescue_solver(RESCUE[0]), good.w + 10.0)
-    _plant(mpc._rescue_solver(RESCUE[1]), good.w + 10.0)
+    _plant(mpc.fallbacks.rescue_solver(RESCUE[0]), good.w + 10.0)
+    _plant(mpc.fallbacks.rescue_solver(RESCUE[1]), good.w + 10.0)
     assert mpc.solve(*args).backend == REFERENCE_BACKEND
     assert seen == [False]
     mpc.reset()
@@ -49,7 +49,7 @@ def test_ipopt_expects_an_infeasible_problem_only_after_infeasible_answers():
     sol = mpc.solve(*args)
     assert sol.backend == REFERENCE_BACKEND and sol.success  # the problem is feasible
     assert seen == [False, True]
-    assert set(mpc._reference._fns) == {False, True}  # two IPOPTs, both built
+    assert set(mpc.fallbacks.reference._fns) == {False, True}  # two IPOPTs, both built
 
 
 def test_a_skipped_fast_backend_without_rescues_is_not_evidence():
@@ -73,7 +73,7 @@ def test_the_second_ipopt_gets_the_option_unless_the_user_set_it(monkeypatch, us
     opts = {} if user is None else {"ipopt.expect_infeasible_problem": user}
     mpc, args, good, seen = _mpc(solver_options=opts)
     _plant(mpc.fast_solver, good.w + 10.0)
-    _plant(mpc._rescue_solver(RESCUE[0]), good.w + 10.0)
+    _plant(mpc.fallbacks.rescue_solver(RESCUE[0]), good.w + 10.0)
     assert mpc.solve(*args).success and seen == [True]
     key = "ipopt.expect_infeasible_problem"
     assert built[-1][key] == (EXPECT_INFEASIBLE[key] if user is None else user)

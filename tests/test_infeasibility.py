@@ -93,8 +93,8 @@ def test_a_proved_step_fails_at_once_and_ipopt_agrees(spec, monkeypatch):
     def forbidden(*args, **kwargs):
         raise AssertionError("the rescues and IPOPT must not run on a proved step")
 
-    monkeypatch.setattr(mpc._reference, "solve", forbidden)
-    monkeypatch.setattr(type(mpc), "_rescue_solver", forbidden)
+    monkeypatch.setattr(mpc.fallbacks.reference, "solve", forbidden)
+    monkeypatch.setattr(type(mpc.fallbacks), "rescue_solver", forbidden)
     result = ctrl.filter(obs, np.array([1.0, 0.0]))
     sol = result.solution
     assert not sol.success and sol.status == STATUS
@@ -115,7 +115,7 @@ def test_built_fallbacks_are_not_built_at_a_step(spec, monkeypatch):
     import dataclasses
 
     from ocbf_gym import backends
-    from ocbf_gym.mpc import core
+    from ocbf_gym.mpc import chain
 
     obs, _ = gym.make(DI).reset(seed=0)
     wall = obs.copy()
@@ -133,8 +133,8 @@ def test_built_fallbacks_are_not_built_at_a_step(spec, monkeypatch):
         mp.setattr(mpc._fast, "run", fail)
         out.append(ctrl.filter(obs, proposal).solution)
         ctrl.reset()
-        for name in mpc._rescue_names:
-            mp.setattr(mpc._rescue_solver(name), "run", fail)
+        for name in mpc.fallbacks.rescue_names:
+            mp.setattr(mpc.fallbacks.rescue_solver(name), "run", fail)
         out.append(ctrl.filter(obs, proposal).solution)
         if monkeypatch is None:
             mp.undo()
@@ -148,9 +148,9 @@ def test_built_fallbacks_are_not_built_at_a_step(spec, monkeypatch):
     def built_at_a_step(*args, **kwargs):
         raise AssertionError("a fallback solver was built at a step")
 
-    monkeypatch.setattr(core, "build_fast", built_at_a_step)
-    monkeypatch.setattr(core, "AffineCertificate", built_at_a_step)
-    monkeypatch.setattr(core, "VertexCertificate", built_at_a_step)
+    monkeypatch.setattr(chain, "build_fast", built_at_a_step)
+    monkeypatch.setattr(chain, "AffineCertificate", built_at_a_step)
+    monkeypatch.setattr(chain, "VertexCertificate", built_at_a_step)
     ipopt = backends.get(backends.REFERENCE_BACKEND)
     monkeypatch.setitem(
         backends.REGISTRY,

@@ -239,16 +239,16 @@ def test_cold_retry_solves_a_failed_warm_start_again_from_the_cold_guess(spec):
         mpc = MPC(spec, forms.DCBF(0.1), 4, settings=settings)
         first = mpc.solve(x0, np.zeros(4), OBSTACLE)
         assert first.success
-        calls, real = [], mpc._chain
+        calls, real = [], mpc.fallbacks.run
 
-        def spy(p, w0, lam, backoff, attempt, real=real, calls=calls):
-            sol = real(p, w0, lam, backoff, attempt)
+        def spy(p, w0, lam, backoff, attempt, counts, real=real, calls=calls):
+            sol = real(p, w0, lam, backoff, attempt, counts)
             calls.append(w0.copy())
             if len(calls) == 1:  # the warm-started attempt "fails"
                 return dataclasses.replace(sol, success=False, status="planted failure")
             return sol
 
-        mpc._chain = spy
+        mpc.fallbacks.run = spy
         sol = mpc.solve(x0, np.zeros(4), OBSTACLE, warm_start=first)
         if cold_retry:
             assert len(calls) == 2 and sol.success

@@ -67,8 +67,8 @@ def test_proxqp_only_after_a_feasible_answer():
     mpc, args = _problem(MPCSettings(backend="sqp-qrqp"))
     good = mpc.solve(*args)
     _plant(mpc.fast_solver, good.w + 10.0)  # far outside the state bounds
-    _plant(mpc._rescue_solver(RESCUE[0]), good.w + 10.0)
-    proxqp = mpc._rescue_solver(RESCUE[1])
+    _plant(mpc.fallbacks.rescue_solver(RESCUE[0]), good.w + 10.0)
+    proxqp = mpc.fallbacks.rescue_solver(RESCUE[1])
     calls = []
     run = proxqp.run
     proxqp.run = lambda w0: calls.append(1) or run(w0)
@@ -77,7 +77,7 @@ def test_proxqp_only_after_a_feasible_answer():
     assert sol.fallback_backend == REFERENCE_BACKEND and mpc.n_rescues == 0
     assert mpc.backoff.skip_left == 1  # IPOPT answered: the backoff starts
     mpc.reset()
-    _plant(mpc._rescue_solver(RESCUE[0]), good.w)  # DAQP's answer feasible: ProxQP runs
+    _plant(mpc.fallbacks.rescue_solver(RESCUE[0]), good.w)  # DAQP's answer feasible: ProxQP runs
     sol = mpc.solve(*args)
     assert calls and sol.backend == RESCUE[1] and mpc.n_rescues == 1
 

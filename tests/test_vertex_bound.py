@@ -73,7 +73,7 @@ def test_the_bound_of_the_obstacle_row_is_its_maximum_at_a_corner(spec):
 def _assert_ipopt_fails(mpc, p, w0):
     """``mpc``'s IPOPT, from ``w0`` and from rest, returns no point that passes its check."""
     for guess in (w0, mpc._cold_guess(p)):
-        w, _, status, ok, _, _ = mpc._reference.solve(p, guess)
+        w, _, status, ok, _, _ = mpc.fallbacks.reference.solve(p, guess)
         mpc._check.eval(w, p, None, None)
         assert not (ok and float(mpc._check.viol[0]) <= mpc.settings.check_tol), status
 
@@ -202,8 +202,8 @@ def test_a_proved_step_fails_at_once_and_ipopt_agrees(spec, monkeypatch):
     def forbidden(*args, **kwargs):
         raise AssertionError("the rescues and IPOPT must not run on a proved step")
 
-    monkeypatch.setattr(mpc._reference, "solve", forbidden)
-    monkeypatch.setattr(type(mpc), "_rescue_solver", forbidden)
+    monkeypatch.setattr(mpc.fallbacks.reference, "solve", forbidden)
+    monkeypatch.setattr(type(mpc.fallbacks), "rescue_solver", forbidden)
     result = ctrl.filter(obs, np.array([1.0, 0.0]))
     sol = result.solution
     assert not sol.success and sol.status == STATUS
@@ -233,15 +233,15 @@ def test_every_proved_swarm_step_is_one_ipopt_fails():
     mpc = next(iter(penv._controllers.values())).mpc
     ipopt = MPC.filter(mpc.spec, "dcbf", 8, settings=MPCSettings(backend="ipopt"))
     proved = []
-    prove = mpc._proved_infeasible
+    prove = mpc.fallbacks.proved_infeasible
 
-    def spy(p, w0):
-        sol = prove(p, w0)
+    def spy(p, w0, counts):
+        sol = prove(p, w0, counts)
         if sol is not None and sol.status == STATUS:
             proved.append((p.copy(), w0.copy()))
         return sol
 
-    mpc._proved_infeasible = spy
+    mpc.fallbacks.proved_infeasible = spy
     rng = np.random.default_rng(0)
     penv.reset(seed=0)
     while penv.agents:

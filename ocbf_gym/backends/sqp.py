@@ -33,7 +33,7 @@ IPOPT often until its iteration cap, and qrqp's active-set changes cycle.  (A ce
 viability margin keeps its own problems off that edge, ``MPCSettings.viability_margin``; the
 paper's uncertified filters still reach it.)  Two SQPs whose QP
 solvers cope are the rescues every fast backend runs, in turn, from the same guess and before
-IPOPT, when its answers are rejected (:mod:`ocbf_gym.mpc.core`): DAQP, a dual active-set
+IPOPT, when its answers are rejected (:mod:`ocbf_gym.mpc.chain`): DAQP, a dual active-set
 method (cheap, and quick to give up on an infeasible QP), then ProxQP, a proximal
 augmented-Lagrangian method that regularises the multipliers (slower, and run only on a
 problem known to be feasible, ``Backend.feasible_only``: on an infeasible QP its inner

@@ -13,7 +13,10 @@ module                                 what it holds
 :mod:`~ocbf_gym.mpc.batch`             one call of the compiled solver for many problems
 :mod:`~ocbf_gym.mpc.kernel`            a closed loop's steady-state step in one compiled call
 :mod:`~ocbf_gym.mpc.infeasibility`     a proof from the affine rows that a step is infeasible
-:mod:`~ocbf_gym.mpc.core`              :class:`MPC`, which owns the fallback chain
+:mod:`~ocbf_gym.mpc.vertex_bound`      a proof from a row over its variables' box
+:mod:`~ocbf_gym.mpc.free_optimum`      the cost's minimiser over the bounds, where it is feasible
+:mod:`~ocbf_gym.mpc.chain`             the fallback chain: the solvers after the fast one, in turn
+:mod:`~ocbf_gym.mpc.core`              :class:`MPC`: built once, solved many times
 =====================================  ==========================================================
 
 The solver backends themselves are :mod:`ocbf_gym.backends`.

@@ -10,43 +10,11 @@ quadratic cost over the variable bounds alone, :mod:`~ocbf_gym.mpc.free_optimum`
 every row and bound exactly, it is the solution (backend :data:`FREE_OPTIMUM`), whatever the
 backend (``MPCSettings.free_optimum``).
 
-**The fallback chain** of a fast backend, per solve:
-
-1. the fast solver from the warm start (the last plan shifted, with its shifted multipliers);
-2. if rejected (:func:`~ocbf_gym.mpc.check.accepts`) and it had multipliers, once more from
-   zero multipliers (the shifted ones can mislead an SQP; skipped for a backend that ignores
-   initial multipliers, ``Backend.dual_warm_start``, and where the rejected answer was
-   infeasible and the affine rows prove, as in 4, that no answer can pass), or, for a backend
-   with a second solver (``Backend.second``), that solver from the same guess instead (its
-   answer the one the crossover, 3, starts from); if the retry from zero multipliers is
-   accepted, the next 8, 16, 32, 64 solves of the loop (doubling with each such event of
-   the episode) start from zero multipliers, until one of them is rejected
-   (:mod:`~ocbf_gym.mpc.backoff`);
-3. if still rejected and the backend names a ``crossover`` (FATROP: the generated SQP, with
-   every QP convexified on linear dynamics, ``Backend.crossover_linear``), that backend from
-   the rejected answer and its active multipliers, when that answer is feasible and close to
-   a KKT point (``Backend.crossover_kkt``);
-4. if still rejected, the backend's *rescues* in turn (``Backend.rescue``: the SQP with DAQP,
-   then, when one of the answers so far was feasible (the problem then is), the SQP with
-   ProxQP; robust where the feasible set has almost no interior,
-   :mod:`~ocbf_gym.backends.sqp`) from the same guess, each answer accepted by the same test;
-   if rejected too, the reference backend (IPOPT) from that guess
-   (``MPCSolution.fallback_backend`` names which answered, :attr:`MPC.n_backend_fallbacks`,
-   :attr:`MPC.n_rescues`); after an answer of IPOPT's the next 1, 2, 4, ... (at most
-   ``backoff_max``) solves skip the fast backend and go straight to the rescues and IPOPT
-   (failures come in runs, and a failing fast attempt is wasted time); where every answer
-   tried was infeasible, IPOPT runs with its heuristic for a likely infeasible problem
-   (:data:`~ocbf_gym.mpc.solvers.EXPECT_INFEASIBLE`);
-   before the rescues, where every answer so far was infeasible (or none was tried), a row
-   over its variables' box (:mod:`~ocbf_gym.mpc.vertex_bound`: the first stage's CBF rows,
-   quadratics in u_0, and affine rows such as its dynamics gap) or else one LP over the
-   affine rows and the bounds (:mod:`~ocbf_gym.mpc.infeasibility`) may prove that no point
-   can pass the check: the solve then fails at once (status
-   :data:`~ocbf_gym.mpc.vertex_bound.STATUS`, backend :data:`VERTEX_CERTIFICATE`, or
-   :data:`~ocbf_gym.mpc.infeasibility.STATUS`, backend :data:`CERTIFICATE`; the guess as its
-   point), without the rescues, IPOPT or the backoff,
-   whose answers could not succeed (``MPCSettings.prove_infeasible``);
-5. with ``cold_retry``, a failed warm-started solve is repeated from the cold guess.
+**The fallback chain** of a fast backend answers each solve the free optimum does not: the
+fast solver from the warm start, a retry or a second solver, a crossover, the rescues, proofs
+of infeasibility and the reference backend, IPOPT, in turn until one answer passes the check
+(:class:`~ocbf_gym.mpc.chain.FallbackChain`, whose module docstring gives the rule).  With
+``MPCSettings.cold_retry``, a failed warm-started solve is repeated from the cold guess.
 
 The backoff is the memory of one closed loop (:class:`~ocbf_gym.mpc.backoff.Backoff`); loops
 that share one MPC pass their own to :meth:`MPC.finish`.  :meth:`MPC.solve` is
@@ -76,33 +44,21 @@ from ..objectives import FilterObjective, Objective, StageTerm, TrackingObjectiv
 from ..spec import ControlSpec
 from .backoff import SKIPPED, Backoff
 from .batch import FastAttempt, SolveRequest
-from .check import CheckBuffer, accepts, check_function, is_feasible
+from .chain import CERTIFICATE, PROVED, VERTEX_CERTIFICATE, FallbackChain
+from .check import check_function
 from .free_optimum import FREE_OPTIMUM, FreeOptimum, free_optimum_function
 from .free_optimum import STATUS as FREE_STATUS
-from .infeasibility import STATUS as INFEASIBLE_STATUS
-from .infeasibility import AffineCertificate
 from .kernel import StepKernel
 from .settings import MPCSettings
-from .solution import MPCSolution, assemble, stage_blocks
-from .solvers import FastSolver, ReferenceSolver, active_multipliers, build_fast
+from .solution import MPCSolution, stage_blocks
+from .solvers import FastSolver, build_fast
 from .transcription import Transcription, check_problem
-from .vertex_bound import STATUS as VERTEX_STATUS
-from .vertex_bound import VertexCertificate
 from .warmstart import WarmStart
 
 __all__ = [
     "CERTIFICATE", "FREE_OPTIMUM", "MAX_HORIZON", "MPC", "SKIPPED", "VERTEX_CERTIFICATE",
     "Backoff",
 ]  # fmt: skip
-
-#: ``MPCSolution.backend`` of a solve the affine rows proved infeasible (no solver ran; the
-#: point is the chain's guess), :mod:`~ocbf_gym.mpc.infeasibility`.
-CERTIFICATE = "affine-lp"
-#: ``MPCSolution.backend`` of a solve a row over its variables' box proved infeasible (no
-#: solver ran; the point is the chain's guess), :mod:`~ocbf_gym.mpc.vertex_bound`.
-VERTEX_CERTIFICATE = "vertex-bound"
-#: The statuses of a proved solve (no guess can help it).
-_PROVED = frozenset({INFEASIBLE_STATUS, VERTEX_STATUS})
 
 #: The longest horizon accepted (the problem is built symbolically stage by stage and compiled
 #: as C code, both growing linearly with N, so a horizon beyond this is a mistake).
@@ -148,6 +104,8 @@ class MPC:
         backend_impl: how the backend runs: ``"interpreted"``, ``"generated"`` (compiled C),
             ``"interpreted (...)"`` (a generated backend without its compiled code, and why),
             ``"unsupported"`` (the backend cannot take this problem; IPOPT solves every step).
+        fallbacks: the fallback chain (:class:`~ocbf_gym.mpc.chain.FallbackChain`): the
+            solvers that answer where the fast solver's answer is rejected, and their rule.
         objective_scale: the factor the fast solver multiplies the objective by (1 unless
             the backend has ``objective_scaling``); costs and multipliers of every solution
             are in the unscaled objective's units.
@@ -246,25 +204,7 @@ class MPC:
         if not backend.reference:
             fast = build_fast(self._tr, backend, self.settings, free_fn)
         self._fast: FastSolver | None = fast
-        self._second = None
-        if fast is not None and backend.second is not None:
-            self._second = build_fast(tr, _backends.get(backend.second), self._own_settings())
-        self._crossover = None
-        crossover = backend.crossover
-        if backend.crossover_linear is not None and _backends.auto.linear_dynamics(
-            tr.nlp, tr.structure
-        ):
-            crossover = backend.crossover_linear
-        if fast is not None and crossover is not None:
-            own = self._own_settings(dict(backend.crossover_options))
-            self._crossover = build_fast(tr, _backends.get(crossover), own)
-        self._crossover_kkt = backend.crossover_kkt
-        self._rescue_names: tuple[str, ...] = ()
-        if fast is not None and self.settings.rescue:
-            self._rescue_names = tuple(n for n in backend.rescue if n != backend.name)
-        self._rescues: dict[str, FastSolver | None] = {}  # built at first use (rarely needed)
-        self._certificate: AffineCertificate | None = None  # built at first use, as they are
-        self._vertex: VertexCertificate | None = None
+        self.fallbacks = FallbackChain(tr, self._blocks, backend, self.settings, fast, self._warm)
         self._kernels: dict[tuple, StepKernel | None] = {}  # (decoded ref., extended), at 1st use
         if fast is not None and fast.free is not None:
             free_fn = fast.free  # compiled with the solver
@@ -277,16 +217,11 @@ class MPC:
             and backend.free_start
             and _backends.auto.linear_dynamics(tr.nlp, tr.structure)
         )
-        # build IPOPT now when it is the backend, or when its options are given (a bad option
-        # fails here, not at the first fallback)
-        now = backend.reference or bool(self.settings.reference_options())
-        self._reference = ReferenceSolver(self._tr, self.settings, now=now)
+        self._check = self.fallbacks.check
         if fast is None:
-            self._check = CheckBuffer(check_function(self._tr), self._tr)
             self.backend_impl = "interpreted" if backend.reference else "unsupported"
             self.objective_scale = 1.0
         else:
-            self._check = fast.check
             self.backend_impl = fast.impl
             self.objective_scale = fast.objective_scale
 
@@ -318,12 +253,7 @@ class MPC:
         fallback path, where a deadline matters most (tens of milliseconds at N = 8: ~35 ms
         for the first rescue of the double-integrator filter).  A loop with a deadline calls
         this once before it starts; the answers do not change.  Returns the MPC."""
-        for name in self._rescue_names:
-            self._rescue_solver(name)
-        self._affine_certificate()
-        self._vertex_certificate()
-        for expect_infeasible in (False, True):
-            self._reference.function(expect_infeasible)
+        self.fallbacks.build()
         self._kernel(True, self.terminal is not None)  # a filter's (a certified one extends)
         return self
 
@@ -340,7 +270,7 @@ class MPC:
 
     def _cold_guess(self, p: np.ndarray) -> np.ndarray:
         """The cold-start guess of the solve with parameters ``p`` (x_0 is p's head)."""
-        return self._warm.initial(p[: self._tr.nx], p)
+        return self.fallbacks.cold_guess(p)
 
     def rollout_guess(self, x0: np.ndarray, policy, barrier_params=None) -> np.ndarray:
         """Guess that follows ``policy`` (``x -> u``) from ``x0`` over the horizon (see
@@ -523,228 +453,21 @@ class MPC:
             return request.free
         p, w0, lam = request.p, request.w0, request.lam
         backoff = self.backoff if backoff is None else backoff
-        sol = self._chain(p, w0, lam, backoff, attempt)
-        proved = sol.status in _PROVED  # no guess can help
+        sol = self.fallbacks.run(p, w0, lam, backoff, attempt, self)
+        proved = sol.status in PROVED  # no guess can help
         if sol.success or not self.settings.cold_retry or not request.warm or proved:
             return sol
-        retry = self._chain(p, self._cold_guess(p), None, backoff, None)
+        retry = self.fallbacks.run(p, self._cold_guess(p), None, backoff, None, self)
         best = retry if retry.success else sol
         return dataclasses.replace(best, solve_time=sol.solve_time + retry.solve_time)
-
-    def _chain(self, p, w0, lam, backoff: Backoff, attempt: FastAttempt | None) -> MPCSolution:
-        self.n_solves += 1
-        fast = self._fast
-        if fast is None:
-            sol = self._solve_reference(p, w0)
-            if self.backend_impl == "unsupported":
-                sol = dataclasses.replace(sol, fallback_backend=_backends.REFERENCE_BACKEND)
-            return sol
-        if backoff.skip_left > 0:
-            backoff.skip_left -= 1
-            self.n_backend_skips += 1
-            sol = self._solve_fallback(p, w0, feasible=False, tried=False)
-            return dataclasses.replace(sol, fallback_backend=sol.backend, primary_status=SKIPPED)
-        second = self._second
-        if second is not None and backoff.pilot_left > 0:  # the first solver failed recently
-            backoff.pilot_left -= 1
-            fast, second = second, None
-        t0 = time.perf_counter()
-        buf, check, s = fast.buffer, fast.check, self.settings
-        if attempt is None:
-            solver_ok, status, iterations = fast.solve(w0, p, lam)
-        else:  # the batch's answer, as if the fast solver had just run here
-            t0 -= attempt.elapsed
-            buf.p[:] = p  # the retry and the crossover solve with the buffer's parameters
-            solver_ok, status, iterations = attempt.load(buf, check)
-        ok = accepts(solver_ok, check, s.check_tol, s.kkt_tol)
-        feasible = ok or is_feasible(check, s.check_tol)
-        if not ok and lam is None and backoff.dual_run:
-            backoff.end_dual_run()  # zero multipliers fared no better
-        if second is not None:
-            if ok:
-                backoff.pilot_run = 0
-            else:
-                backoff.pilot_rejected()
-        retry = not ok and (second is not None or (lam is not None and fast.dual_warm_start))
-        proved, proof_ran = None, False
-        if retry and not feasible:
-            # before the retry: where the affine rows prove that no point passes, the retry
-            # (the whole fast solve again) cannot pass either, and the step fails as below
-            proved, proof_ran = self._proved_infeasible(p, w0), True
-        by, last = (self.backend if fast is self._fast else fast.name), fast
-        if retry and proved is None and second is not None:  # the second backend, from w0
-            solver_ok, status, iterations = second.solve(w0, p)
-            ok = accepts(solver_ok, second.check, s.check_tol, s.kkt_tol)
-            feasible = feasible or is_feasible(second.check, s.check_tol)
-            last = second
-            if ok:
-                buf, check, by = second.buffer, second.check, second.name
-        elif retry and proved is None:
-            solver_ok, status, iterations = fast.solve(w0, p)
-            ok = accepts(solver_ok, check, s.check_tol, s.kkt_tol)
-            feasible = feasible or is_feasible(check, s.check_tol)
-            if ok:  # the shifted multipliers misled the solver
-                backoff.misled()
-        cross = self._crossover
-        if (
-            not ok
-            and cross is not None
-            and is_feasible(last.check, s.check_tol)
-            and float(last.check.kkt[0]) <= self._crossover_kkt  # close enough for Newton
-        ):
-            solver_ok, status, iterations = cross.start_from(last, s.check_tol)
-            ok = accepts(solver_ok, cross.check, s.check_tol, s.kkt_tol)
-            feasible = feasible or is_feasible(cross.check, s.check_tol)
-            if ok:
-                buf, check, by = cross.buffer, cross.check, cross.name
-        if not ok:
-            sol = proved or self._solve_fallback(p, w0, feasible=feasible, prove=not proof_ran)
-            self.n_backend_fallbacks += 1
-            if sol.backend == _backends.REFERENCE_BACKEND:  # IPOPT's (rescued, proved: none)
-                backoff.run = min(max(1, 2 * backoff.run), s.backoff_max)
-                backoff.skip_left = backoff.run
-            return dataclasses.replace(
-                sol,
-                solve_time=time.perf_counter() - t0,
-                fallback_backend=sol.backend,
-                primary_status=status,
-            )
-        backoff.run = 0
-        elapsed = time.perf_counter() - t0
-        lam_out = (buf.lam_x.copy(), buf.lam_g.copy())
-        if self._second is not None and buf is self._second.buffer:
-            # an interior point's: its inactive multipliers tiny but nonzero, which the next
-            # step's warm-started active-set solve would take for active (as IPOPT's)
-            lbw, ubw, lbg, ubg = self._second.bounds
-            lam_out = (
-                active_multipliers(buf.lam_x, buf.x, lbw, ubw, s.check_tol),
-                active_multipliers(buf.lam_g, buf.g, lbg, ubg, s.check_tol),
-            )
-        kkt = float(check.kkt[0])
-        return self._solution(
-            buf.x.copy(), p, status, True, iterations, elapsed, by, kkt, lam_out, check
-        )
-
-    def _rescue_solver(self, name: str) -> FastSolver | None:
-        """The rescue ``name``'s solver, built at its first use (None: it cannot take the
-        problem, warned once)."""
-        if name not in self._rescues:
-            self._rescues[name] = build_fast(self._tr, _backends.get(name), self._own_settings())
-        return self._rescues[name]
-
-    def _own_settings(self, options: dict | None = None) -> MPCSettings:
-        """The settings of a crossover or rescue solver: its backend's own defaults (the
-        user's fast-backend options are for the fast backend), ``options`` over them, and the
-        IPOPT options."""
-        return self.settings.replace(
-            solver_options={**self.settings.reference_options(), **(options or {})}
-        )
-
-    def _solve_fallback(
-        self,
-        p: np.ndarray,
-        w0: np.ndarray,
-        *,
-        feasible: bool,
-        tried: bool = True,
-        prove: bool = True,
-    ) -> MPCSolution:
-        """The answer once the fast backend's are rejected (``tried``) or skipped: the first
-        rescue's from ``w0`` (zero multipliers) that passes the fast backends' test, else the
-        reference's.  A ``feasible_only`` rescue runs only when ``feasible`` (a rejected
-        answer was feasible, so the problem is) or an earlier rescue's answer was; where
-        answers were tried and none was feasible, IPOPT expects an infeasible problem
-        (:data:`~ocbf_gym.mpc.solvers.EXPECT_INFEASIBLE`).  Before all of them, where no
-        answer so far was feasible, the affine rows may prove that none can be
-        (:meth:`_proved_infeasible`; ``prove=False``: that was already asked at this ``p``
-        and ``w0``): the solve then fails at once."""
-        s = self.settings
-        if not feasible and prove:
-            proved = self._proved_infeasible(p, w0)
-            if proved is not None:
-                return proved
-        for name in self._rescue_names:
-            rescue = self._rescue_solver(name)
-            if rescue is None or (_backends.get(name).feasible_only and not feasible):
-                continue
-            t0 = time.perf_counter()
-            buf, check = rescue.buffer, rescue.check
-            solver_ok, status, iterations = rescue.solve(w0, p)
-            if accepts(solver_ok, check, s.check_tol, s.kkt_tol):
-                self.n_rescues += 1
-                lam = (buf.lam_x.copy(), buf.lam_g.copy())
-                elapsed = time.perf_counter() - t0
-                return self._solution(
-                    buf.x.copy(), p, status, True, iterations, elapsed, rescue.name,
-                    float(check.kkt[0]), lam, check,
-                )  # fmt: skip
-            feasible = feasible or is_feasible(check, s.check_tol)
-            tried = True
-        return self._solve_reference(p, w0, expect_infeasible=tried and not feasible)
-
-    def _affine_certificate(self) -> AffineCertificate:
-        """The proof's LP (:mod:`~ocbf_gym.mpc.infeasibility`), built at its first use."""
-        if self._certificate is None:
-            self._certificate = AffineCertificate(self._tr)
-        return self._certificate
-
-    def _vertex_certificate(self) -> VertexCertificate:
-        """The rows' corner bound (:mod:`~ocbf_gym.mpc.vertex_bound`), built at first use."""
-        if self._vertex is None:
-            self._vertex = VertexCertificate(self._tr)
-        return self._vertex
-
-    def _proved_infeasible(self, p: np.ndarray, w0: np.ndarray) -> MPCSolution | None:
-        """The failed solution at ``w0`` if a row over its variables' box
-        (:mod:`~ocbf_gym.mpc.vertex_bound`, one evaluation) or else the affine rows
-        (:mod:`~ocbf_gym.mpc.infeasibility`, an LP) prove that no point at ``p`` passes the
-        check, else None (``MPCSettings.prove_infeasible`` False: None)."""
-        if not self.settings.prove_infeasible:
-            return None
-        t0 = time.perf_counter()
-        tol = self.settings.check_tol
-        if self._vertex_certificate().proves_infeasible(p, tol):
-            status, by = VERTEX_STATUS, VERTEX_CERTIFICATE
-        else:
-            cold = self._cold_guess(p)  # at rest: often a point of the dynamics
-            if not self._affine_certificate().proves_infeasible(p, tol, (w0, cold)):
-                return None
-            status, by = INFEASIBLE_STATUS, CERTIFICATE
-        self.n_infeasible_proved += 1
-        self._check.eval(w0, p, None, None)
-        elapsed = time.perf_counter() - t0
-        nan = float("nan")
-        return self._solution(w0.copy(), p, status, False, 0, elapsed, by, nan, (None, None))
-
-    def _solve_reference(
-        self, p: np.ndarray, w0: np.ndarray, *, expect_infeasible: bool = False
-    ) -> MPCSolution:
-        w, lam, status, ok, iterations, elapsed = self._reference.solve(
-            p, w0, expect_infeasible=expect_infeasible
-        )
-        self._check.eval(w, p, None, None)
-        ref = _backends.REFERENCE_BACKEND
-        return self._solution(w, p, status, ok, iterations, elapsed, ref, float("nan"), lam)
 
     def _solution(
         self, w, p, status, solver_ok, iterations, elapsed, backend, kkt, lam, check=None
     ):
-        """The :class:`MPCSolution` of ``w`` with multipliers ``lam`` = (lam_x, lam_g), from
-        the last evaluation of ``check`` (default the MPC's)."""
-        return assemble(
-            self._tr,
-            self._blocks,
-            self._check if check is None else check,
-            w,
-            p,
-            status=status,
-            solver_ok=solver_ok,
-            iterations=iterations,
-            elapsed=elapsed,
-            backend=backend,
-            kkt=kkt,
-            lam=lam,
-            check_tol=self.settings.check_tol,
+        """The :class:`MPCSolution` of ``w`` (:meth:`FallbackChain.solution
+        <ocbf_gym.mpc.chain.FallbackChain.solution>`)."""
+        return self.fallbacks.solution(
+            w, p, status, solver_ok, iterations, elapsed, backend, kkt, lam, check
         )
 
     # ------------------------------------------------------------------ pickling
