@@ -7,6 +7,8 @@ module                                         what it holds
                                                (stable-baselines3's ``predict`` protocol)
 :mod:`~ocbf_gym.controllers.safety_filter`     :class:`SafetyFilterController`, the closest
                                                safe action to a proposed one
+:mod:`~ocbf_gym.controllers.filter_result`     :class:`FilterResult`, what one filter call
+                                               did, and its ``info["safety"]``
 :mod:`~ocbf_gym.controllers.certified`         the certified filter's step over the modes of
                                                a task's certificate
 :mod:`~ocbf_gym.controllers.shield`            the evasive look-ahead check where no
@@ -21,9 +23,10 @@ module                                         what it holds
 from __future__ import annotations
 
 from ..spec import check_same_task, spec_of, spec_signature
+from .filter_result import FilterResult
 from .plan import PlanMemory
 from .policy import FALLBACKS, MPCController, MPCFailure
-from .safety_filter import FilterResult, SafetyFilterController
+from .safety_filter import SafetyFilterController
 
 __all__ = [
     "FALLBACKS",

@@ -365,7 +365,7 @@ class StepKernel:
             lam = (self.lam_x0.copy(), self.lam_g0.copy()) if use_lam else None
             request = SolveRequest(self.p.copy(), self.w0.copy(), lam, True)
             return mpc.finish(request, backoff=backoff, attempt=self.attempt(elapsed))
-        mpc.n_solves += 1  # as MPC.finish's free optimum or MPC._chain's accepted fast answer
+        mpc.n_solves += 1  # as MPC.finish's free optimum or FallbackChain.run's accepted answer
         if free:
             mpc.n_free += 1
         else:
