@@ -220,27 +220,22 @@ class DoubleIntegratorEnv(PlanarRenderMixin, gym.Env):
     def _obs(self) -> np.ndarray:
         return np.concatenate([self._state, self.goal, self.obstacles.ravel()])
 
-    def _goal_reached(self) -> bool:
-        pos_err = np.linalg.norm(self._state[:2] - self.goal)
-        return bool(
-            pos_err <= self.goal_tolerance
-            and np.linalg.norm(self._state[2:]) <= self.goal_tolerance
-        )
-
     def _info(self, h: np.ndarray) -> dict[str, Any]:
         h_min = float(h.min()) if h.size else np.inf
         hit = h_min < -self.collision_tolerance
+        distance = float(np.linalg.norm(self._state[:2] - self.goal))  # [m]
+        tol = self.goal_tolerance
         return {
             "h": h,
             "h_min": h_min,
             "cost": float(hit),
             "collision": bool(hit),
-            "goal_reached": self._goal_reached(),
+            "goal_reached": distance <= tol and float(np.linalg.norm(self._state[2:])) <= tol,
             "out_of_bounds": bool(
                 np.any(self._state > self.system.x_ub + self.bounds_tolerance)
                 or np.any(self._state < self.system.x_lb - self.bounds_tolerance)
             ),
-            "distance_to_goal": float(np.linalg.norm(self._state[:2] - self.goal)),
+            "distance_to_goal": distance,
         }
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
