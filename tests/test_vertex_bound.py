@@ -74,8 +74,8 @@ def _assert_ipopt_fails(mpc, p, w0):
     """``mpc``'s IPOPT, from ``w0`` and from rest, returns no point that passes its check."""
     for guess in (w0, mpc._cold_guess(p)):
         w, _, status, ok, _, _ = mpc.fallbacks.reference.solve(p, guess)
-        mpc._check.eval(w, p, None, None)
-        assert not (ok and float(mpc._check.viol[0]) <= mpc.settings.check_tol), status
+        mpc.fallbacks.check.eval(w, p, None, None)
+        assert not (ok and float(mpc.fallbacks.check.viol[0]) <= mpc.settings.check_tol), status
 
 
 def _problem(expr, w, p, lbw, ubw, lbg, ubg):

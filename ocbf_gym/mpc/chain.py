@@ -59,7 +59,7 @@ from .check import CheckBuffer, accepts, check_function, is_feasible
 from .infeasibility import STATUS as INFEASIBLE_STATUS
 from .infeasibility import AffineCertificate
 from .settings import MPCSettings
-from .solution import MPCSolution, assemble
+from .solution import MPCSolution, assemble, stage_blocks
 from .solvers import FastSolver, ReferenceSolver, active_multipliers, build_fast
 from .transcription import Transcription
 from .vertex_bound import STATUS as VERTEX_STATUS
@@ -83,7 +83,6 @@ class FallbackChain:
 
     Args:
         tr: the problem.
-        blocks: its stage blocks (:func:`~ocbf_gym.mpc.solution.stage_blocks`).
         backend: the backend that runs (resolved: ``"auto"`` has named it).
         settings: how the problem is solved.
         fast: the fast backend's solver, or None (IPOPT answers every solve).
@@ -96,18 +95,20 @@ class FallbackChain:
         reference: IPOPT (:class:`~ocbf_gym.mpc.solvers.ReferenceSolver`).
         check: the check of the fast solver's answers (or, without one, of IPOPT's).
         rescue_names: the rescues, in turn (built at their first use, :meth:`rescue_solver`).
+        backend_name: the backend that runs (``MPC.backend``).
+        unsupported: the backend is a fast one that cannot take the problem (IPOPT answers
+            every solve, each answer marked as a fallback).
     """
 
     def __init__(
         self,
         tr: Transcription,
-        blocks,
         backend: Backend,
         settings: MPCSettings,
         fast: FastSolver | None,
         warm: WarmStart,
     ) -> None:
-        self._tr, self._blocks, self.settings = tr, blocks, settings
+        self._tr, self._blocks, self.settings = tr, stage_blocks(tr), settings
         self.backend_name = backend.name
         self.unsupported = fast is None and not backend.reference
         self._warm = warm

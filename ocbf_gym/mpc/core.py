@@ -50,7 +50,7 @@ from .free_optimum import FREE_OPTIMUM, FreeOptimum, free_optimum_function
 from .free_optimum import STATUS as FREE_STATUS
 from .kernel import StepKernel
 from .settings import MPCSettings
-from .solution import MPCSolution, stage_blocks
+from .solution import MPCSolution
 from .solvers import FastSolver, build_fast
 from .transcription import Transcription, check_problem
 from .warmstart import WarmStart
@@ -164,7 +164,7 @@ class MPC:
     def backend(self) -> str:
         """The backend that runs: ``settings.resolved_backend``, or the one its rule names for
         this problem (the default ``"auto"``, :mod:`ocbf_gym.backends.auto`)."""
-        return self._backend_name
+        return self.fallbacks.backend_name
 
     def _tightened_terminal(self) -> tuple[TerminalIngredient | None, np.ndarray | None]:
         """The terminal ingredient the rows are built with and the state bounds' margin at
@@ -194,9 +194,7 @@ class MPC:
         self.n_free = 0
         self.backoff = Backoff()  # of the loop that calls solve()
         tr = self._tr
-        self._blocks = stage_blocks(tr)
         backend = _backends.resolve(self.settings.resolved_backend, tr.nlp, tr.structure)
-        self._backend_name = backend.name
         free_fn = None
         if self.settings.free_optimum:
             free_fn = free_optimum_function(tr, check_function(tr))
@@ -204,7 +202,7 @@ class MPC:
         if not backend.reference:
             fast = build_fast(self._tr, backend, self.settings, free_fn)
         self._fast: FastSolver | None = fast
-        self.fallbacks = FallbackChain(tr, self._blocks, backend, self.settings, fast, self._warm)
+        self.fallbacks = FallbackChain(tr, backend, self.settings, fast, self._warm)
         self._kernels: dict[tuple, StepKernel | None] = {}  # (decoded ref., extended), at 1st use
         if fast is not None and fast.free is not None:
             free_fn = fast.free  # compiled with the solver
@@ -217,9 +215,8 @@ class MPC:
             and backend.free_start
             and _backends.auto.linear_dynamics(tr.nlp, tr.structure)
         )
-        self._check = self.fallbacks.check
         if fast is None:
-            self.backend_impl = "interpreted" if backend.reference else "unsupported"
+            self.backend_impl = "unsupported" if self.fallbacks.unsupported else "interpreted"
             self.objective_scale = 1.0
         else:
             self.backend_impl = fast.impl
